@@ -1,0 +1,231 @@
+//! Starting a stack: the simulator as its own Python process, the Rust services as tasks in this
+//! process sharing one Zenoh session (their traffic still goes through Zenoh key expressions).
+
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use brace_core::RobotModel;
+use brace_core::config::BraceConfig;
+use brace_core::keys::Keys;
+use brace_core::msg;
+use prost::Message;
+use tokio::process::{Child, Command};
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+use zenoh::Session;
+
+/// Every service the CLI can host; `brace service NAME` runs one of them alone.
+pub const SERVICES: &[&str] = &["control"];
+
+/// The Python interpreter of the project's environment (BRACE_PYTHON overrides).
+pub fn python(root: &Path) -> PathBuf {
+    std::env::var_os("BRACE_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root.join(".venv/bin/python"))
+}
+
+/// A free loopback TCP port (bound and released; a tiny race is acceptable for local runs).
+pub fn free_port() -> Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+pub struct SimProcess {
+    pub child: Child,
+}
+
+impl SimProcess {
+    /// Starts `python -m brace_sim` connected to `endpoint`.
+    pub fn spawn(
+        root: &Path,
+        config_path: Option<&Path>,
+        robot_id: &str,
+        endpoint: &str,
+        quiet: bool,
+    ) -> Result<Self> {
+        let py = python(root);
+        if !py.exists() {
+            anyhow::bail!(
+                "Python environment missing ({}): run ./scripts/setup.sh",
+                py.display()
+            );
+        }
+        let mut cmd = Command::new(&py);
+        cmd.arg("-m")
+            .arg("brace_sim")
+            .arg("--robot-id")
+            .arg(robot_id)
+            .arg("--endpoint")
+            .arg(endpoint);
+        if let Some(c) = config_path {
+            cmd.arg("--config").arg(c);
+        }
+        cmd.env("PYTHONPATH", root.join("sim"))
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(if quiet {
+                Stdio::null()
+            } else {
+                Stdio::inherit()
+            })
+            .kill_on_drop(true);
+        if quiet {
+            cmd.env("BRACE_SIM_LOG", "WARNING");
+        }
+        let child = cmd
+            .spawn()
+            .with_context(|| format!("cannot start the simulator with {}", py.display()))?;
+        Ok(SimProcess { child })
+    }
+
+    /// Asks the simulator to exit, then waits (and kills it after `grace`).
+    pub async fn shutdown(mut self, session: &Session, keys: &Keys, grace: Duration) {
+        let _ = sim_control(session, keys, msg::sim_control_request::Action::Shutdown).await;
+        if tokio::time::timeout(grace, self.child.wait())
+            .await
+            .is_err()
+        {
+            let _ = self.child.kill().await;
+        }
+    }
+}
+
+pub async fn sim_control(
+    session: &Session,
+    keys: &Keys,
+    action: msg::sim_control_request::Action,
+) -> Result<()> {
+    let req = msg::SimControlRequest {
+        action: action as i32,
+    };
+    let replies = session
+        .get(keys.sim_control.clone())
+        .payload(req.encode_to_vec())
+        .timeout(Duration::from_secs(3))
+        .await
+        .map_err(|e| anyhow::anyhow!("sim/control query: {e}"))?;
+    while let Ok(reply) = replies.recv_async().await {
+        if reply.result().is_ok() {
+            return Ok(());
+        }
+    }
+    anyhow::bail!("the simulator did not answer {}", keys.sim_control)
+}
+
+/// Sends a reset and returns the simulator's reply.
+pub async fn reset(
+    session: &Session,
+    keys: &Keys,
+    req: &msg::ResetRequest,
+) -> Result<msg::ResetReply> {
+    let replies = session
+        .get(keys.sim_reset.clone())
+        .payload(req.encode_to_vec())
+        .timeout(Duration::from_secs(30))
+        .await
+        .map_err(|e| anyhow::anyhow!("sim/reset query: {e}"))?;
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            let r: msg::ResetReply = brace_core::node::decode(sample)?;
+            if !r.ok {
+                anyhow::bail!("the simulator refused the reset: {}", r.error);
+            }
+            return Ok(r);
+        }
+    }
+    anyhow::bail!(
+        "no reply from {} (is the simulator running?)",
+        keys.sim_reset
+    )
+}
+
+/// The in-process services and the switch that stops them.
+pub struct Services {
+    shutdown: watch::Sender<bool>,
+    tasks: Vec<(String, JoinHandle<Result<()>>)>,
+}
+
+impl Services {
+    /// Starts every service on `session`; `controller` selects the joint-level controller.
+    pub fn start(
+        session: &Session,
+        keys: &Keys,
+        model: Arc<RobotModel>,
+        config: &BraceConfig,
+        controller: &str,
+    ) -> Self {
+        let (tx, rx) = watch::channel(false);
+        let mut tasks = Vec::new();
+        for name in SERVICES {
+            let handle = spawn_service(
+                name,
+                session.clone(),
+                keys.clone(),
+                model.clone(),
+                config.clone(),
+                controller,
+                rx.clone(),
+            );
+            tasks.push((name.to_string(), handle));
+        }
+        Services {
+            shutdown: tx,
+            tasks,
+        }
+    }
+
+    /// A service that ended early, with its error.
+    pub fn failed(&mut self) -> Option<String> {
+        for (name, t) in &self.tasks {
+            if t.is_finished() {
+                return Some(name.clone());
+            }
+        }
+        None
+    }
+
+    pub async fn stop(self) -> Result<()> {
+        let _ = self.shutdown.send(true);
+        let mut first_error = None;
+        for (name, t) in self.tasks {
+            match t.await {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => {
+                    first_error = first_error.or(Some(e.context(format!("service {name}"))))
+                }
+                Err(e) => {
+                    first_error =
+                        first_error.or(Some(anyhow::anyhow!("service {name} panicked: {e}")))
+                }
+            }
+        }
+        first_error.map_or(Ok(()), Err)
+    }
+}
+
+pub fn spawn_service(
+    name: &str,
+    session: Session,
+    keys: Keys,
+    model: Arc<RobotModel>,
+    config: BraceConfig,
+    controller: &str,
+    shutdown: watch::Receiver<bool>,
+) -> JoinHandle<Result<()>> {
+    match name {
+        "control" => {
+            let controller = controller.to_string();
+            tokio::spawn(brace_control::node::run(
+                session, keys, model, config, controller, shutdown,
+            ))
+        }
+        other => {
+            let other = other.to_string();
+            tokio::spawn(async move { anyhow::bail!("unknown service {other:?}") })
+        }
+    }
+}

@@ -1,0 +1,313 @@
+//! `brace`: the command line of the brace stack. See `brace --help`.
+
+mod evaluate;
+mod kinematics_cmd;
+mod launcher;
+mod runner;
+mod up;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use brace_core::config::BraceConfig;
+use brace_core::keys::Keys;
+use brace_core::node::{Role, open_session};
+use brace_core::{Kinematics, RobotModel};
+use clap::{Parser, Subcommand};
+use serde_json::json;
+
+#[derive(Parser)]
+#[command(
+    name = "brace",
+    version,
+    about = "brace: humanoid push recovery with SRB-MPC + HLIP and wall bracing"
+)]
+struct Cli {
+    /// Configuration file (default: BRACE_CONFIG, else config/brace.toml).
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Simulator in real time, every service, on loopback; Ctrl-C stops everything.
+    Up {
+        /// Port of the gateway and dashboard (127.0.0.1:PORT).
+        #[arg(long, default_value_t = 8080)]
+        port: u16,
+        /// Scenario to start in (name in scenarios/ or a file).
+        #[arg(long, default_value = "stand")]
+        scenario: String,
+        #[arg(long)]
+        controller: Option<String>,
+    },
+    /// One lockstep run of a scenario, evaluated from ground truth.
+    Run(RunArgs),
+    /// The robot model read from the MJCF.
+    Model {
+        #[arg(long)]
+        json: bool,
+    },
+    /// Run one service as its own process, connected to the configured endpoint.
+    Service {
+        /// One of: control.
+        name: String,
+        #[arg(long, default_value = "stand")]
+        controller: String,
+    },
+    /// Benchmarks that print figures.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCmd,
+    },
+    /// Kinematics of given configurations as JSON (used by the MuJoCo comparison test).
+    #[command(hide = true)]
+    Kinematics {
+        /// JSON file: {"qpos": [[...], ...], "sites": [...], "bodies": [...]}.
+        #[arg(long)]
+        input: PathBuf,
+    },
+}
+
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Scenario name (scenarios/NAME.toml) or path to a scenario file.
+    #[arg(long)]
+    scenario: String,
+    #[arg(long)]
+    controller: Option<String>,
+    /// Simulated seconds (overrides the scenario's duration).
+    #[arg(long)]
+    duration: Option<f64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Constant velocity command; replaces the scenario's command schedule.
+    #[arg(long, allow_negative_numbers = true)]
+    vx: Option<f64>,
+    #[arg(long, allow_negative_numbers = true)]
+    vy: Option<f64>,
+    #[arg(long, allow_negative_numbers = true)]
+    wz: Option<f64>,
+    /// Print one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+    /// Show the simulator's log.
+    #[arg(long)]
+    verbose: bool,
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Lockstep loop: real-time factor of `stand` and the sim -> controller -> sim round trip.
+    Loop {
+        #[arg(long)]
+        json: bool,
+        #[arg(long, default_value_t = 20.0)]
+        duration: f64,
+    },
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("BRACE_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,brace=info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("tokio");
+    match runtime.block_on(dispatch(cli)) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("brace: error: {e:#}");
+            std::process::ExitCode::from(1)
+        }
+    }
+}
+
+async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
+    let root = brace_core::repo_root();
+    let (mut config, config_path) = BraceConfig::load(cli.config.as_deref(), &root)?;
+    brace_core::node::apply_env(&mut config.zenoh);
+    let model_path = root.join(brace_core::model::DEFAULT_MODEL_PATH);
+    match cli.command {
+        Cmd::Model { json } => {
+            let model = RobotModel::from_file(&model_path)?;
+            let out = model_json(&model)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            } else {
+                println!(
+                    "{} ({}): {:.3} kg, CoM {:.3} m above the soles, {} joints",
+                    model.name,
+                    model_path.display(),
+                    out["total_mass_kg"].as_f64().unwrap_or(0.0),
+                    out["com_height_m"].as_f64().unwrap_or(0.0),
+                    model.joints.len()
+                );
+                for j in &model.joints {
+                    println!(
+                        "  {:<22} range [{:+.2}, {:+.2}] rad  limit {:>4.0} N m",
+                        j.name, j.range_rad[0], j.range_rad[1], j.torque_limit_nm
+                    );
+                }
+            }
+        }
+        Cmd::Run(args) => {
+            let (mut scenario, _) = brace_core::scenario::load(&root, &args.scenario)?;
+            let velocity =
+                (args.vx.is_some() || args.vy.is_some() || args.wz.is_some()).then(|| {
+                    [
+                        args.vx.unwrap_or(0.0),
+                        args.vy.unwrap_or(0.0),
+                        args.wz.unwrap_or(0.0),
+                    ]
+                });
+            runner::apply_overrides(
+                &mut scenario,
+                args.controller,
+                args.duration,
+                args.seed,
+                velocity,
+            )?;
+            check_controller(&scenario.controller)?;
+            let summary = runner::run(runner::RunOptions {
+                root,
+                config,
+                config_path,
+                scenario,
+                quiet_sim: !args.verbose,
+            })
+            .await?;
+            if args.json {
+                println!("{}", serde_json::to_string(&summary)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+            }
+        }
+        Cmd::Bench {
+            which: BenchCmd::Loop { json, duration },
+        } => {
+            let (mut scenario, _) = brace_core::scenario::load(&root, "stand")?;
+            runner::apply_overrides(&mut scenario, None, Some(duration), None, None)?;
+            let s = runner::run(runner::RunOptions {
+                root,
+                config,
+                config_path,
+                scenario,
+                quiet_sim: true,
+            })
+            .await?;
+            let out = json!({
+                "rtf": s.rtf,
+                "rtt_p50_us": s.rtt_p50_us,
+                "rtt_p99_us": s.rtt_p99_us,
+                "rtt_max_us": s.rtt_max_us,
+                "ticks": s.ticks,
+                "control_rate_hz": s.control_rate_hz,
+                "simulated_s": duration,
+                "fell": s.fell,
+            });
+            if json {
+                println!("{out}");
+            } else {
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            }
+        }
+        Cmd::Service { name, controller } => {
+            if !launcher::SERVICES.contains(&name.as_str()) {
+                anyhow::bail!(
+                    "unknown service {name:?}; services: {}",
+                    launcher::SERVICES.join(", ")
+                );
+            }
+            check_controller(&controller)?;
+            let model = Arc::new(RobotModel::from_file(&model_path)?);
+            let keys = Keys::new(&config.robot_id)?;
+            let session = open_session(&config.zenoh, Role::Member).await?;
+            let (tx, rx) = tokio::sync::watch::channel(false);
+            let task = launcher::spawn_service(
+                &name,
+                session.clone(),
+                keys,
+                model,
+                config,
+                &controller,
+                rx,
+            );
+            tokio::select! {
+                r = task => r.context("service task")??,
+                _ = tokio::signal::ctrl_c() => { let _ = tx.send(true); }
+            }
+            let _ = session.close().await;
+        }
+        Cmd::Up {
+            port,
+            scenario,
+            controller,
+        } => {
+            up::up(root, config, config_path, port, &scenario, controller).await?;
+        }
+        Cmd::Kinematics { input } => kinematics_cmd::run(&model_path, &input)?,
+    }
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+fn check_controller(name: &str) -> Result<()> {
+    if !brace_control::CONTROLLERS.contains(&name) {
+        anyhow::bail!(
+            "unknown controller {name:?}; known controllers: {}",
+            brace_control::CONTROLLERS.join(", ")
+        );
+    }
+    Ok(())
+}
+
+fn model_json(model: &RobotModel) -> Result<serde_json::Value> {
+    let key = model.keyframe("nominal")?;
+    let kin = Kinematics::new(model, &key.qpos);
+    let sole_z = ["left_foot", "right_foot"]
+        .iter()
+        .map(|s| {
+            model
+                .site_index(s)
+                .map(|i| kin.site_pos_world_m(model, i).z)
+        })
+        .collect::<Result<Vec<_>, _>>()?
+        .into_iter()
+        .fold(f64::INFINITY, f64::min);
+    let com = kin.com_world_m(model);
+    let inertia = kin.composite_inertia_world_kg_m2(model);
+    let joints: Vec<_> = model
+        .joints
+        .iter()
+        .map(|j| {
+            json!({
+                "name": j.name,
+                "axis": [j.axis.x, j.axis.y, j.axis.z],
+                "range_rad": j.range_rad,
+                "torque_limit_nm": j.torque_limit_nm,
+            })
+        })
+        .collect();
+    Ok(json!({
+        "name": model.name,
+        "total_mass_kg": model.total_mass_kg(),
+        "com_height_m": com.z - sole_z,
+        "composite_inertia_nominal_kg_m2": [
+            [inertia[(0, 0)], inertia[(0, 1)], inertia[(0, 2)]],
+            [inertia[(1, 0)], inertia[(1, 1)], inertia[(1, 2)]],
+            [inertia[(2, 0)], inertia[(2, 1)], inertia[(2, 2)]],
+        ],
+        "timestep_s": model.timestep_s,
+        "joints": joints,
+    }))
+}

@@ -1,0 +1,258 @@
+//! `brace run`: one lockstep run of a scenario on its own private stack (its own loopback port and
+//! robot id), evaluated from ground truth, summarised as JSON.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use brace_core::RobotModel;
+use brace_core::config::BraceConfig;
+use brace_core::keys::Keys;
+use brace_core::msg::{self, GroundTruth, SimState, SimStatus};
+use brace_core::node::{Role, decode, open_session, wait_alive};
+use serde::Serialize;
+
+use crate::evaluate::{Evaluator, Failure};
+use crate::launcher::{self, Services, SimProcess};
+
+#[derive(Debug, Serialize)]
+pub struct RunSummary {
+    pub scenario: String,
+    pub controller: String,
+    pub seed: u64,
+    pub duration_s: f64,
+    pub ticks: u64,
+    pub control_rate_hz: f64,
+    pub fell: bool,
+    pub failure: Option<Failure>,
+    pub t_fail_s: Option<f64>,
+    pub rtf: f64,
+    pub wall_s: f64,
+    pub max_abs_roll_rad: f64,
+    pub max_abs_pitch_rad: f64,
+    pub max_com_drop_m: f64,
+    pub roll_rate_min_rad_s: f64,
+    pub roll_rate_max_rad_s: f64,
+    pub vx_rmse_m_s: Option<f64>,
+    pub vy_rmse_m_s: Option<f64>,
+    pub wz_rmse_rad_s: Option<f64>,
+    pub hand_contact_s: f64,
+    pub max_push_force_n: f64,
+    pub rejected_commands: u64,
+    pub rtt_p50_us: f64,
+    pub rtt_p99_us: f64,
+    pub rtt_max_us: f64,
+    pub trajectory_sha256: String,
+}
+
+pub struct RunOptions {
+    pub root: PathBuf,
+    pub config: BraceConfig,
+    pub config_path: Option<PathBuf>,
+    pub scenario: msg::Scenario,
+    pub quiet_sim: bool,
+}
+
+/// Runs one scenario in lockstep and evaluates it.
+pub async fn run(opts: RunOptions) -> Result<RunSummary> {
+    let RunOptions {
+        root,
+        mut config,
+        config_path,
+        scenario,
+        quiet_sim,
+    } = opts;
+    let model = Arc::new(RobotModel::from_file(
+        root.join(brace_core::model::DEFAULT_MODEL_PATH),
+    )?);
+    let port = launcher::free_port()?;
+    config.zenoh.endpoint = format!("tcp/127.0.0.1:{port}");
+    // A private robot id as well: two runs side by side share no key even if their networks met.
+    let robot_id = format!("{}-run{}-{port}", config.robot_id, std::process::id());
+    let keys = Keys::new(&robot_id)?;
+    let session = open_session(&config.zenoh, Role::Hub).await?;
+    let truth_sub = session
+        .declare_subscriber(keys.sim_truth.clone())
+        .with(zenoh::handlers::FifoChannel::new(1 << 16))
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe truth: {e}"))?;
+    let status_sub = session
+        .declare_subscriber(keys.sim_status.clone())
+        .with(zenoh::handlers::FifoChannel::new(1024))
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe status: {e}"))?;
+    let mut services = Services::start(&session, &keys, model, &config, &scenario.controller);
+    let sim = SimProcess::spawn(
+        &root,
+        config_path.as_deref(),
+        &robot_id,
+        &config.zenoh.endpoint,
+        quiet_sim,
+    )?;
+    let result = drive(
+        &session,
+        &keys,
+        &config,
+        scenario,
+        &truth_sub,
+        &status_sub,
+        &mut services,
+    )
+    .await;
+    sim.shutdown(&session, &keys, Duration::from_secs(5)).await;
+    let stopped = services.stop().await;
+    let _ = session.close().await;
+    let summary = result?;
+    stopped?;
+    Ok(summary)
+}
+
+async fn drive(
+    session: &zenoh::Session,
+    keys: &Keys,
+    config: &BraceConfig,
+    scenario: msg::Scenario,
+    truth_sub: &zenoh::pubsub::Subscriber<
+        zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
+    >,
+    status_sub: &zenoh::pubsub::Subscriber<
+        zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
+    >,
+    services: &mut Services,
+) -> Result<RunSummary> {
+    wait_alive(session, keys, &["sim", "control"], Duration::from_secs(60))
+        .await
+        .context("starting the stack")?;
+    if let Some(name) = services.failed() {
+        anyhow::bail!("service {name} ended during start-up");
+    }
+    let req = msg::ResetRequest {
+        scenario: Some(scenario.clone()),
+        mode: msg::TimingMode::Lockstep as i32,
+    };
+    let started = Instant::now();
+    let reply = launcher::reset(session, keys, &req).await?;
+    let control_dt = reply.physics_dt_s * reply.control_decimation as f64;
+    let n_ticks = (scenario.duration_s / control_dt).round() as u64;
+    // Nominal CoM height: the first truth sample is the nominal stance on the ground.
+    let mut evaluator: Option<Evaluator> = None;
+    let mut final_status: Option<SimStatus> = None;
+    let mut stop_sent = false;
+    loop {
+        tokio::select! {
+            s = truth_sub.recv_async() => {
+                let truth: GroundTruth = decode(&s.map_err(|e| anyhow::anyhow!("truth: {e}"))?)?;
+                let tick = truth.header.map(|h| h.tick).unwrap_or(0);
+                let ev = evaluator.get_or_insert_with(|| {
+                    let z = truth.com_position_world_m.map(|c| c.z).unwrap_or(0.0);
+                    Evaluator::new(config.run.clone(), scenario.clone(), z, control_dt)
+                });
+                if stop_sent || ev.last_tick.is_some_and(|t| tick <= t) {
+                    continue;
+                }
+                ev.push(&truth);
+                if ev.failure.is_some() || tick >= n_ticks {
+                    if ev.failure.is_some() {
+                        let _ = launcher::sim_control(session, keys, msg::sim_control_request::Action::Stop).await;
+                    }
+                    stop_sent = true;
+                }
+            }
+            s = status_sub.recv_async() => {
+                let status: SimStatus = decode(&s.map_err(|e| anyhow::anyhow!("status: {e}"))?)?;
+                match status.state() {
+                    SimState::Error => anyhow::bail!("simulator: {}", status.error),
+                    SimState::Finished | SimState::Stopped => { final_status = Some(status); }
+                    _ => {}
+                }
+            }
+            _ = tokio::time::sleep(Duration::from_secs(120)) => {
+                anyhow::bail!("no truth or status from the simulator for 120 s");
+            }
+        }
+        if final_status.is_some() && stop_sent {
+            break;
+        }
+        if let Some(name) = services.failed() {
+            anyhow::bail!("service {name} ended during the run");
+        }
+    }
+    let wall_s = started.elapsed().as_secs_f64();
+    let ev = evaluator.context("no ground truth received")?;
+    let status = final_status.unwrap_or_default();
+    let rtt = status.command_round_trip.unwrap_or_default();
+    let simulated_s = ev.last_tick.unwrap_or(0) as f64 * control_dt;
+    let tracking = ev.tracking_rmse();
+    Ok(RunSummary {
+        scenario: scenario.name.clone(),
+        controller: scenario.controller.clone(),
+        seed: scenario.seed,
+        duration_s: scenario.duration_s,
+        ticks: ev.ticks,
+        control_rate_hz: 1.0 / control_dt,
+        fell: ev.failure.is_some(),
+        failure: ev.failure.map(|f| f.0),
+        t_fail_s: ev.failure.map(|f| f.1),
+        rtf: simulated_s / status.wall_s.max(1e-9),
+        wall_s,
+        max_abs_roll_rad: ev.max_abs_roll_rad,
+        max_abs_pitch_rad: ev.max_abs_pitch_rad,
+        max_com_drop_m: ev.max_com_drop_m,
+        roll_rate_min_rad_s: ev.roll_rate_min_rad_s,
+        roll_rate_max_rad_s: ev.roll_rate_max_rad_s,
+        vx_rmse_m_s: tracking.map(|t| t[0]),
+        vy_rmse_m_s: tracking.map(|t| t[1]),
+        wz_rmse_rad_s: tracking.map(|t| t[2]),
+        hand_contact_s: ev.hand_contact_s,
+        max_push_force_n: ev.max_push_force_n,
+        rejected_commands: status.rejected_commands,
+        rtt_p50_us: rtt.p50_us,
+        rtt_p99_us: rtt.p99_us,
+        rtt_max_us: rtt.max_us,
+        trajectory_sha256: ev.trajectory_sha256(),
+    })
+}
+
+/// Applies the command-line overrides to a loaded scenario.
+pub fn apply_overrides(
+    scenario: &mut msg::Scenario,
+    controller: Option<String>,
+    duration: Option<f64>,
+    seed: Option<u64>,
+    velocity: Option<[f64; 3]>,
+) -> Result<()> {
+    use brace_core::scenario::limits::*;
+    if let Some(c) = controller {
+        scenario.controller = c;
+    }
+    if let Some(d) = duration {
+        if !(d.is_finite() && d > 0.0 && d <= MAX_DURATION_S) {
+            anyhow::bail!("--duration {d} is outside (0, {MAX_DURATION_S}]");
+        }
+        scenario.duration_s = d;
+    }
+    if let Some(s) = seed {
+        scenario.seed = s;
+    }
+    if let Some([vx, vy, wz]) = velocity {
+        for (name, v, lim) in [
+            ("--vx", vx, MAX_ABS_VX_M_S),
+            ("--vy", vy, MAX_ABS_VY_M_S),
+            ("--wz", wz, MAX_ABS_WZ_RAD_S),
+        ] {
+            if !(v.is_finite() && v.abs() <= lim) {
+                anyhow::bail!("{name} {v} is outside [-{lim}, {lim}]");
+            }
+        }
+        scenario.commands = vec![msg::ScheduledVelocity {
+            t_s: 0.0,
+            command: Some(msg::VelocityCommand {
+                vx_m_s: vx,
+                vy_m_s: vy,
+                wz_rad_s: wz,
+            }),
+        }];
+    }
+    Ok(())
+}

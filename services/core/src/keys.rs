@@ -1,0 +1,98 @@
+//! The key-expression catalogue, read from `proto/keys.toml` (compiled in), so Rust and Python name
+//! every key from one file.
+
+use serde::Deserialize;
+
+const CATALOGUE: &str = include_str!("../../../proto/keys.toml");
+
+#[derive(Debug, Clone, Deserialize)]
+struct Entry {
+    key: String,
+}
+
+/// Every key the catalogue names; unknown or missing entries fail to deserialize (and a test).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Catalogue {
+    sim_sensors: Entry,
+    sim_lidar: Entry,
+    sim_truth: Entry,
+    sim_status: Entry,
+    sim_reset: Entry,
+    sim_control: Entry,
+    joint_cmd: Entry,
+    cmd_push: Entry,
+    cmd_velocity: Entry,
+    alive: Entry,
+}
+
+/// Full key expressions for one robot: `brace/<robot-id>/<key>`.
+#[derive(Debug, Clone)]
+pub struct Keys {
+    pub robot_id: String,
+    pub sim_sensors: String,
+    pub sim_lidar: String,
+    pub sim_truth: String,
+    pub sim_status: String,
+    pub sim_reset: String,
+    pub sim_control: String,
+    pub joint_cmd: String,
+    pub cmd_push: String,
+    pub cmd_velocity: String,
+    alive_prefix: String,
+}
+
+impl Keys {
+    /// Keys for `robot_id`, which must be a single non-empty key chunk without wildcards.
+    pub fn new(robot_id: &str) -> anyhow::Result<Self> {
+        if robot_id.is_empty() || robot_id.contains(['/', '*', '$', '?', '#']) {
+            anyhow::bail!("robot id {robot_id:?} must be a non-empty key chunk without / * $ ? #");
+        }
+        let c: Catalogue = toml::from_str(CATALOGUE)?;
+        let full = |e: Entry| format!("brace/{robot_id}/{}", e.key);
+        Ok(Keys {
+            robot_id: robot_id.to_string(),
+            sim_sensors: full(c.sim_sensors),
+            sim_lidar: full(c.sim_lidar),
+            sim_truth: full(c.sim_truth),
+            sim_status: full(c.sim_status),
+            sim_reset: full(c.sim_reset),
+            sim_control: full(c.sim_control),
+            joint_cmd: full(c.joint_cmd),
+            cmd_push: full(c.cmd_push),
+            cmd_velocity: full(c.cmd_velocity),
+            alive_prefix: full(c.alive),
+        })
+    }
+
+    /// Liveliness token of one service: `brace/<robot-id>/alive/<service>`.
+    pub fn alive(&self, service: &str) -> String {
+        format!("{}/{service}", self.alive_prefix)
+    }
+
+    /// Selector of every liveliness token of this robot.
+    pub fn alive_all(&self) -> String {
+        format!("{}/*", self.alive_prefix)
+    }
+
+    /// The service name in a liveliness key, if it is one of ours.
+    pub fn service_of_alive_key<'a>(&self, key: &'a str) -> Option<&'a str> {
+        key.strip_prefix(&self.alive_prefix)?.strip_prefix('/')
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn catalogue_parses_and_keys_carry_the_robot_id() {
+        let k = Keys::new("r1").unwrap();
+        assert_eq!(k.sim_sensors, "brace/r1/sim/sensors");
+        assert_eq!(k.joint_cmd, "brace/r1/control/joint_cmd");
+        assert_eq!(k.alive("control"), "brace/r1/alive/control");
+        assert_eq!(k.service_of_alive_key("brace/r1/alive/sim"), Some("sim"));
+        assert!(Keys::new("a/b").is_err());
+        assert!(Keys::new("").is_err());
+    }
+}

@@ -1,0 +1,175 @@
+//! The node runtime: a Zenoh session from config, liveliness tokens, and typed publish/decode.
+//!
+//! Topology of the embedded default: the launcher (`brace up` / `brace run`) is the hub and listens on
+//! `zenoh.endpoint` (loopback); the simulator and any `brace service NAME` connect to it. Multicast
+//! scouting is off and every process listens on loopback only, so nothing leaves the machine and
+//! two stacks on different endpoints never hear each other.
+
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use prost::Message;
+use zenoh::Session;
+use zenoh::pubsub::Publisher;
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::sample::Sample;
+
+use crate::config::ZenohConfig;
+
+/// Whether this process listens on the shared endpoint or connects to it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    Hub,
+    Member,
+}
+
+/// Environment overrides, applied after the config file: BRACE_ZENOH_ENDPOINT, BRACE_ZENOH_MODE,
+/// BRACE_ZENOH_CONNECT (comma separated).
+pub fn apply_env(cfg: &mut ZenohConfig) {
+    if let Ok(e) = std::env::var("BRACE_ZENOH_ENDPOINT") {
+        cfg.endpoint = e;
+    }
+    if let Ok(m) = std::env::var("BRACE_ZENOH_MODE") {
+        cfg.mode = m;
+    }
+    if let Ok(c) = std::env::var("BRACE_ZENOH_CONNECT") {
+        cfg.connect = c
+            .split(',')
+            .filter(|s| !s.is_empty())
+            .map(str::to_string)
+            .collect();
+    }
+}
+
+/// Builds the zenoh::Config for `role`. Returns an error (never exits) on a bad file or value.
+pub fn zenoh_config(cfg: &ZenohConfig, role: Role) -> Result<zenoh::Config> {
+    let mut z = if cfg.config_file.is_empty() {
+        zenoh::Config::default()
+    } else {
+        zenoh::Config::from_file(&cfg.config_file)
+            .map_err(|e| anyhow::anyhow!("zenoh config file {}: {e}", cfg.config_file))?
+    };
+    let set = |z: &mut zenoh::Config, key: &str, value: String| {
+        z.insert_json5(key, &value)
+            .map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))
+    };
+    if !matches!(cfg.mode.as_str(), "peer" | "client") {
+        anyhow::bail!(
+            "zenoh.mode must be \"peer\" or \"client\", not {:?}",
+            cfg.mode
+        );
+    }
+    set(&mut z, "mode", format!("{:?}", cfg.mode))?;
+    let mut listen = cfg.listen.clone();
+    let mut connect = cfg.connect.clone();
+    match role {
+        Role::Hub => listen.push(cfg.endpoint.clone()),
+        Role::Member => connect.push(cfg.endpoint.clone()),
+    }
+    if cfg.mode == "peer" && listen.is_empty() {
+        // Zenoh's default listens on every interface; brace stays on loopback unless told otherwise.
+        listen.push("tcp/127.0.0.1:0".into());
+    }
+    if cfg.mode == "client" {
+        listen.clear();
+    }
+    set(&mut z, "listen/endpoints", serde_json::to_string(&listen)?)?;
+    set(
+        &mut z,
+        "connect/endpoints",
+        serde_json::to_string(&connect)?,
+    )?;
+    set(&mut z, "scouting/multicast/enabled", "false".into())?;
+    Ok(z)
+}
+
+pub async fn open_session(cfg: &ZenohConfig, role: Role) -> Result<Session> {
+    let z = zenoh_config(cfg, role)?;
+    zenoh::open(z).await.map_err(|e| {
+        anyhow::anyhow!(
+            "cannot open zenoh session ({role:?} on {}): {e}",
+            cfg.endpoint
+        )
+    })
+}
+
+/// A publisher for per-tick data: reliable, blocking on congestion (lockstep must never lose a
+/// tick), express (no batching delay), declared once and reused.
+pub async fn tick_publisher(session: &Session, key: &str) -> Result<Publisher<'static>> {
+    session
+        .declare_publisher(key.to_string())
+        .congestion_control(CongestionControl::Block)
+        .priority(Priority::RealTime)
+        .express(true)
+        .await
+        .map_err(|e| anyhow::anyhow!("declare publisher {key}: {e}"))
+}
+
+/// Decodes a protobuf payload, naming the key on failure.
+pub fn decode<M: Message + Default>(sample: &Sample) -> Result<M> {
+    let bytes = sample.payload().to_bytes();
+    M::decode(bytes.as_ref())
+        .with_context(|| format!("cannot decode payload on {}", sample.key_expr()))
+}
+
+/// Waits until every service in `names` holds a liveliness token, or fails after `timeout` naming
+/// the missing ones.
+pub async fn wait_alive(
+    session: &Session,
+    keys: &crate::keys::Keys,
+    names: &[&str],
+    timeout: Duration,
+) -> Result<()> {
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        let replies = session
+            .liveliness()
+            .get(keys.alive_all())
+            .timeout(Duration::from_millis(500))
+            .await
+            .map_err(|e| anyhow::anyhow!("liveliness query: {e}"))?;
+        let mut alive = Vec::new();
+        while let Ok(reply) = replies.recv_async().await {
+            if let Ok(sample) = reply.result()
+                && let Some(s) = keys.service_of_alive_key(sample.key_expr().as_str())
+            {
+                alive.push(s.to_string());
+            }
+        }
+        let missing: Vec<&str> = names
+            .iter()
+            .copied()
+            .filter(|n| !alive.iter().any(|a| a == n))
+            .collect();
+        if missing.is_empty() {
+            return Ok(());
+        }
+        if tokio::time::Instant::now() >= deadline {
+            anyhow::bail!(
+                "services not alive after {:.1} s: {}",
+                timeout.as_secs_f64(),
+                missing.join(", ")
+            );
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_config_stays_on_loopback_without_multicast() {
+        let cfg = ZenohConfig::default();
+        for role in [Role::Hub, Role::Member] {
+            let z = zenoh_config(&cfg, role).unwrap();
+            let text = format!("{z}");
+            assert!(text.contains("127.0.0.1"), "{text}");
+            assert!(
+                !text.contains("0.0.0.0") && !text.contains("[::]"),
+                "{text}"
+            );
+        }
+    }
+}

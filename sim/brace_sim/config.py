@@ -1,0 +1,74 @@
+"""The simulator's configuration: the [sim] section of config/brace.toml, typed and validated."""
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass
+class SimConfig:
+    control_decimation: int = 2
+    lidar_rate_hz: float = 20.0
+    lidar_beams: int = 360
+    lidar_range_min_m: float = 0.1
+    lidar_range_max_m: float = 8.0
+    lidar_range_noise_std_m: float = 0.005
+    lidar_dropout_fraction: float = 0.0
+    imu_gyro_noise_std_rad_s: float = 0.002
+    imu_gyro_bias_rad_s: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    imu_accel_noise_std_m_s2: float = 0.02
+    imu_accel_bias_m_s2: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    imu_orientation_noise_std_rad: float = 0.001
+    joint_position_noise_std_rad: float = 0.0
+    joint_velocity_noise_std_rad_s: float = 0.0
+    lockstep_timeout_s: float = 10.0
+    lockstep_resend_s: float = 0.2
+    realtime_command_deadline_s: float = 0.02
+    realtime_damping_nm_s_per_rad: float = 2.0
+    status_period_s: float = 1.0
+
+    def validate(self) -> None:
+        def check(name: str, ok: bool, what: str) -> None:
+            if not ok:
+                raise ValueError(f"[sim] {name} = {getattr(self, name)!r}: {what}")
+
+        check("control_decimation", self.control_decimation in (1, 2, 4, 5, 10), "must be 1, 2, 4, 5 or 10")
+        check("lidar_beams", 1 <= self.lidar_beams <= 4096, "must be in 1..4096")
+        check("lidar_rate_hz", 0 < self.lidar_rate_hz <= 1000, "must be in (0, 1000]")
+        check("lidar_range_min_m", 0 <= self.lidar_range_min_m < self.lidar_range_max_m, "must be below max")
+        check("lidar_dropout_fraction", 0 <= self.lidar_dropout_fraction < 1, "must be in [0, 1)")
+        for name in ("imu_gyro_bias_rad_s", "imu_accel_bias_m_s2"):
+            v = getattr(self, name)
+            check(name, len(v) == 3 and all(math.isfinite(x) for x in v), "needs 3 finite numbers")
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, float):
+                check(f.name, math.isfinite(v) and v >= 0, "must be finite and >= 0")
+        check("lockstep_timeout_s", self.lockstep_timeout_s > 0, "must be > 0")
+
+    @staticmethod
+    def from_table(table: dict) -> "SimConfig":
+        names = {f.name: f for f in dataclasses.fields(SimConfig)}
+        values = {}
+        for key, value in table.items():
+            if key not in names:
+                raise ValueError(f"[sim] unknown key {key!r}; known keys: {', '.join(sorted(names))}")
+            default = getattr(SimConfig(), key)
+            if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if type(value) is not type(default):
+                raise ValueError(f"[sim] {key} must be {type(default).__name__}, got {value!r}")
+            values[key] = value
+        cfg = SimConfig(**values)
+        cfg.validate()
+        return cfg
+
+    @staticmethod
+    def load(path: Path | None) -> "SimConfig":
+        if path is None:
+            return SimConfig()
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+        return SimConfig.from_table(doc.get("sim", {}))

@@ -1,0 +1,50 @@
+"""The key-expression catalogue, read from proto/keys.toml (the same file the Rust services read)."""
+
+import tomllib
+from dataclasses import dataclass
+
+from brace_sim import REPO_ROOT
+
+CATALOGUE_PATH = REPO_ROOT / "proto" / "keys.toml"
+
+
+@dataclass(frozen=True)
+class Keys:
+    robot_id: str
+    sim_sensors: str
+    sim_lidar: str
+    sim_truth: str
+    sim_status: str
+    sim_reset: str
+    sim_control: str
+    joint_cmd: str
+    cmd_push: str
+    cmd_velocity: str
+    alive_prefix: str
+
+    @staticmethod
+    def for_robot(robot_id: str) -> "Keys":
+        if not robot_id or any(c in robot_id for c in "/*$?#"):
+            raise ValueError(f"robot id {robot_id!r} must be a non-empty key chunk without / * $ ? #")
+        with open(CATALOGUE_PATH, "rb") as f:
+            cat = tomllib.load(f)
+        full = {name: f"brace/{robot_id}/{entry['key']}" for name, entry in cat.items()}
+        return Keys(
+            robot_id=robot_id,
+            sim_sensors=full["sim_sensors"],
+            sim_lidar=full["sim_lidar"],
+            sim_truth=full["sim_truth"],
+            sim_status=full["sim_status"],
+            sim_reset=full["sim_reset"],
+            sim_control=full["sim_control"],
+            joint_cmd=full["joint_cmd"],
+            cmd_push=full["cmd_push"],
+            cmd_velocity=full["cmd_velocity"],
+            alive_prefix=full["alive"],
+        )
+
+    def alive(self, service: str) -> str:
+        return f"{self.alive_prefix}/{service}"
+
+    def alive_all(self) -> str:
+        return f"{self.alive_prefix}/*"
