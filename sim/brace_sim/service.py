@@ -60,6 +60,8 @@ class SimNode:
         self.pub_truth = session.declare_publisher(keys.sim_truth, congestion_control=block, express=True)
         self.pub_lidar = session.declare_publisher(keys.sim_lidar, congestion_control=block, express=True)
         self.pub_status = session.declare_publisher(keys.sim_status, congestion_control=block)
+        # A callback into a SimpleQueue: the main loop waits on it with a timeout (zenoh's own channel
+        # has no timed recv; measured here, the two hand-offs cost the same).
         self.sub_cmd = session.declare_subscriber(keys.joint_cmd, lambda s: self.commands.put(s.payload.to_bytes()))
         self.sub_push = session.declare_subscriber(keys.cmd_push, lambda s: self.push_inbox.put(s.payload.to_bytes()))
         self.q_reset = session.declare_queryable(keys.sim_reset, self._on_reset)
@@ -195,14 +197,14 @@ class SimNode:
                 return
             self._handle_event(event, running=True)
 
-    def _publish_tick(self, sensors: "pb.SensorFrame", truth: "pb.GroundTruth", lidar: "pb.LidarScan") -> None:
+    def _publish_observers(self, truth: "pb.GroundTruth", lidar: "pb.LidarScan") -> None:
+        """Truth and (when due) LiDAR for the current tick."""
         sim = self.sim
         sim.truth(truth)
         self.pub_truth.put(truth.SerializeToString())
         if sim.lidar_due():
             sim.lidar(lidar)
             self.pub_lidar.put(lidar.SerializeToString())
-        sim.sensor_frame(sensors)
 
     def _run_lockstep(self) -> None:
         sim, cfg = self.sim, self.cfg
@@ -212,10 +214,12 @@ class SimNode:
         for k in range(n_ticks):
             self._check_events()
             self._drain_pushes()
-            self._publish_tick(sensors, truth, lidar)
+            # Sensors first: truth and LiDAR are built and sent while the controllers compute.
+            sim.sensor_frame(sensors)
             payload = sensors.SerializeToString()
             t0 = time.perf_counter()
             self.pub_sensors.put(payload)
+            self._publish_observers(truth, lidar)
             cmd = self._await_command(k, payload, t0)
             self.rtt_s.append(time.perf_counter() - t0)
             sim.advance(cmd)
@@ -276,8 +280,9 @@ class SimNode:
         while True:
             self._check_events()
             self._drain_pushes()
-            self._publish_tick(sensors, truth, lidar)
+            sim.sensor_frame(sensors)
             self.pub_sensors.put(sensors.SerializeToString())
+            self._publish_observers(truth, lidar)
             while True:
                 try:
                     raw = self.commands.get_nowait()

@@ -46,12 +46,7 @@ pub fn euler_zyx(q: [f64; 4]) -> (f64, f64, f64) {
 }
 
 impl Evaluator {
-    pub fn new(
-        cfg: RunConfig,
-        scenario: Scenario,
-        nominal_com_height_m: f64,
-        control_dt_s: f64,
-    ) -> Self {
+    pub fn new(cfg: RunConfig, scenario: Scenario, nominal_com_height_m: f64, control_dt_s: f64) -> Self {
         Evaluator {
             cfg,
             scenario,
@@ -104,10 +99,7 @@ impl Evaluator {
         let drop = self.nominal_com_height_m - com.z;
         self.max_com_drop_m = self.max_com_drop_m.max(drop);
         // Roll rate in the heading frame: world angular velocity rotated by -yaw.
-        let w = truth
-            .base_angular_velocity_world_rad_s
-            .unwrap_or_default()
-            .to_vector();
+        let w = truth.base_angular_velocity_world_rad_s.unwrap_or_default().to_vector();
         let heading = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -yaw);
         let w_heading = heading * w;
         self.roll_rate_min_rad_s = self.roll_rate_min_rad_s.min(w_heading.x);
@@ -126,21 +118,10 @@ impl Evaluator {
         if contacts.left_hand_wall || contacts.right_hand_wall {
             self.hand_contact_s += self.control_dt_s;
         }
-        for (i, c) in [contacts.left_shoulder_wall, contacts.right_shoulder_wall]
-            .into_iter()
-            .enumerate()
-        {
-            self.shoulder_contact_s[i] = if c {
-                self.shoulder_contact_s[i] + self.control_dt_s
-            } else {
-                0.0
-            };
+        for (i, c) in [contacts.left_shoulder_wall, contacts.right_shoulder_wall].into_iter().enumerate() {
+            self.shoulder_contact_s[i] = if c { self.shoulder_contact_s[i] + self.control_dt_s } else { 0.0 };
         }
-        let f = truth
-            .push_force_world_n
-            .unwrap_or_default()
-            .to_vector()
-            .norm();
+        let f = truth.push_force_world_n.unwrap_or_default().to_vector().norm();
         self.max_push_force_n = self.max_push_force_n.max(f);
         if self.failure.is_some() {
             return None;
@@ -153,11 +134,7 @@ impl Evaluator {
             Some(Failure::Pitch)
         } else if drop > self.cfg.max_com_drop_m {
             Some(Failure::ComDrop)
-        } else if self
-            .shoulder_contact_s
-            .iter()
-            .any(|&s| s > self.cfg.shoulder_contact_limit_s)
-        {
+        } else if self.shoulder_contact_s.iter().any(|&s| s > self.cfg.shoulder_contact_limit_s) {
             Some(Failure::ShoulderContact)
         } else {
             None
@@ -170,10 +147,7 @@ impl Evaluator {
 
     /// Root-mean-square tracking errors (vx, vy, wz) after the settling time; None before any sample.
     pub fn tracking_rmse(&self) -> Option<[f64; 3]> {
-        (self.tracking_samples > 0).then(|| {
-            self.tracking
-                .map(|s| (s / self.tracking_samples as f64).sqrt())
-        })
+        (self.tracking_samples > 0).then(|| self.tracking.map(|s| (s / self.tracking_samples as f64).sqrt()))
     }
 
     pub fn trajectory_sha256(&self) -> String {
@@ -189,21 +163,9 @@ mod tests {
     fn sample(tick: u64, roll: f64, com_z: f64) -> GroundTruth {
         let q = UnitQuaternion::from_euler_angles(roll, 0.0, 0.0);
         GroundTruth {
-            header: Some(Header {
-                tick,
-                sim_time_s: tick as f64 * 0.002,
-            }),
-            base_orientation_world_wxyz: Some(Quat {
-                w: q.w,
-                x: q.i,
-                y: q.j,
-                z: q.k,
-            }),
-            com_position_world_m: Some(Vec3 {
-                x: 0.0,
-                y: 0.0,
-                z: com_z,
-            }),
+            header: Some(Header { tick, sim_time_s: tick as f64 * 0.002 }),
+            base_orientation_world_wxyz: Some(Quat { w: q.w, x: q.i, y: q.j, z: q.k }),
+            com_position_world_m: Some(Vec3 { x: 0.0, y: 0.0, z: com_z }),
             contacts: Some(TruthContacts::default()),
             qpos: vec![tick as f64],
             ..Default::default()

@@ -17,28 +17,15 @@ struct Input {
 }
 
 fn rows(m: &DMatrix<f64>) -> Value {
-    Value::Array(
-        (0..m.nrows())
-            .map(|r| json!(m.row(r).iter().copied().collect::<Vec<_>>()))
-            .collect(),
-    )
+    Value::Array((0..m.nrows()).map(|r| json!(m.row(r).iter().copied().collect::<Vec<_>>())).collect())
 }
 
 pub fn run(model_path: &Path, input: &Path) -> Result<()> {
     let model = RobotModel::from_file(model_path)?;
-    let text =
-        std::fs::read_to_string(input).with_context(|| format!("read {}", input.display()))?;
+    let text = std::fs::read_to_string(input).with_context(|| format!("read {}", input.display()))?;
     let input: Input = serde_json::from_str(&text).context("kinematics input JSON")?;
-    let sites = input
-        .sites
-        .iter()
-        .map(|s| model.site_index(s))
-        .collect::<Result<Vec<_>, _>>()?;
-    let bodies = input
-        .bodies
-        .iter()
-        .map(|b| model.body_index(b))
-        .collect::<Result<Vec<_>, _>>()?;
+    let sites = input.sites.iter().map(|s| model.site_index(s)).collect::<Result<Vec<_>, _>>()?;
+    let bodies = input.bodies.iter().map(|b| model.body_index(b)).collect::<Result<Vec<_>, _>>()?;
     let mut results = Vec::new();
     for (n, q) in input.qpos.iter().enumerate() {
         if q.len() != model.nq() {
@@ -73,9 +60,6 @@ pub fn run(model_path: &Path, input: &Path) -> Result<()> {
             "inertia_about_com": rows(&DMatrix::from_iterator(3, 3, inertia.iter().copied())),
         }));
     }
-    println!(
-        "{}",
-        json!({"total_mass_kg": model.total_mass_kg(), "results": results})
-    );
+    println!("{}", json!({"total_mass_kg": model.total_mass_kg(), "results": results}));
     Ok(())
 }

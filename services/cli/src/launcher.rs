@@ -22,16 +22,12 @@ pub const SERVICES: &[&str] = &["control"];
 
 /// The Python interpreter of the project's environment (BRACE_PYTHON overrides).
 pub fn python(root: &Path) -> PathBuf {
-    std::env::var_os("BRACE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root.join(".venv/bin/python"))
+    std::env::var_os("BRACE_PYTHON").map(PathBuf::from).unwrap_or_else(|| root.join(".venv/bin/python"))
 }
 
 /// A free loopback TCP port (bound and released; a tiny race is acceptable for local runs).
 pub fn free_port() -> Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
 pub struct SimProcess {
@@ -40,68 +36,39 @@ pub struct SimProcess {
 
 impl SimProcess {
     /// Starts `python -m brace_sim` connected to `endpoint`.
-    pub fn spawn(
-        root: &Path,
-        config_path: Option<&Path>,
-        robot_id: &str,
-        endpoint: &str,
-        quiet: bool,
-    ) -> Result<Self> {
+    pub fn spawn(root: &Path, config_path: Option<&Path>, robot_id: &str, endpoint: &str, quiet: bool) -> Result<Self> {
         let py = python(root);
         if !py.exists() {
-            anyhow::bail!(
-                "Python environment missing ({}): run ./scripts/setup.sh",
-                py.display()
-            );
+            anyhow::bail!("Python environment missing ({}): run ./scripts/setup.sh", py.display());
         }
         let mut cmd = Command::new(&py);
-        cmd.arg("-m")
-            .arg("brace_sim")
-            .arg("--robot-id")
-            .arg(robot_id)
-            .arg("--endpoint")
-            .arg(endpoint);
+        cmd.arg("-m").arg("brace_sim").arg("--robot-id").arg(robot_id).arg("--endpoint").arg(endpoint);
         if let Some(c) = config_path {
             cmd.arg("--config").arg(c);
         }
         cmd.env("PYTHONPATH", root.join("sim"))
             .stdin(Stdio::null())
             .stdout(Stdio::null())
-            .stderr(if quiet {
-                Stdio::null()
-            } else {
-                Stdio::inherit()
-            })
+            .stderr(if quiet { Stdio::null() } else { Stdio::inherit() })
             .kill_on_drop(true);
         if quiet {
             cmd.env("BRACE_SIM_LOG", "WARNING");
         }
-        let child = cmd
-            .spawn()
-            .with_context(|| format!("cannot start the simulator with {}", py.display()))?;
+        let child = cmd.spawn().with_context(|| format!("cannot start the simulator with {}", py.display()))?;
         Ok(SimProcess { child })
     }
 
     /// Asks the simulator to exit, then waits (and kills it after `grace`).
     pub async fn shutdown(mut self, session: &Session, keys: &Keys, grace: Duration) {
         let _ = sim_control(session, keys, msg::sim_control_request::Action::Shutdown).await;
-        if tokio::time::timeout(grace, self.child.wait())
-            .await
-            .is_err()
-        {
+        if tokio::time::timeout(grace, self.child.wait()).await.is_err() {
             let _ = self.child.kill().await;
         }
     }
 }
 
-pub async fn sim_control(
-    session: &Session,
-    keys: &Keys,
-    action: msg::sim_control_request::Action,
-) -> Result<()> {
-    let req = msg::SimControlRequest {
-        action: action as i32,
-    };
+pub async fn sim_control(session: &Session, keys: &Keys, action: msg::sim_control_request::Action) -> Result<()> {
+    let req = msg::SimControlRequest { action: action as i32 };
     let replies = session
         .get(keys.sim_control.clone())
         .payload(req.encode_to_vec())
@@ -117,11 +84,7 @@ pub async fn sim_control(
 }
 
 /// Sends a reset and returns the simulator's reply.
-pub async fn reset(
-    session: &Session,
-    keys: &Keys,
-    req: &msg::ResetRequest,
-) -> Result<msg::ResetReply> {
+pub async fn reset(session: &Session, keys: &Keys, req: &msg::ResetRequest) -> Result<msg::ResetReply> {
     let replies = session
         .get(keys.sim_reset.clone())
         .payload(req.encode_to_vec())
@@ -137,10 +100,7 @@ pub async fn reset(
             return Ok(r);
         }
     }
-    anyhow::bail!(
-        "no reply from {} (is the simulator running?)",
-        keys.sim_reset
-    )
+    anyhow::bail!("no reply from {} (is the simulator running?)", keys.sim_reset)
 }
 
 /// The in-process services and the switch that stops them.
@@ -172,10 +132,7 @@ impl Services {
             );
             tasks.push((name.to_string(), handle));
         }
-        Services {
-            shutdown: tx,
-            tasks,
-        }
+        Services { shutdown: tx, tasks }
     }
 
     /// A service that ended early, with its error.
@@ -194,13 +151,8 @@ impl Services {
         for (name, t) in self.tasks {
             match t.await {
                 Ok(Ok(())) => {}
-                Ok(Err(e)) => {
-                    first_error = first_error.or(Some(e.context(format!("service {name}"))))
-                }
-                Err(e) => {
-                    first_error =
-                        first_error.or(Some(anyhow::anyhow!("service {name} panicked: {e}")))
-                }
+                Ok(Err(e)) => first_error = first_error.or(Some(e.context(format!("service {name}")))),
+                Err(e) => first_error = first_error.or(Some(anyhow::anyhow!("service {name} panicked: {e}"))),
             }
         }
         first_error.map_or(Ok(()), Err)
@@ -219,9 +171,7 @@ pub fn spawn_service(
     match name {
         "control" => {
             let controller = controller.to_string();
-            tokio::spawn(brace_control::node::run(
-                session, keys, model, config, controller, shutdown,
-            ))
+            tokio::spawn(brace_control::node::run(session, keys, model, config, controller, shutdown))
         }
         other => {
             let other = other.to_string();

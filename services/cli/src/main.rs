@@ -18,11 +18,7 @@ use clap::{Parser, Subcommand};
 use serde_json::json;
 
 #[derive(Parser)]
-#[command(
-    name = "brace",
-    version,
-    about = "brace: humanoid push recovery with SRB-MPC + HLIP and wall bracing"
-)]
+#[command(name = "brace", version, about = "brace: humanoid push recovery with SRB-MPC + HLIP and wall bracing")]
 struct Cli {
     /// Configuration file (default: BRACE_CONFIG, else config/brace.toml).
     #[arg(long, global = true)]
@@ -97,6 +93,9 @@ struct RunArgs {
     /// Show the simulator's log.
     #[arg(long)]
     verbose: bool,
+    /// Write the ground-truth trajectory as CSV (one row per control tick).
+    #[arg(long)]
+    truth_csv: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -119,11 +118,7 @@ fn main() -> std::process::ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .expect("tokio");
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("tokio");
     match runtime.block_on(dispatch(cli)) {
         Ok(code) => code,
         Err(e) => {
@@ -163,21 +158,9 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
         }
         Cmd::Run(args) => {
             let (mut scenario, _) = brace_core::scenario::load(&root, &args.scenario)?;
-            let velocity =
-                (args.vx.is_some() || args.vy.is_some() || args.wz.is_some()).then(|| {
-                    [
-                        args.vx.unwrap_or(0.0),
-                        args.vy.unwrap_or(0.0),
-                        args.wz.unwrap_or(0.0),
-                    ]
-                });
-            runner::apply_overrides(
-                &mut scenario,
-                args.controller,
-                args.duration,
-                args.seed,
-                velocity,
-            )?;
+            let velocity = (args.vx.is_some() || args.vy.is_some() || args.wz.is_some())
+                .then(|| [args.vx.unwrap_or(0.0), args.vy.unwrap_or(0.0), args.wz.unwrap_or(0.0)]);
+            runner::apply_overrides(&mut scenario, args.controller, args.duration, args.seed, velocity)?;
             check_controller(&scenario.controller)?;
             let summary = runner::run(runner::RunOptions {
                 root,
@@ -185,6 +168,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 config_path,
                 scenario,
                 quiet_sim: !args.verbose,
+                truth_csv: args.truth_csv,
             })
             .await?;
             if args.json {
@@ -193,9 +177,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 println!("{}", serde_json::to_string_pretty(&summary)?);
             }
         }
-        Cmd::Bench {
-            which: BenchCmd::Loop { json, duration },
-        } => {
+        Cmd::Bench { which: BenchCmd::Loop { json, duration } } => {
             let (mut scenario, _) = brace_core::scenario::load(&root, "stand")?;
             runner::apply_overrides(&mut scenario, None, Some(duration), None, None)?;
             let s = runner::run(runner::RunOptions {
@@ -204,6 +186,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 config_path,
                 scenario,
                 quiet_sim: true,
+                truth_csv: None,
             })
             .await?;
             let out = json!({
@@ -224,36 +207,21 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
         }
         Cmd::Service { name, controller } => {
             if !launcher::SERVICES.contains(&name.as_str()) {
-                anyhow::bail!(
-                    "unknown service {name:?}; services: {}",
-                    launcher::SERVICES.join(", ")
-                );
+                anyhow::bail!("unknown service {name:?}; services: {}", launcher::SERVICES.join(", "));
             }
             check_controller(&controller)?;
             let model = Arc::new(RobotModel::from_file(&model_path)?);
             let keys = Keys::new(&config.robot_id)?;
             let session = open_session(&config.zenoh, Role::Member).await?;
             let (tx, rx) = tokio::sync::watch::channel(false);
-            let task = launcher::spawn_service(
-                &name,
-                session.clone(),
-                keys,
-                model,
-                config,
-                &controller,
-                rx,
-            );
+            let task = launcher::spawn_service(&name, session.clone(), keys, model, config, &controller, rx);
             tokio::select! {
                 r = task => r.context("service task")??,
                 _ = tokio::signal::ctrl_c() => { let _ = tx.send(true); }
             }
             let _ = session.close().await;
         }
-        Cmd::Up {
-            port,
-            scenario,
-            controller,
-        } => {
+        Cmd::Up { port, scenario, controller } => {
             up::up(root, config, config_path, port, &scenario, controller).await?;
         }
         Cmd::Kinematics { input } => kinematics_cmd::run(&model_path, &input)?,
@@ -263,10 +231,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
 
 fn check_controller(name: &str) -> Result<()> {
     if !brace_control::CONTROLLERS.contains(&name) {
-        anyhow::bail!(
-            "unknown controller {name:?}; known controllers: {}",
-            brace_control::CONTROLLERS.join(", ")
-        );
+        anyhow::bail!("unknown controller {name:?}; known controllers: {}", brace_control::CONTROLLERS.join(", "));
     }
     Ok(())
 }
@@ -276,11 +241,7 @@ fn model_json(model: &RobotModel) -> Result<serde_json::Value> {
     let kin = Kinematics::new(model, &key.qpos);
     let sole_z = ["left_foot", "right_foot"]
         .iter()
-        .map(|s| {
-            model
-                .site_index(s)
-                .map(|i| kin.site_pos_world_m(model, i).z)
-        })
+        .map(|s| model.site_index(s).map(|i| kin.site_pos_world_m(model, i).z))
         .collect::<Result<Vec<_>, _>>()?
         .into_iter()
         .fold(f64::INFINITY, f64::min);

@@ -52,20 +52,14 @@ pub struct RunOptions {
     pub config_path: Option<PathBuf>,
     pub scenario: msg::Scenario,
     pub quiet_sim: bool,
+    /// Write every truth sample as CSV here (t, CoM, CoM velocity, roll, pitch, yaw, push force).
+    pub truth_csv: Option<PathBuf>,
 }
 
 /// Runs one scenario in lockstep and evaluates it.
 pub async fn run(opts: RunOptions) -> Result<RunSummary> {
-    let RunOptions {
-        root,
-        mut config,
-        config_path,
-        scenario,
-        quiet_sim,
-    } = opts;
-    let model = Arc::new(RobotModel::from_file(
-        root.join(brace_core::model::DEFAULT_MODEL_PATH),
-    )?);
+    let RunOptions { root, mut config, config_path, scenario, quiet_sim, truth_csv } = opts;
+    let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
     let port = launcher::free_port()?;
     config.zenoh.endpoint = format!("tcp/127.0.0.1:{port}");
     // A private robot id as well: two runs side by side share no key even if their networks met.
@@ -83,23 +77,15 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         .await
         .map_err(|e| anyhow::anyhow!("subscribe status: {e}"))?;
     let mut services = Services::start(&session, &keys, model, &config, &scenario.controller);
-    let sim = SimProcess::spawn(
-        &root,
-        config_path.as_deref(),
-        &robot_id,
-        &config.zenoh.endpoint,
-        quiet_sim,
-    )?;
-    let result = drive(
-        &session,
-        &keys,
-        &config,
-        scenario,
-        &truth_sub,
-        &status_sub,
-        &mut services,
-    )
-    .await;
+    let sim = SimProcess::spawn(&root, config_path.as_deref(), &robot_id, &config.zenoh.endpoint, quiet_sim)?;
+    let mut csv = match &truth_csv {
+        Some(p) => Some(TruthCsv::create(p)?),
+        None => None,
+    };
+    let result = drive(&session, &keys, &config, scenario, &truth_sub, &status_sub, &mut services, csv.as_mut()).await;
+    if let Some(c) = csv {
+        c.finish()?;
+    }
     sim.shutdown(&session, &keys, Duration::from_secs(5)).await;
     let stopped = services.stop().await;
     let _ = session.close().await;
@@ -113,24 +99,16 @@ async fn drive(
     keys: &Keys,
     config: &BraceConfig,
     scenario: msg::Scenario,
-    truth_sub: &zenoh::pubsub::Subscriber<
-        zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
-    >,
-    status_sub: &zenoh::pubsub::Subscriber<
-        zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
-    >,
+    truth_sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    status_sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
     services: &mut Services,
+    mut csv: Option<&mut TruthCsv>,
 ) -> Result<RunSummary> {
-    wait_alive(session, keys, &["sim", "control"], Duration::from_secs(60))
-        .await
-        .context("starting the stack")?;
+    wait_alive(session, keys, &["sim", "control"], Duration::from_secs(60)).await.context("starting the stack")?;
     if let Some(name) = services.failed() {
         anyhow::bail!("service {name} ended during start-up");
     }
-    let req = msg::ResetRequest {
-        scenario: Some(scenario.clone()),
-        mode: msg::TimingMode::Lockstep as i32,
-    };
+    let req = msg::ResetRequest { scenario: Some(scenario.clone()), mode: msg::TimingMode::Lockstep as i32 };
     let started = Instant::now();
     let reply = launcher::reset(session, keys, &req).await?;
     let control_dt = reply.physics_dt_s * reply.control_decimation as f64;
@@ -152,6 +130,9 @@ async fn drive(
                     continue;
                 }
                 ev.push(&truth);
+                if let Some(c) = csv.as_deref_mut() {
+                    c.write(&truth)?;
+                }
                 if ev.failure.is_some() || tick >= n_ticks {
                     if ev.failure.is_some() {
                         let _ = launcher::sim_control(session, keys, msg::sim_control_request::Action::Stop).await;
@@ -236,23 +217,75 @@ pub fn apply_overrides(
         scenario.seed = s;
     }
     if let Some([vx, vy, wz]) = velocity {
-        for (name, v, lim) in [
-            ("--vx", vx, MAX_ABS_VX_M_S),
-            ("--vy", vy, MAX_ABS_VY_M_S),
-            ("--wz", wz, MAX_ABS_WZ_RAD_S),
-        ] {
+        for (name, v, lim) in
+            [("--vx", vx, MAX_ABS_VX_M_S), ("--vy", vy, MAX_ABS_VY_M_S), ("--wz", wz, MAX_ABS_WZ_RAD_S)]
+        {
             if !(v.is_finite() && v.abs() <= lim) {
                 anyhow::bail!("{name} {v} is outside [-{lim}, {lim}]");
             }
         }
         scenario.commands = vec![msg::ScheduledVelocity {
             t_s: 0.0,
-            command: Some(msg::VelocityCommand {
-                vx_m_s: vx,
-                vy_m_s: vy,
-                wz_rad_s: wz,
-            }),
+            command: Some(msg::VelocityCommand { vx_m_s: vx, vy_m_s: vy, wz_rad_s: wz }),
         }];
     }
     Ok(())
+}
+
+/// Ground truth as CSV, one row per control tick, for plots and tests.
+pub struct TruthCsv {
+    out: std::io::BufWriter<std::fs::File>,
+}
+
+impl TruthCsv {
+    pub fn create(path: &std::path::Path) -> Result<Self> {
+        use std::io::Write;
+        let file = std::fs::File::create(path).with_context(|| format!("create {}", path.display()))?;
+        let mut out = std::io::BufWriter::new(file);
+        writeln!(
+            out,
+            "tick,t_s,com_x_m,com_y_m,com_z_m,com_vx_m_s,com_vy_m_s,com_vz_m_s,roll_rad,pitch_rad,yaw_rad,\
+             push_fx_n,push_fy_n,push_fz_n,torso_ground,left_hand_wall,right_hand_wall"
+        )?;
+        Ok(TruthCsv { out })
+    }
+
+    pub fn write(&mut self, t: &GroundTruth) -> Result<()> {
+        use std::io::Write;
+        let h = t.header.unwrap_or_default();
+        let c = t.com_position_world_m.unwrap_or_default();
+        let v = t.com_velocity_world_m_s.unwrap_or_default();
+        let q = t.base_orientation_world_wxyz.unwrap_or_default();
+        let (roll, pitch, yaw) = crate::evaluate::euler_zyx([q.w, q.x, q.y, q.z]);
+        let f = t.push_force_world_n.unwrap_or_default();
+        let k = t.contacts.unwrap_or_default();
+        writeln!(
+            self.out,
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            h.tick,
+            h.sim_time_s,
+            c.x,
+            c.y,
+            c.z,
+            v.x,
+            v.y,
+            v.z,
+            roll,
+            pitch,
+            yaw,
+            f.x,
+            f.y,
+            f.z,
+            k.torso_ground as u8,
+            k.left_hand_wall as u8,
+            k.right_hand_wall as u8
+        )?;
+        Ok(())
+    }
+
+    pub fn finish(mut self) -> Result<()> {
+        use std::io::Write;
+        self.out.flush()?;
+        Ok(())
+    }
 }

@@ -26,26 +26,14 @@ pub async fn up(
     if let Some(c) = controller {
         scenario.controller = c;
     }
-    let model = Arc::new(RobotModel::from_file(
-        root.join(brace_core::model::DEFAULT_MODEL_PATH),
-    )?);
+    let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
     let keys = Keys::new(&config.robot_id)?;
     let session = open_session(&config.zenoh, Role::Hub)
         .await
-        .with_context(|| {
-            format!(
-                "is another `brace up` already listening on {}?",
-                config.zenoh.endpoint
-            )
-        })?;
+        .with_context(|| format!("is another `brace up` already listening on {}?", config.zenoh.endpoint))?;
     let mut services = Services::start(&session, &keys, model, &config, &scenario.controller);
-    let mut sim = Some(SimProcess::spawn(
-        &root,
-        config_path.as_deref(),
-        &keys.robot_id,
-        &config.zenoh.endpoint,
-        false,
-    )?);
+    let mut sim =
+        Some(SimProcess::spawn(&root, config_path.as_deref(), &keys.robot_id, &config.zenoh.endpoint, false)?);
     let status_sub = session
         .declare_subscriber(keys.sim_status.clone())
         .await

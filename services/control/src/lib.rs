@@ -23,11 +23,7 @@ const FOOT_CONTACT_THRESHOLD_N: f64 = 5.0;
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum ControlError {
     #[error("sensor frame field {field}: expected {expected} values, got {got}")]
-    WrongLength {
-        field: &'static str,
-        expected: usize,
-        got: usize,
-    },
+    WrongLength { field: &'static str, expected: usize, got: usize },
     #[error("sensor frame field {field} is not finite")]
     NotFinite { field: &'static str },
     #[error("sensor frame has no {0}")]
@@ -51,23 +47,17 @@ pub struct StandController {
 impl StandController {
     pub fn new(model: Arc<RobotModel>, cfg: &StandConfig) -> anyhow::Result<Self> {
         let key = model.keyframe("nominal")?;
-        let nominal_q_rad: Vec<f64> = model
-            .joints
-            .iter()
-            .map(|j| key.qpos[j.qpos_index])
-            .collect();
+        let nominal_q_rad: Vec<f64> = model.joints.iter().map(|j| key.qpos[j.qpos_index]).collect();
         let mut kp = Vec::with_capacity(model.joints.len());
         let mut kd = Vec::with_capacity(model.joints.len());
         for j in &model.joints {
-            let (kps, kds): (&[f64], &[f64]) =
-                if j.name.contains("shoulder") || j.name.contains("elbow") {
-                    (&cfg.kp_arm, &cfg.kd_arm)
-                } else {
-                    (&cfg.kp_leg, &cfg.kd_leg)
-                };
-            let slot = joint_slot(&j.name).ok_or_else(|| {
-                anyhow::anyhow!("joint {:?} has no gain slot in [control.stand]", j.name)
-            })?;
+            let (kps, kds): (&[f64], &[f64]) = if j.name.contains("shoulder") || j.name.contains("elbow") {
+                (&cfg.kp_arm, &cfg.kd_arm)
+            } else {
+                (&cfg.kp_leg, &cfg.kd_leg)
+            };
+            let slot = joint_slot(&j.name)
+                .ok_or_else(|| anyhow::anyhow!("joint {:?} has no gain slot in [control.stand]", j.name))?;
             kp.push(kps[slot]);
             kd.push(kds[slot]);
         }
@@ -75,9 +65,7 @@ impl StandController {
         let right_foot_site = model.site_index("right_foot")?;
         let leg = |site: usize| -> Vec<usize> {
             let body = model.sites[site].body;
-            (0..model.joints.len())
-                .filter(|&j| model.is_ancestor_or_self(model.joints[j].body, body))
-                .collect()
+            (0..model.joints.len()).filter(|&j| model.is_ancestor_or_self(model.joints[j].body, body)).collect()
         };
         let left_leg = leg(left_foot_site);
         let right_leg = leg(right_foot_site);
@@ -97,27 +85,16 @@ impl StandController {
     }
 
     /// Computes the joint command for one sensor frame, writing into `out` (same tick).
-    pub fn step(
-        &mut self,
-        sensors: &SensorFrame,
-        out: &mut JointCommand,
-    ) -> Result<(), ControlError> {
+    pub fn step(&mut self, sensors: &SensorFrame, out: &mut JointCommand) -> Result<(), ControlError> {
         let n = self.model.joints.len();
-        let joints = sensors
-            .joints
-            .as_ref()
-            .ok_or(ControlError::Missing("joints"))?;
+        let joints = sensors.joints.as_ref().ok_or(ControlError::Missing("joints"))?;
         let imu = sensors.imu.as_ref().ok_or(ControlError::Missing("imu"))?;
         check_len("joints.position_rad", &joints.position_rad, n)?;
         check_len("joints.velocity_rad_s", &joints.velocity_rad_s, n)?;
-        let quat = imu
-            .orientation_world_wxyz
-            .ok_or(ControlError::Missing("imu.orientation_world_wxyz"))?;
+        let quat = imu.orientation_world_wxyz.ok_or(ControlError::Missing("imu.orientation_world_wxyz"))?;
         let q = [quat.w, quat.x, quat.y, quat.z];
         if !q.iter().all(|v| v.is_finite()) || q.iter().map(|v| v * v).sum::<f64>() < 1e-6 {
-            return Err(ControlError::NotFinite {
-                field: "imu.orientation_world_wxyz",
-            });
+            return Err(ControlError::NotFinite { field: "imu.orientation_world_wxyz" });
         }
 
         out.header = sensors.header;
@@ -199,19 +176,12 @@ fn joint_slot(name: &str) -> Option<usize> {
         ("shoulder_yaw", 2),
         ("elbow", 3),
     ];
-    SLOTS
-        .iter()
-        .find(|(suffix, _)| name.ends_with(suffix))
-        .map(|&(_, s)| s)
+    SLOTS.iter().find(|(suffix, _)| name.ends_with(suffix)).map(|&(_, s)| s)
 }
 
 fn check_len(field: &'static str, v: &[f64], expected: usize) -> Result<(), ControlError> {
     if v.len() != expected {
-        return Err(ControlError::WrongLength {
-            field,
-            expected,
-            got: v.len(),
-        });
+        return Err(ControlError::WrongLength { field, expected, got: v.len() });
     }
     if !v.iter().all(|x| x.is_finite()) {
         return Err(ControlError::NotFinite { field });
@@ -225,36 +195,19 @@ mod tests {
     use brace_core::msg::{ContactSensors, Imu, JointState, Quat};
 
     fn model() -> Arc<RobotModel> {
-        Arc::new(
-            RobotModel::from_file(
-                brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH),
-            )
-            .unwrap(),
-        )
+        Arc::new(RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap())
     }
 
     fn frame(model: &RobotModel) -> SensorFrame {
         let key = model.keyframe("nominal").unwrap();
         SensorFrame {
-            header: Some(brace_core::msg::Header {
-                tick: 7,
-                sim_time_s: 0.014,
-            }),
+            header: Some(brace_core::msg::Header { tick: 7, sim_time_s: 0.014 }),
             imu: Some(Imu {
-                orientation_world_wxyz: Some(Quat {
-                    w: 1.0,
-                    x: 0.0,
-                    y: 0.0,
-                    z: 0.0,
-                }),
+                orientation_world_wxyz: Some(Quat { w: 1.0, x: 0.0, y: 0.0, z: 0.0 }),
                 ..Default::default()
             }),
             joints: Some(JointState {
-                position_rad: model
-                    .joints
-                    .iter()
-                    .map(|j| key.qpos[j.qpos_index])
-                    .collect(),
+                position_rad: model.joints.iter().map(|j| key.qpos[j.qpos_index]).collect(),
                 velocity_rad_s: vec![0.0; 18],
                 applied_torque_nm: vec![],
             }),
@@ -278,11 +231,7 @@ mod tests {
         // Knees carry the weight: a clearly non-zero extension torque, equal on both sides.
         let lk = m.joint_index("left_knee").unwrap();
         let rk = m.joint_index("right_knee").unwrap();
-        assert!(
-            out.tau_ff_nm[lk].abs() > 1.0,
-            "knee tau {}",
-            out.tau_ff_nm[lk]
-        );
+        assert!(out.tau_ff_nm[lk].abs() > 1.0, "knee tau {}", out.tau_ff_nm[lk]);
         assert!((out.tau_ff_nm[lk] - out.tau_ff_nm[rk]).abs() < 1e-9);
     }
 
@@ -293,18 +242,50 @@ mod tests {
         let mut out = JointCommand::default();
         let mut f = frame(&m);
         f.joints.as_mut().unwrap().position_rad.pop();
-        assert!(matches!(
-            c.step(&f, &mut out),
-            Err(ControlError::WrongLength { .. })
-        ));
+        assert!(matches!(c.step(&f, &mut out), Err(ControlError::WrongLength { .. })));
         let mut f = frame(&m);
         f.joints.as_mut().unwrap().velocity_rad_s[2] = f64::NAN;
-        assert!(matches!(
-            c.step(&f, &mut out),
-            Err(ControlError::NotFinite { .. })
-        ));
+        assert!(matches!(c.step(&f, &mut out), Err(ControlError::NotFinite { .. })));
         let mut f = frame(&m);
         f.imu = None;
         assert_eq!(c.step(&f, &mut out), Err(ControlError::Missing("imu")));
+    }
+}
+
+#[cfg(test)]
+mod timing_probe {
+    #[test]
+    #[ignore]
+    fn step_time() {
+        use super::*;
+        let m = Arc::new(
+            RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap(),
+        );
+        let mut c = StandController::new(m.clone(), &StandConfig::default()).unwrap();
+        let f = tests_frame(&m);
+        let mut out = JointCommand::default();
+        let t = std::time::Instant::now();
+        for _ in 0..10000 {
+            c.step(&f, &mut out).unwrap();
+        }
+        eprintln!("step us {}", t.elapsed().as_secs_f64() / 10000.0 * 1e6);
+    }
+    fn tests_frame(model: &super::RobotModel) -> super::SensorFrame {
+        use super::SensorFrame;
+        use brace_core::msg::{Imu, JointState, Quat};
+        let key = model.keyframe("nominal").unwrap();
+        SensorFrame {
+            header: None,
+            imu: Some(Imu {
+                orientation_world_wxyz: Some(Quat { w: 1.0, x: 0.0, y: 0.0, z: 0.0 }),
+                ..Default::default()
+            }),
+            joints: Some(JointState {
+                position_rad: model.joints.iter().map(|j| key.qpos[j.qpos_index]).collect(),
+                velocity_rad_s: vec![0.0; 18],
+                applied_torque_nm: vec![],
+            }),
+            contacts: None,
+        }
     }
 }

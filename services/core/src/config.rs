@@ -74,8 +74,8 @@ pub struct StandConfig {
 impl Default for StandConfig {
     fn default() -> Self {
         StandConfig {
-            kp_leg: [300.0, 400.0, 400.0, 450.0, 120.0],
-            kd_leg: [5.0, 6.0, 6.0, 6.0, 2.0],
+            kp_leg: [800.0, 800.0, 800.0, 900.0, 250.0],
+            kd_leg: [8.0, 8.0, 8.0, 8.0, 2.0],
             kp_arm: [60.0, 60.0, 30.0, 40.0],
             kd_arm: [1.0, 1.0, 0.5, 0.8],
             gravity_compensation: true,
@@ -94,12 +94,7 @@ pub struct RunConfig {
 
 impl Default for RunConfig {
     fn default() -> Self {
-        RunConfig {
-            max_abs_tilt_rad: 0.3,
-            max_com_drop_m: 0.1,
-            shoulder_contact_limit_s: 0.5,
-            tracking_settle_s: 2.0,
-        }
+        RunConfig { max_abs_tilt_rad: 0.3, max_com_drop_m: 0.1, shoulder_contact_limit_s: 0.5, tracking_settle_s: 2.0 }
     }
 }
 
@@ -115,8 +110,8 @@ impl BraceConfig {
         };
         let text = std::fs::read_to_string(&path)
             .map_err(|e| anyhow::anyhow!("cannot read config {}: {e}", path.display()))?;
-        let config: BraceConfig = toml::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("config {}: {}", path.display(), e.message()))?;
+        let config: BraceConfig =
+            toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {}", path.display(), e.message()))?;
         Ok((config, Some(path)))
     }
 }

@@ -41,13 +41,9 @@ impl Kinematics {
         for (i, body) in model.bodies.iter().enumerate() {
             let (p, r) = match body.parent {
                 None => {
-                    let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-                        qpos[3], qpos[4], qpos[5], qpos[6],
-                    ));
-                    (
-                        Vector3::new(qpos[0], qpos[1], qpos[2]),
-                        *q.to_rotation_matrix().matrix(),
-                    )
+                    let q =
+                        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(qpos[3], qpos[4], qpos[5], qpos[6]));
+                    (Vector3::new(qpos[0], qpos[1], qpos[2]), *q.to_rotation_matrix().matrix())
                 }
                 Some(parent) => {
                     debug_assert!(parent < i, "bodies are stored parent first");
@@ -64,17 +60,8 @@ impl Kinematics {
             pos.push(p);
             rot.push(r);
         }
-        let com = model
-            .bodies
-            .iter()
-            .enumerate()
-            .map(|(i, b)| pos[i] + rot[i] * b.com_in_body_m)
-            .collect();
-        Kinematics {
-            body_pos_world_m: pos,
-            body_rot_world: rot,
-            body_com_world_m: com,
-        }
+        let com = model.bodies.iter().enumerate().map(|(i, b)| pos[i] + rot[i] * b.com_in_body_m).collect();
+        Kinematics { body_pos_world_m: pos, body_rot_world: rot, body_com_world_m: com }
     }
 
     /// World position of a site, m.
@@ -107,12 +94,7 @@ impl Kinematics {
     }
 
     /// Jacobian of a point fixed to `body`, given in world coordinates, with respect to qvel.
-    pub fn point_jacobian(
-        &self,
-        model: &RobotModel,
-        body: usize,
-        point_world_m: &Vector3<f64>,
-    ) -> PointJacobian {
+    pub fn point_jacobian(&self, model: &RobotModel, body: usize, point_world_m: &Vector3<f64>) -> PointJacobian {
         let nv = model.nv();
         let mut jacp = DMatrix::zeros(3, nv);
         let mut jacr = DMatrix::zeros(3, nv);
@@ -130,10 +112,8 @@ impl Kinematics {
                 let joint = &model.joints[j];
                 let axis = self.body_rot_world[i] * joint.axis;
                 let lin = axis.cross(&(point_world_m - self.body_pos_world_m[i]));
-                jacp.fixed_view_mut::<3, 1>(0, joint.dof_index)
-                    .copy_from(&lin);
-                jacr.fixed_view_mut::<3, 1>(0, joint.dof_index)
-                    .copy_from(&axis);
+                jacp.fixed_view_mut::<3, 1>(0, joint.dof_index).copy_from(&lin);
+                jacr.fixed_view_mut::<3, 1>(0, joint.dof_index).copy_from(&axis);
             }
             b = model.bodies[i].parent;
         }
@@ -156,10 +136,7 @@ impl Kinematics {
     pub fn com_jacobian(&self, model: &RobotModel) -> DMatrix<f64> {
         let mut jac = DMatrix::zeros(3, model.nv());
         for (i, b) in model.bodies.iter().enumerate() {
-            jac += self
-                .point_jacobian(model, i, &self.body_com_world_m[i])
-                .jacp
-                * b.mass_kg;
+            jac += self.point_jacobian(model, i, &self.body_com_world_m[i]).jacp * b.mass_kg;
         }
         jac / model.total_mass_kg()
     }
@@ -171,11 +148,7 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     fn shipped() -> RobotModel {
-        RobotModel::from_file(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../sim/models/brace_humanoid.xml"
-        ))
-        .unwrap()
+        RobotModel::from_file(concat!(env!("CARGO_MANIFEST_DIR"), "/../../sim/models/brace_humanoid.xml")).unwrap()
     }
 
     fn random_qpos(model: &RobotModel, rng: &mut impl Rng) -> Vec<f64> {
@@ -212,8 +185,7 @@ mod tests {
                 let mut qh = q.clone();
                 qh[dof + 1] += h;
                 let kh = Kinematics::new(&model, &qh);
-                let fd =
-                    (kh.site_pos_world_m(&model, site) - kin.site_pos_world_m(&model, site)) / h;
+                let fd = (kh.site_pos_world_m(&model, site) - kin.site_pos_world_m(&model, site)) / h;
                 assert!((fd - jac.jacp.column(dof)).norm() < 1e-5, "dof {dof}");
                 let fdc = (kh.com_world_m(&model) - kin.com_world_m(&model)) / h;
                 assert!((fdc - jcom.column(dof)).norm() < 1e-5, "com dof {dof}");
@@ -228,11 +200,7 @@ mod tests {
         let kin = Kinematics::new(&model, &q);
         let foot = kin.site_pos_world_m(&model, model.site_index("left_foot").unwrap());
         let com = kin.com_world_m(&model);
-        assert!(
-            ((com.z - foot.z) - 0.70).abs() < 0.02,
-            "CoM above sole {}",
-            com.z - foot.z
-        );
+        assert!(((com.z - foot.z) - 0.70).abs() < 0.02, "CoM above sole {}", com.z - foot.z);
         let inertia = kin.composite_inertia_world_kg_m2(&model);
         assert!((inertia - inertia.transpose()).norm() < 1e-12);
         assert!(inertia.symmetric_eigenvalues().iter().all(|&e| e > 0.0));

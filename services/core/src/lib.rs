@@ -21,11 +21,7 @@ pub mod msg {
 
     impl Vec3 {
         pub fn from_array(v: [f64; 3]) -> Self {
-            Vec3 {
-                x: v[0],
-                y: v[1],
-                z: v[2],
-            }
+            Vec3 { x: v[0], y: v[1], z: v[2] }
         }
         pub fn to_vector(&self) -> nalgebra::Vector3<f64> {
             nalgebra::Vector3::new(self.x, self.y, self.z)

@@ -13,18 +13,11 @@ use thiserror::Error;
 #[derive(Debug, Error)]
 pub enum ModelError {
     #[error("cannot read model file {path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("model XML is not well formed: {0}")]
     Xml(#[from] roxmltree::Error),
     #[error("model element <{element}> (name {name:?}): {message}")]
-    Unsupported {
-        element: String,
-        name: String,
-        message: String,
-    },
+    Unsupported { element: String, name: String, message: String },
     #[error("model references unknown {kind} {name:?}")]
     UnknownName { kind: &'static str, name: String },
 }
@@ -105,37 +98,25 @@ impl RobotModel {
         self.sites
             .iter()
             .position(|s| s.name == name)
-            .ok_or_else(|| ModelError::UnknownName {
-                kind: "site",
-                name: name.into(),
-            })
+            .ok_or_else(|| ModelError::UnknownName { kind: "site", name: name.into() })
     }
     pub fn body_index(&self, name: &str) -> Result<usize, ModelError> {
         self.bodies
             .iter()
             .position(|b| b.name == name)
-            .ok_or_else(|| ModelError::UnknownName {
-                kind: "body",
-                name: name.into(),
-            })
+            .ok_or_else(|| ModelError::UnknownName { kind: "body", name: name.into() })
     }
     pub fn joint_index(&self, name: &str) -> Result<usize, ModelError> {
         self.joints
             .iter()
             .position(|j| j.name == name)
-            .ok_or_else(|| ModelError::UnknownName {
-                kind: "joint",
-                name: name.into(),
-            })
+            .ok_or_else(|| ModelError::UnknownName { kind: "joint", name: name.into() })
     }
     pub fn keyframe(&self, name: &str) -> Result<&Keyframe, ModelError> {
         self.keyframes
             .iter()
             .find(|k| k.name == name)
-            .ok_or_else(|| ModelError::UnknownName {
-                kind: "keyframe",
-                name: name.into(),
-            })
+            .ok_or_else(|| ModelError::UnknownName { kind: "keyframe", name: name.into() })
     }
     /// True if `ancestor` is `body` or lies on its path to the root.
     pub fn is_ancestor_or_self(&self, ancestor: usize, body: usize) -> bool {
@@ -151,10 +132,7 @@ impl RobotModel {
 
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ModelError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
-            path: path.to_owned(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io { path: path.to_owned(), source })?;
         Self::from_mjcf_str(&text)
     }
 
@@ -186,15 +164,9 @@ impl RobotModel {
                     }
                 }
                 "worldbody" => {
-                    let bodies: Vec<_> = child
-                        .children()
-                        .filter(|n| n.has_tag_name("body"))
-                        .collect();
+                    let bodies: Vec<_> = child.children().filter(|n| n.has_tag_name("body")).collect();
                     if bodies.len() != 1 {
-                        return Err(unsupported(
-                            child,
-                            "worldbody must hold exactly one body (the robot)",
-                        ));
+                        return Err(unsupported(child, "worldbody must hold exactly one body (the robot)"));
                     }
                     parse_body(&mut model, bodies[0], None)?;
                 }
@@ -236,11 +208,7 @@ impl RobotModel {
                 return Err(ModelError::Unsupported {
                     element: "key".into(),
                     name: k.name.clone(),
-                    message: format!(
-                        "qpos has {} values, the model has nq = {}",
-                        k.qpos.len(),
-                        model.nq()
-                    ),
+                    message: format!("qpos has {} values, the model has nq = {}", k.qpos.len(), model.nq()),
                 });
             }
         }
@@ -248,25 +216,11 @@ impl RobotModel {
     }
 }
 
-fn parse_body(
-    model: &mut RobotModel,
-    node: roxmltree::Node,
-    parent: Option<usize>,
-) -> Result<(), ModelError> {
+fn parse_body(model: &mut RobotModel, node: roxmltree::Node, parent: Option<usize>) -> Result<(), ModelError> {
     let name = required(node, "name")?.to_string();
-    for attr in [
-        "quat",
-        "euler",
-        "axisangle",
-        "xyaxes",
-        "zaxis",
-        "childclass",
-    ] {
+    for attr in ["quat", "euler", "axisangle", "xyaxes", "zaxis", "childclass"] {
         if node.attribute(attr).is_some() {
-            return Err(unsupported(
-                node,
-                &format!("attribute {attr} is not supported (bodies carry pos only)"),
-            ));
+            return Err(unsupported(node, &format!("attribute {attr} is not supported (bodies carry pos only)")));
         }
     }
     let pos = match node.attribute("pos") {
@@ -288,18 +242,12 @@ fn parse_body(
         match child.tag_name().name() {
             "freejoint" => {
                 if parent.is_some() {
-                    return Err(unsupported(
-                        child,
-                        "a freejoint is only allowed on the root body",
-                    ));
+                    return Err(unsupported(child, "a freejoint is only allowed on the root body"));
                 }
             }
             "joint" => {
                 if parent.is_none() {
-                    return Err(unsupported(
-                        child,
-                        "the root body takes a freejoint, not a joint",
-                    ));
+                    return Err(unsupported(child, "the root body takes a freejoint, not a joint"));
                 }
                 if model.bodies[index].joint.is_some() {
                     return Err(unsupported(child, "at most one joint per body"));
@@ -308,10 +256,7 @@ fn parse_body(
                     return Err(unsupported(child, "only hinge joints are supported"));
                 }
                 if child.attribute("pos").is_some() {
-                    return Err(unsupported(
-                        child,
-                        "joints must sit at the body origin (no pos)",
-                    ));
+                    return Err(unsupported(child, "joints must sit at the body origin (no pos)"));
                 }
                 let axis = vec3(child, "axis", required(child, "axis")?)?;
                 let norm = axis.norm();
@@ -334,10 +279,7 @@ fn parse_body(
             "inertial" => {
                 for attr in ["quat", "euler", "fullinertia", "axisangle"] {
                     if child.attribute(attr).is_some() {
-                        return Err(unsupported(
-                            child,
-                            &format!("inertial attribute {attr} is not supported"),
-                        ));
+                        return Err(unsupported(child, &format!("inertial attribute {attr} is not supported")));
                     }
                 }
                 let b = &mut model.bodies[index];
@@ -355,11 +297,7 @@ fn parse_body(
                 if child.attribute("quat").is_some() || child.attribute("euler").is_some() {
                     return Err(unsupported(child, "sites carry pos only"));
                 }
-                model.sites.push(Site {
-                    name: required(child, "name")?.to_string(),
-                    body: index,
-                    pos_in_body_m: pos,
-                });
+                model.sites.push(Site { name: required(child, "name")?.to_string(), body: index, pos_in_body_m: pos });
             }
             "body" => parse_body(model, child, Some(index))?,
             _ => {}
@@ -380,16 +318,12 @@ fn unsupported(node: roxmltree::Node, message: &str) -> ModelError {
 }
 
 fn required<'a>(node: roxmltree::Node<'a, 'a>, attr: &str) -> Result<&'a str, ModelError> {
-    node.attribute(attr)
-        .ok_or_else(|| unsupported(node, &format!("missing attribute {attr}")))
+    node.attribute(attr).ok_or_else(|| unsupported(node, &format!("missing attribute {attr}")))
 }
 
 fn numbers(node: roxmltree::Node, attr: &str, text: &str) -> Result<Vec<f64>, ModelError> {
     text.split_whitespace()
-        .map(|t| {
-            t.parse::<f64>()
-                .map_err(|_| unsupported(node, &format!("{attr}: {t:?} is not a number")))
-        })
+        .map(|t| t.parse::<f64>().map_err(|_| unsupported(node, &format!("{attr}: {t:?} is not a number"))))
         .collect()
 }
 
@@ -400,10 +334,7 @@ fn number(node: roxmltree::Node, attr: &str, text: &str) -> Result<f64, ModelErr
 fn vec_n(node: roxmltree::Node, attr: &str, text: &str, n: usize) -> Result<Vec<f64>, ModelError> {
     let v = numbers(node, attr, text)?;
     if v.len() != n {
-        return Err(unsupported(
-            node,
-            &format!("{attr} needs {n} numbers, got {}", v.len()),
-        ));
+        return Err(unsupported(node, &format!("{attr} needs {n} numbers, got {}", v.len())));
     }
     Ok(v)
 }
@@ -421,11 +352,7 @@ mod tests {
     use super::*;
 
     fn shipped() -> RobotModel {
-        RobotModel::from_file(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../sim/models/brace_humanoid.xml"
-        ))
-        .unwrap()
+        RobotModel::from_file(concat!(env!("CARGO_MANIFEST_DIR"), "/../../sim/models/brace_humanoid.xml")).unwrap()
     }
 
     #[test]

@@ -33,11 +33,7 @@ pub fn apply_env(cfg: &mut ZenohConfig) {
         cfg.mode = m;
     }
     if let Ok(c) = std::env::var("BRACE_ZENOH_CONNECT") {
-        cfg.connect = c
-            .split(',')
-            .filter(|s| !s.is_empty())
-            .map(str::to_string)
-            .collect();
+        cfg.connect = c.split(',').filter(|s| !s.is_empty()).map(str::to_string).collect();
     }
 }
 
@@ -50,14 +46,10 @@ pub fn zenoh_config(cfg: &ZenohConfig, role: Role) -> Result<zenoh::Config> {
             .map_err(|e| anyhow::anyhow!("zenoh config file {}: {e}", cfg.config_file))?
     };
     let set = |z: &mut zenoh::Config, key: &str, value: String| {
-        z.insert_json5(key, &value)
-            .map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))
+        z.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))
     };
     if !matches!(cfg.mode.as_str(), "peer" | "client") {
-        anyhow::bail!(
-            "zenoh.mode must be \"peer\" or \"client\", not {:?}",
-            cfg.mode
-        );
+        anyhow::bail!("zenoh.mode must be \"peer\" or \"client\", not {:?}", cfg.mode);
     }
     set(&mut z, "mode", format!("{:?}", cfg.mode))?;
     let mut listen = cfg.listen.clone();
@@ -74,23 +66,14 @@ pub fn zenoh_config(cfg: &ZenohConfig, role: Role) -> Result<zenoh::Config> {
         listen.clear();
     }
     set(&mut z, "listen/endpoints", serde_json::to_string(&listen)?)?;
-    set(
-        &mut z,
-        "connect/endpoints",
-        serde_json::to_string(&connect)?,
-    )?;
+    set(&mut z, "connect/endpoints", serde_json::to_string(&connect)?)?;
     set(&mut z, "scouting/multicast/enabled", "false".into())?;
     Ok(z)
 }
 
 pub async fn open_session(cfg: &ZenohConfig, role: Role) -> Result<Session> {
     let z = zenoh_config(cfg, role)?;
-    zenoh::open(z).await.map_err(|e| {
-        anyhow::anyhow!(
-            "cannot open zenoh session ({role:?} on {}): {e}",
-            cfg.endpoint
-        )
-    })
+    zenoh::open(z).await.map_err(|e| anyhow::anyhow!("cannot open zenoh session ({role:?} on {}): {e}", cfg.endpoint))
 }
 
 /// A publisher for per-tick data: reliable, blocking on congestion (lockstep must never lose a
@@ -108,18 +91,12 @@ pub async fn tick_publisher(session: &Session, key: &str) -> Result<Publisher<'s
 /// Decodes a protobuf payload, naming the key on failure.
 pub fn decode<M: Message + Default>(sample: &Sample) -> Result<M> {
     let bytes = sample.payload().to_bytes();
-    M::decode(bytes.as_ref())
-        .with_context(|| format!("cannot decode payload on {}", sample.key_expr()))
+    M::decode(bytes.as_ref()).with_context(|| format!("cannot decode payload on {}", sample.key_expr()))
 }
 
 /// Waits until every service in `names` holds a liveliness token, or fails after `timeout` naming
 /// the missing ones.
-pub async fn wait_alive(
-    session: &Session,
-    keys: &crate::keys::Keys,
-    names: &[&str],
-    timeout: Duration,
-) -> Result<()> {
+pub async fn wait_alive(session: &Session, keys: &crate::keys::Keys, names: &[&str], timeout: Duration) -> Result<()> {
     let deadline = tokio::time::Instant::now() + timeout;
     loop {
         let replies = session
@@ -136,20 +113,12 @@ pub async fn wait_alive(
                 alive.push(s.to_string());
             }
         }
-        let missing: Vec<&str> = names
-            .iter()
-            .copied()
-            .filter(|n| !alive.iter().any(|a| a == n))
-            .collect();
+        let missing: Vec<&str> = names.iter().copied().filter(|n| !alive.iter().any(|a| a == n)).collect();
         if missing.is_empty() {
             return Ok(());
         }
         if tokio::time::Instant::now() >= deadline {
-            anyhow::bail!(
-                "services not alive after {:.1} s: {}",
-                timeout.as_secs_f64(),
-                missing.join(", ")
-            );
+            anyhow::bail!("services not alive after {:.1} s: {}", timeout.as_secs_f64(), missing.join(", "));
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
@@ -166,10 +135,7 @@ mod tests {
             let z = zenoh_config(&cfg, role).unwrap();
             let text = format!("{z}");
             assert!(text.contains("127.0.0.1"), "{text}");
-            assert!(
-                !text.contains("0.0.0.0") && !text.contains("[::]"),
-                "{text}"
-            );
+            assert!(!text.contains("0.0.0.0") && !text.contains("[::]"), "{text}");
         }
     }
 }

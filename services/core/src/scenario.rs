@@ -97,17 +97,9 @@ struct Ctx<'a> {
 
 impl Ctx<'_> {
     fn line_of(&self, span: &Range<usize>) -> usize {
-        self.text[..span.start.min(self.text.len())]
-            .matches('\n')
-            .count()
-            + 1
+        self.text[..span.start.min(self.text.len())].matches('\n').count() + 1
     }
-    fn err(
-        &self,
-        span: &Range<usize>,
-        field: &str,
-        message: impl std::fmt::Display,
-    ) -> ScenarioError {
+    fn err(&self, span: &Range<usize>, field: &str, message: impl std::fmt::Display) -> ScenarioError {
         ScenarioError {
             file: self.file.to_string(),
             message: format!("line {}: field `{field}`: {message}", self.line_of(span)),
@@ -120,34 +112,18 @@ impl Ctx<'_> {
         }
         Ok(x)
     }
-    fn opt(
-        &self,
-        v: &Option<Spanned<f64>>,
-        field: &str,
-        lo: f64,
-        hi: f64,
-        default: f64,
-    ) -> Result<f64, ScenarioError> {
-        v.as_ref()
-            .map_or(Ok(default), |v| self.range(v, field, lo, hi))
+    fn opt(&self, v: &Option<Spanned<f64>>, field: &str, lo: f64, hi: f64, default: f64) -> Result<f64, ScenarioError> {
+        v.as_ref().map_or(Ok(default), |v| self.range(v, field, lo, hi))
     }
 }
 
 /// Parses and validates scenario text. `file` names it in errors; `default_name` is used when the
 /// file has no `name` (the file stem).
 pub fn parse(text: &str, file: &str, default_name: &str) -> Result<msg::Scenario, ScenarioError> {
-    let raw: FileScenario = toml::from_str(text).map_err(|e| ScenarioError {
-        file: file.to_string(),
-        message: toml_error_message(text, &e),
-    })?;
+    let raw: FileScenario = toml::from_str(text)
+        .map_err(|e| ScenarioError { file: file.to_string(), message: toml_error_message(text, &e) })?;
     let ctx = Ctx { file, text };
-    let duration = ctx.opt(
-        &raw.duration,
-        "duration",
-        1e-3,
-        limits::MAX_DURATION_S,
-        DEFAULT_DURATION_S,
-    )?;
+    let duration = ctx.opt(&raw.duration, "duration", 1e-3, limits::MAX_DURATION_S, DEFAULT_DURATION_S)?;
     let controller = match &raw.controller {
         Some(c) if c.get_ref().trim().is_empty() => {
             return Err(ctx.err(&c.span(), "controller", "is empty"));
@@ -167,23 +143,13 @@ pub fn parse(text: &str, file: &str, default_name: &str) -> Result<msg::Scenario
             "left" => msg::WallSide::Left,
             "right" => msg::WallSide::Right,
             other => {
-                return Err(ctx.err(
-                    &w.side.span(),
-                    &f("side"),
-                    format!("{other:?} is not left or right"),
-                ));
+                return Err(ctx.err(&w.side.span(), &f("side"), format!("{other:?} is not left or right")));
             }
         };
         let [dlo, dhi] = limits::WALL_DISTANCE_RANGE_M;
         walls.push(msg::Wall {
             side: side as i32,
-            distance_m: ctx.opt(
-                &w.distance,
-                &f("distance"),
-                dlo,
-                dhi,
-                DEFAULT_WALL_DISTANCE_M,
-            )?,
+            distance_m: ctx.opt(&w.distance, &f("distance"), dlo, dhi, DEFAULT_WALL_DISTANCE_M)?,
             yaw_deg: ctx.opt(
                 &w.yaw_deg,
                 &f("yaw_deg"),
@@ -208,37 +174,15 @@ pub fn parse(text: &str, file: &str, default_name: &str) -> Result<msg::Scenario
         let f = |name: &str| format!("commands[{i}].{name}");
         let t = ctx.range(&c.t, &f("t"), 0.0, limits::MAX_DURATION_S)?;
         if t < last_t {
-            return Err(ctx.err(
-                &c.t.span(),
-                &f("t"),
-                format!("{t} is earlier than the previous command ({last_t})"),
-            ));
+            return Err(ctx.err(&c.t.span(), &f("t"), format!("{t} is earlier than the previous command ({last_t})")));
         }
         last_t = t;
         commands.push(msg::ScheduledVelocity {
             t_s: t,
             command: Some(msg::VelocityCommand {
-                vx_m_s: ctx.opt(
-                    &c.vx,
-                    &f("vx"),
-                    -limits::MAX_ABS_VX_M_S,
-                    limits::MAX_ABS_VX_M_S,
-                    0.0,
-                )?,
-                vy_m_s: ctx.opt(
-                    &c.vy,
-                    &f("vy"),
-                    -limits::MAX_ABS_VY_M_S,
-                    limits::MAX_ABS_VY_M_S,
-                    0.0,
-                )?,
-                wz_rad_s: ctx.opt(
-                    &c.wz,
-                    &f("wz"),
-                    -limits::MAX_ABS_WZ_RAD_S,
-                    limits::MAX_ABS_WZ_RAD_S,
-                    0.0,
-                )?,
+                vx_m_s: ctx.opt(&c.vx, &f("vx"), -limits::MAX_ABS_VX_M_S, limits::MAX_ABS_VX_M_S, 0.0)?,
+                vy_m_s: ctx.opt(&c.vy, &f("vy"), -limits::MAX_ABS_VY_M_S, limits::MAX_ABS_VY_M_S, 0.0)?,
+                wz_rad_s: ctx.opt(&c.wz, &f("wz"), -limits::MAX_ABS_WZ_RAD_S, limits::MAX_ABS_WZ_RAD_S, 0.0)?,
             }),
         });
     }
@@ -269,12 +213,7 @@ pub fn parse(text: &str, file: &str, default_name: &str) -> Result<msg::Scenario
                 id: format!("scenario-{i}"),
                 force_world_n: Some(msg::Vec3::from_array([force[0], force[1], force[2]])),
                 height_above_com_m: ctx.opt(&p.height, &f("height"), hlo, hhi, 0.0)?,
-                duration_s: ctx.range(
-                    &p.duration,
-                    &f("duration"),
-                    1e-3,
-                    limits::MAX_PUSH_DURATION_S,
-                )?,
+                duration_s: ctx.range(&p.duration, &f("duration"), 1e-3, limits::MAX_PUSH_DURATION_S)?,
             }),
         });
     }
@@ -290,9 +229,7 @@ pub fn parse(text: &str, file: &str, default_name: &str) -> Result<msg::Scenario
 }
 
 fn toml_error_message(text: &str, e: &toml::de::Error) -> String {
-    let line = e
-        .span()
-        .map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1);
+    let line = e.span().map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1);
     let msg = e.message().trim();
     match line {
         Some(l) => format!("line {l}: {msg}"),
@@ -333,23 +270,15 @@ pub fn load(root: &Path, name_or_path: &str) -> Result<(msg::Scenario, PathBuf),
         if !p.is_file() {
             return Err(ScenarioError {
                 file: name_or_path.to_string(),
-                message: format!(
-                    "unknown scenario; known scenarios: {}",
-                    known_names(root).join(", ")
-                ),
+                message: format!("unknown scenario; known scenarios: {}", known_names(root).join(", ")),
             });
         }
         p
     };
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(&path).map_err(|e| ScenarioError {
-        file: file.clone(),
-        message: format!("cannot read: {e}"),
-    })?;
-    let stem = path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| ScenarioError { file: file.clone(), message: format!("cannot read: {e}") })?;
+    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     Ok((parse(&text, &file, &stem)?, path))
 }
 
@@ -399,10 +328,7 @@ duration = 0.2
     fn errors_name_file_line_and_field() {
         let bad = EXAMPLE.replace("tilt_deg = 5.0", "tilt_deg = 50.0");
         let e = parse(&bad, "f.toml", "x").unwrap_err().to_string();
-        assert!(
-            e.starts_with("f.toml: line 10: field `walls[0].tilt_deg`"),
-            "{e}"
-        );
+        assert!(e.starts_with("f.toml: line 10: field `walls[0].tilt_deg`"), "{e}");
 
         let bad = EXAMPLE.replace("side = \"left\"", "side = \"up\"");
         let e = parse(&bad, "f.toml", "x").unwrap_err().to_string();
@@ -418,10 +344,7 @@ duration = 0.2
 
         let bad = EXAMPLE.replace("force = [-20.0, 30.0, 0.0]", "force = [1.0, 2.0]");
         let e = parse(&bad, "f.toml", "x").unwrap_err().to_string();
-        assert!(
-            e.contains("line 20") && e.contains("pushes[0].force"),
-            "{e}"
-        );
+        assert!(e.contains("line 20") && e.contains("pushes[0].force"), "{e}");
     }
 
     #[test]

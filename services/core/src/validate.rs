@@ -7,23 +7,11 @@ use crate::msg::JointCommand;
 #[derive(Debug, Error, PartialEq)]
 pub enum InvalidMessage {
     #[error("{field}: expected {expected} values, got {got}")]
-    WrongLength {
-        field: &'static str,
-        expected: usize,
-        got: usize,
-    },
+    WrongLength { field: &'static str, expected: usize, got: usize },
     #[error("{field}[{index}] is not finite ({value})")]
-    NotFinite {
-        field: &'static str,
-        index: usize,
-        value: f64,
-    },
+    NotFinite { field: &'static str, index: usize, value: f64 },
     #[error("{field}[{index}] = {value} is negative")]
-    Negative {
-        field: &'static str,
-        index: usize,
-        value: f64,
-    },
+    Negative { field: &'static str, index: usize, value: f64 },
 }
 
 /// A joint command must carry exactly `joints` finite values in every field, and non-negative gains.
@@ -37,26 +25,14 @@ pub fn joint_command(cmd: &JointCommand, joints: usize) -> Result<(), InvalidMes
     ];
     for (field, values, gain) in fields {
         if values.len() != joints {
-            return Err(InvalidMessage::WrongLength {
-                field,
-                expected: joints,
-                got: values.len(),
-            });
+            return Err(InvalidMessage::WrongLength { field, expected: joints, got: values.len() });
         }
         for (index, &value) in values.iter().enumerate() {
             if !value.is_finite() {
-                return Err(InvalidMessage::NotFinite {
-                    field,
-                    index,
-                    value,
-                });
+                return Err(InvalidMessage::NotFinite { field, index, value });
             }
             if gain && value < 0.0 {
-                return Err(InvalidMessage::Negative {
-                    field,
-                    index,
-                    value,
-                });
+                return Err(InvalidMessage::Negative { field, index, value });
             }
         }
     }
@@ -83,30 +59,13 @@ mod tests {
         assert!(joint_command(&ok(18), 18).is_ok());
         assert_eq!(
             joint_command(&ok(17), 18),
-            Err(InvalidMessage::WrongLength {
-                field: "q_des_rad",
-                expected: 18,
-                got: 17
-            })
+            Err(InvalidMessage::WrongLength { field: "q_des_rad", expected: 18, got: 17 })
         );
         let mut c = ok(18);
         c.tau_ff_nm[3] = f64::NAN;
-        assert!(matches!(
-            joint_command(&c, 18),
-            Err(InvalidMessage::NotFinite {
-                field: "tau_ff_nm",
-                index: 3,
-                ..
-            })
-        ));
+        assert!(matches!(joint_command(&c, 18), Err(InvalidMessage::NotFinite { field: "tau_ff_nm", index: 3, .. })));
         let mut c = ok(18);
         c.kd_nm_s_per_rad[0] = -1.0;
-        assert!(matches!(
-            joint_command(&c, 18),
-            Err(InvalidMessage::Negative {
-                field: "kd_nm_s_per_rad",
-                ..
-            })
-        ));
+        assert!(matches!(joint_command(&c, 18), Err(InvalidMessage::Negative { field: "kd_nm_s_per_rad", .. })));
     }
 }
