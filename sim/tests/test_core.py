@@ -1,0 +1,148 @@
+"""The simulator core without any transport: motor drivers, input checks, pushes, walls, sensors."""
+
+import math
+
+import numpy as np
+import pytest
+
+from brace_sim.config import SimConfig
+from brace_sim.core import InvalidCommand, MotorCommand, Simulator
+from brace_sim.proto import brace_pb2 as pb
+from brace_sim.world import WallSpec, wall_pose
+
+GAINS_KP = np.array([800, 800, 800, 900, 250] * 2 + [60, 60, 30, 40] * 2, dtype=float)
+GAINS_KD = np.array([8, 8, 8, 8, 2] * 2 + [1, 1, 0.5, 0.8] * 2, dtype=float)
+
+
+def make_sim(**scenario) -> Simulator:
+    sim = Simulator(SimConfig())
+    sim.reset(pb.Scenario(name="t", duration_s=5.0, seed=3, **scenario))
+    return sim
+
+
+def hold(sim: Simulator) -> MotorCommand:
+    n = sim.njoints
+    return MotorCommand(0, sim.nominal_q.copy(), np.zeros(n), GAINS_KP, GAINS_KD, np.zeros(n))
+
+
+def joint_command(n: int, **override) -> pb.JointCommand:
+    fields = dict(q_des_rad=[0.0] * n, qd_des_rad_s=[0.0] * n, kp_nm_per_rad=[1.0] * n,
+                  kd_nm_s_per_rad=[0.1] * n, tau_ff_nm=[0.0] * n)
+    fields.update(override)
+    return pb.JointCommand(**fields)
+
+
+def test_model_proportions():
+    sim = make_sim()
+    m = sim.model
+    assert abs(m.body_subtreemass[1] - 20.0) <= 0.5
+    assert abs(sim.nominal_com_height_m - 0.70) <= 0.02
+    assert m.nu == 18 and sim.njoints == 18
+    assert m.opt.timestep == 0.001
+    head = m.geom("head_geom")
+    top = sim.data.geom_xpos[head.id][2] + m.geom_size[head.id][0]
+    assert top >= sim.nominal_com_height_m + 0.5, "every push height of the paper must land on the body"
+
+
+def test_motor_command_rejects_wrong_sizes_nan_and_negative_gains():
+    assert MotorCommand.from_proto(joint_command(18), 18).q_des.shape == (18,)
+    with pytest.raises(InvalidCommand, match="q_des_rad: expected 18 values, got 17"):
+        MotorCommand.from_proto(joint_command(17), 18)
+    with pytest.raises(InvalidCommand, match=r"tau_ff_nm\[4\] is not finite"):
+        MotorCommand.from_proto(joint_command(18, tau_ff_nm=[0.0] * 4 + [math.nan] + [0.0] * 13), 18)
+    with pytest.raises(InvalidCommand, match="negative"):
+        MotorCommand.from_proto(joint_command(18, kp_nm_per_rad=[-1.0] * 18), 18)
+
+
+def test_motor_driver_applies_pd_clipped_to_limits():
+    sim = make_sim()
+    n = sim.njoints
+    cmd = MotorCommand(0, sim.nominal_q + 10.0, np.zeros(n), np.full(n, 1000.0), np.zeros(n), np.zeros(n))
+    sim.advance(cmd)
+    np.testing.assert_allclose(sim.applied_torque, sim.torque_limit)
+
+
+def test_pd_stance_holds_and_a_15n_push_shows_in_the_velocity():
+    sim = make_sim()
+    cmd = hold(sim)
+    for _ in range(500):
+        sim.advance(cmd)
+    vy_before = sim.data.subtree_linvel[sim.torso][1]
+    push = pb.PushCommand(id="p", height_above_com_m=0.0, duration_s=0.2)
+    push.force_world_n.y = 15.0
+    start_tick = sim.add_push(push)
+    assert start_tick == sim.tick
+    peak = 0.0
+    for _ in range(300):
+        sim.advance(cmd)
+        import mujoco
+
+        mujoco.mj_subtreeVel(sim.model, sim.data)
+        peak = max(peak, sim.data.subtree_linvel[sim.torso][1])
+    assert abs(vy_before) < 0.01
+    assert peak > 0.03, f"15 N for 0.2 s on 20 kg should move the CoM sideways (peak {peak})"
+    truth = pb.GroundTruth()
+    sim.truth(truth)
+    assert truth.base_position_world_m.z > 0.8 and not truth.contacts.torso_ground
+
+
+def test_push_limits_are_enforced():
+    sim = make_sim()
+    push = pb.PushCommand(id="p", duration_s=0.2)
+    push.force_world_n.x = math.nan
+    with pytest.raises(ValueError):
+        sim.add_push(push)
+
+
+def test_walls_turn_and_lean_as_documented():
+    # Left wall, tilted 5 deg: its face's top leans toward the robot (smaller y).
+    centre, quat, half = wall_pose(WallSpec("left", 0.5, tilt_deg=5.0, length_m=20.0, height_m=1.2))
+    import mujoco
+
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, quat)
+    rot = rot.reshape(3, 3)
+    face_normal = rot @ np.array([0, -1.0, 0])
+    assert face_normal[2] < 0, "a wall leaning over the robot faces slightly down"
+    bottom_face = centre + rot @ np.array([0, -half[1], -half[2]])
+    top_face = centre + rot @ np.array([0, -half[1], half[2]])
+    assert abs(bottom_face[1] - 0.5) < 1e-9
+    assert top_face[1] < 0.5 - 1.2 * math.sin(math.radians(5)) + 1e-6
+    # Right wall, yawed 10 deg: the far end comes toward the robot (larger y, i.e. closer to 0).
+    centre, quat, half = wall_pose(WallSpec("right", 0.5, yaw_deg=10.0))
+    mujoco.mju_quat2Mat(rot := np.zeros(9), quat)
+    far_face = centre + rot.reshape(3, 3) @ np.array([half[0], half[1], 0])
+    assert far_face[1] > -0.5
+
+
+def test_lidar_sees_the_corridor_walls_at_their_distance():
+    walls = [pb.Wall(side=pb.WALL_SIDE_LEFT, distance_m=0.5, length_m=20, height_m=1.2),
+             pb.Wall(side=pb.WALL_SIDE_RIGHT, distance_m=0.6, length_m=20, height_m=1.2)]
+    sim = Simulator(SimConfig(lidar_range_noise_std_m=0.0))
+    sim.reset(pb.Scenario(name="c", duration_s=1, seed=1, walls=walls))
+    scan = pb.LidarScan()
+    sim.lidar(scan)
+    ranges = np.array(scan.ranges_m)
+    angles = scan.angle_min_rad + np.arange(len(ranges)) * scan.angle_increment_rad
+    left = ranges[np.argmin(np.abs(angles - math.pi / 2))]
+    right = ranges[np.argmin(np.abs(angles + math.pi / 2))]
+    lidar_y = sim.data.site_xpos[sim.model.site("lidar").id][1]
+    assert abs(left - (0.5 - lidar_y)) < 1e-6
+    assert abs(right - (0.6 + lidar_y)) < 1e-6
+    assert len(ranges) == 360
+
+
+def test_sensor_noise_is_seeded():
+    a, b = make_sim(), make_sim()
+    fa, fb = pb.SensorFrame(), pb.SensorFrame()
+    a.sensor_frame(fa)
+    b.sensor_frame(fb)
+    assert fa.SerializeToString() == fb.SerializeToString()
+    assert fa.imu.angular_velocity_body_rad_s.x != 0.0  # noise is on by default
+
+
+def test_config_refuses_unknown_keys_and_bad_values():
+    with pytest.raises(ValueError, match="unknown key"):
+        SimConfig.from_table({"lidar_rate": 10})
+    with pytest.raises(ValueError, match="control_decimation"):
+        SimConfig.from_table({"control_decimation": 3})

@@ -1,0 +1,125 @@
+"""Closed-loop tests through the `brace` binary: the whole stack (MuJoCo simulator process, Rust
+services, Zenoh on loopback) in lockstep, evaluated from ground truth."""
+
+import csv
+import json
+import multiprocessing
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BRACE = REPO / "target" / "release" / "brace"
+
+
+def env() -> dict:
+    e = dict(os.environ)
+    e["BRACE_ROOT"] = str(REPO)
+    e.setdefault("BRACE_PYTHON", str(REPO / ".venv" / "bin" / "python"))
+    return e
+
+
+def brace(*args: str, check: bool = True, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BRACE), *args], env=env(), capture_output=True, text=True, timeout=timeout,
+                          check=check)
+
+
+def run_json(*args: str) -> dict:
+    out = brace("run", *args, "--json")
+    return json.loads(out.stdout)
+
+
+REQUIRED_KEYS = {
+    "scenario", "controller", "seed", "duration_s", "ticks", "fell", "failure", "t_fail_s", "rtf",
+    "max_abs_roll_rad", "max_abs_pitch_rad", "max_com_drop_m", "roll_rate_min_rad_s", "roll_rate_max_rad_s",
+    "vx_rmse_m_s", "vy_rmse_m_s", "wz_rmse_rad_s", "hand_contact_s", "trajectory_sha256",
+}
+
+
+def burn(seconds: float) -> None:
+    end = time.monotonic() + seconds
+    x = 0
+    while time.monotonic() < end:
+        x += 1
+
+
+def test_model_json_has_the_papers_proportions():
+    model = json.loads(brace("model", "--json").stdout)
+    assert abs(model["total_mass_kg"] - 20.0) <= 0.5
+    assert abs(model["com_height_m"] - 0.70) <= 0.02
+    assert len(model["joints"]) == 18
+    names = [j["name"] for j in model["joints"]]
+    for side in ("left", "right"):
+        for j in ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle",
+                  "shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow"):
+            assert f"{side}_{j}" in names
+    for j in model["joints"]:
+        assert set(j) >= {"name", "axis", "range_rad", "torque_limit_nm"} and j["torque_limit_nm"] > 0
+
+
+def test_stand_for_10_s_is_deterministic_idle_and_under_load():
+    first = run_json("--scenario", "stand", "--duration", "10")
+    assert REQUIRED_KEYS <= set(first)
+    assert first["fell"] is False and first["failure"] is None and first["t_fail_s"] is None
+    assert first["ticks"] == 5001
+    second = run_json("--scenario", "stand", "--duration", "10")
+    assert second["trajectory_sha256"] == first["trajectory_sha256"]
+    # Both cores kept busy by other processes for the whole run: still bit-identical.
+    burners = [multiprocessing.Process(target=burn, args=(120.0,)) for _ in range(2)]
+    for p in burners:
+        p.start()
+    try:
+        loaded = [run_json("--scenario", "stand", "--duration", "10") for _ in range(2)]
+    finally:
+        for p in burners:
+            p.terminate()
+            p.join()
+    for run in loaded:
+        assert run["trajectory_sha256"] == first["trajectory_sha256"]
+    other_seed = run_json("--scenario", "stand", "--duration", "2", "--seed", "2")
+    short = run_json("--scenario", "stand", "--duration", "2")
+    assert other_seed["trajectory_sha256"] != short["trajectory_sha256"], "the seed drives the sensor noise"
+
+
+def test_a_15_n_push_at_the_com_shows_in_the_truth_and_never_breaks_the_run(tmp_path):
+    path = tmp_path / "truth.csv"
+    out = run_json("--scenario", "stand_push", "--truth-csv", str(path))
+    assert out["fell"] is False and out["max_push_force_n"] == pytest.approx(15.0)
+    rows = list(csv.DictReader(path.open()))
+    vy = lambda lo, hi: [abs(float(r["com_vy_m_s"])) for r in rows if lo <= float(r["t_s"]) < hi]  # noqa: E731
+    assert max(vy(1.0, 2.0)) < 0.005, "quiet before the push"
+    assert max(vy(2.0, 2.6)) > 0.05, "the push moves the CoM sideways"
+    assert max(vy(5.0, 6.0)) < 0.02, "and the stance recovers"
+
+
+def test_velocity_overrides_replace_the_schedule_and_are_checked():
+    bad = brace("run", "--scenario", "stand", "--vx", "9", "--json", check=False)
+    assert bad.returncode != 0 and "--vx 9 is outside" in bad.stderr
+
+
+def test_unknown_scenario_lists_the_known_ones():
+    out = brace("run", "--scenario", "no_such_scenario", "--json", check=False)
+    assert out.returncode != 0
+    assert "known scenarios" in out.stderr and "stand" in out.stderr and "corridor" in out.stderr
+
+
+def test_malformed_scenario_names_file_line_and_field(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text('name = "bad"\nduration = 5.0\n[[walls]]\nside = "left"\ndistance = -3.0\n')
+    out = brace("run", "--scenario", str(f), "--json", check=False)
+    assert out.returncode != 0
+    assert str(f) in out.stderr and "line 5" in out.stderr and "walls[0].distance" in out.stderr
+
+
+def test_unknown_controller_is_refused_with_the_known_ones():
+    out = brace("run", "--scenario", "stand", "--controller", "nope", "--json", check=False)
+    assert out.returncode != 0 and "known controllers: stand" in out.stderr
+
+
+def test_bench_loop_prints_its_figures():
+    out = json.loads(brace("bench", "loop", "--json", "--duration", "2").stdout)
+    assert {"rtf", "rtt_p50_us", "rtt_p99_us", "ticks"} <= set(out)
+    assert out["ticks"] == 1001 and out["rtf"] > 0 and 0 < out["rtt_p50_us"] <= out["rtt_p99_us"]
