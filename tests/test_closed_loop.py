@@ -23,8 +23,7 @@ def env() -> dict:
 
 
 def brace(*args: str, check: bool = True, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BRACE), *args], env=env(), capture_output=True, text=True, timeout=timeout,
-                          check=check)
+    return subprocess.run([str(BRACE), *args], env=env(), capture_output=True, text=True, timeout=timeout, check=check)
 
 
 def run_json(*args: str) -> dict:
@@ -33,9 +32,25 @@ def run_json(*args: str) -> dict:
 
 
 REQUIRED_KEYS = {
-    "scenario", "controller", "seed", "duration_s", "ticks", "fell", "failure", "t_fail_s", "rtf",
-    "max_abs_roll_rad", "max_abs_pitch_rad", "max_com_drop_m", "roll_rate_min_rad_s", "roll_rate_max_rad_s",
-    "vx_rmse_m_s", "vy_rmse_m_s", "wz_rmse_rad_s", "hand_contact_s", "trajectory_sha256",
+    "scenario",
+    "controller",
+    "seed",
+    "duration_s",
+    "ticks",
+    "fell",
+    "failure",
+    "t_fail_s",
+    "rtf",
+    "max_abs_roll_rad",
+    "max_abs_pitch_rad",
+    "max_com_drop_m",
+    "roll_rate_min_rad_s",
+    "roll_rate_max_rad_s",
+    "vx_rmse_m_s",
+    "vy_rmse_m_s",
+    "wz_rmse_rad_s",
+    "hand_contact_s",
+    "trajectory_sha256",
 }
 
 
@@ -53,8 +68,17 @@ def test_model_json_has_the_papers_proportions():
     assert len(model["joints"]) == 18
     names = [j["name"] for j in model["joints"]]
     for side in ("left", "right"):
-        for j in ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle",
-                  "shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow"):
+        for j in (
+            "hip_yaw",
+            "hip_roll",
+            "hip_pitch",
+            "knee",
+            "ankle",
+            "shoulder_pitch",
+            "shoulder_roll",
+            "shoulder_yaw",
+            "elbow",
+        ):
             assert f"{side}_{j}" in names
     for j in model["joints"]:
         assert set(j) >= {"name", "axis", "range_rad", "torque_limit_nm"} and j["torque_limit_nm"] > 0

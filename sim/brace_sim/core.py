@@ -108,17 +108,22 @@ class Simulator:
         self.push_force_now = np.zeros(3)
         self._sensor_adr = {
             name: (m.sensor(name).adr[0], m.sensor(name).dim[0])
-            for name in ("imu_quat", "imu_gyro", "imu_accel", "left_foot_touch", "right_foot_touch",
-                         "left_hand_touch", "right_hand_touch")
+            for name in (
+                "imu_quat",
+                "imu_gyro",
+                "imu_accel",
+                "left_foot_touch",
+                "right_foot_touch",
+                "left_hand_touch",
+                "right_hand_touch",
+            )
         }
         self._geom_class = self._classify_geoms()
         self._lidar_site = m.site("lidar").id
         self._lidar_period_steps = max(1, round(1.0 / (self.cfg.lidar_rate_hz * self.dt)))
         n = self.cfg.lidar_beams
         self.lidar_angles = -math.pi + np.arange(n) * (2 * math.pi / n)
-        self._lidar_dirs_local = np.stack(
-            [np.cos(self.lidar_angles), np.sin(self.lidar_angles), np.zeros(n)], axis=1
-        )
+        self._lidar_dirs_local = np.stack([np.cos(self.lidar_angles), np.sin(self.lidar_angles), np.zeros(n)], axis=1)
         self._lidar_geomid = np.zeros(n, dtype=np.int32)
         self._lidar_dist = np.zeros(n)
         self._lidar_group = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)
@@ -127,8 +132,10 @@ class Simulator:
         mujoco.mj_resetDataKeyframe(m, d, key)
         self.nominal_q = d.qpos[self.act_qpos].copy()
         mujoco.mj_kinematics(m, d)
-        sole = min(d.geom_xpos[m.geom(g).id][2] - m.geom_size[m.geom(g).id][0]
-                   for g in ("left_toe_geom", "left_heel_geom", "right_toe_geom", "right_heel_geom"))
+        sole = min(
+            d.geom_xpos[m.geom(g).id][2] - m.geom_size[m.geom(g).id][0]
+            for g in ("left_toe_geom", "left_heel_geom", "right_toe_geom", "right_heel_geom")
+        )
         d.qpos[2] -= sole  # soles exactly on the ground
         mujoco.mj_forward(m, d)
         mujoco.mj_subtreeVel(m, d)
@@ -141,9 +148,14 @@ class Simulator:
         cls = np.zeros(m.ngeom, dtype=np.int8)
         names = {
             **{g: 1 for g in TORSO_GEOMS},
-            "left_shoulder_geom": 2, "right_shoulder_geom": 3,
-            "left_hand_geom": 4, "right_hand_geom": 5,
-            "left_toe_geom": 6, "left_heel_geom": 6, "right_toe_geom": 7, "right_heel_geom": 7,
+            "left_shoulder_geom": 2,
+            "right_shoulder_geom": 3,
+            "left_hand_geom": 4,
+            "right_hand_geom": 5,
+            "left_toe_geom": 6,
+            "left_heel_geom": 6,
+            "right_toe_geom": 7,
+            "right_heel_geom": 7,
             "floor": 10,
         }
         for i in range(m.ngeom):
@@ -229,7 +241,7 @@ class Simulator:
 
     def _sensor(self, name: str) -> np.ndarray:
         adr, dim = self._sensor_adr[name]
-        return self.data.sensordata[adr:adr + dim]
+        return self.data.sensordata[adr : adr + dim]
 
     def sensor_frame(self, msg: "pb.SensorFrame") -> None:
         """Fills `msg` with what the robot's own sensors read now (noise from the scenario's seed)."""
@@ -243,9 +255,7 @@ class Simulator:
             mujoco.mju_axisAngle2Quat(dq, err / (np.linalg.norm(err) + 1e-300), np.linalg.norm(err))
             mujoco.mju_mulQuat(quat, dq, quat.copy())
         gyro = self._sensor("imu_gyro") + cfg.imu_gyro_bias_rad_s + rng.normal(0, cfg.imu_gyro_noise_std_rad_s, 3)
-        acc = self._sensor("imu_accel") + cfg.imu_accel_bias_m_s2 + rng.normal(
-            0, cfg.imu_accel_noise_std_m_s2, 3
-        )
+        acc = self._sensor("imu_accel") + cfg.imu_accel_bias_m_s2 + rng.normal(0, cfg.imu_accel_noise_std_m_s2, 3)
         o = msg.imu.orientation_world_wxyz
         o.w, o.x, o.y, o.z = quat.tolist()
         g = msg.imu.angular_velocity_body_rad_s
@@ -271,8 +281,16 @@ class Simulator:
     def truth_contacts(self) -> dict[str, bool]:
         d = self.data
         flags = dict.fromkeys(
-            ("torso_ground", "torso_wall", "left_shoulder_wall", "right_shoulder_wall",
-             "left_hand_wall", "right_hand_wall", "left_foot_ground", "right_foot_ground"),
+            (
+                "torso_ground",
+                "torso_wall",
+                "left_shoulder_wall",
+                "right_shoulder_wall",
+                "left_hand_wall",
+                "right_hand_wall",
+                "left_foot_ground",
+                "right_foot_ground",
+            ),
             False,
         )
         if d.ncon == 0:
@@ -328,8 +346,20 @@ class Simulator:
         rot = d.site_xmat[self._lidar_site].reshape(3, 3)
         dirs = (self._lidar_dirs_local @ rot.T).reshape(-1)
         n = cfg.lidar_beams
-        mujoco.mj_multiRay(m, d, d.site_xpos[self._lidar_site], dirs, self._lidar_group, 1, -1,
-                           self._lidar_geomid, self._lidar_dist, None, n, cfg.lidar_range_max_m)
+        mujoco.mj_multiRay(
+            m,
+            d,
+            d.site_xpos[self._lidar_site],
+            dirs,
+            self._lidar_group,
+            1,
+            -1,
+            self._lidar_geomid,
+            self._lidar_dist,
+            None,
+            n,
+            cfg.lidar_range_max_m,
+        )
         r = self._lidar_dist.copy()
         miss = (self._lidar_geomid < 0) | (r < cfg.lidar_range_min_m) | (r > cfg.lidar_range_max_m)
         if cfg.lidar_range_noise_std_m > 0:

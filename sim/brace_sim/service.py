@@ -44,8 +44,7 @@ def percentile_stats(samples_s: list[float], out: "pb.LatencyStats") -> None:
     out.samples = len(samples_s)
     if samples_s:
         a = np.asarray(samples_s) * 1e6
-        out.p50_us, out.p99_us, out.max_us = (float(np.percentile(a, 50)), float(np.percentile(a, 99)),
-                                              float(a.max()))
+        out.p50_us, out.p99_us, out.max_us = (float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.max()))
 
 
 class SimNode:
@@ -130,10 +129,12 @@ class SimNode:
                 self.sim.reset(req.scenario)
                 self.mode = req.mode
                 self.state = pb.SIM_STATE_RUNNING
-                box["reply"] = pb.ResetReply(ok=True, control_decimation=self.sim.decimation,
-                                             physics_dt_s=self.sim.dt)
-                log.info("reset to scenario %r (%s)", req.scenario.name,
-                         "lockstep" if self.mode == pb.TIMING_MODE_LOCKSTEP else "real time")
+                box["reply"] = pb.ResetReply(ok=True, control_decimation=self.sim.decimation, physics_dt_s=self.sim.dt)
+                log.info(
+                    "reset to scenario %r (%s)",
+                    req.scenario.name,
+                    "lockstep" if self.mode == pb.TIMING_MODE_LOCKSTEP else "real time",
+                )
             except Exception as e:
                 box["reply"] = pb.ResetReply(ok=False, error=str(e))
             finally:
@@ -142,9 +143,16 @@ class SimNode:
                 raise RunEnded(pb.SIM_STATE_STOPPED, "reset")
 
     def _publish_status(self, state: int, error: str = "") -> None:
-        st = pb.SimStatus(state=state, error=error, mode=self.mode, rejected_commands=self.rejected,
-                          last_rejection=self.last_rejection, deadline_misses=self.deadline_misses,
-                          wall_s=time.perf_counter() - self.t_start, pushes_applied=self.sim.pushes_applied)
+        st = pb.SimStatus(
+            state=state,
+            error=error,
+            mode=self.mode,
+            rejected_commands=self.rejected,
+            last_rejection=self.last_rejection,
+            deadline_misses=self.deadline_misses,
+            wall_s=time.perf_counter() - self.t_start,
+            pushes_applied=self.sim.pushes_applied,
+        )
         st.header.tick = self.sim.tick
         st.header.sim_time_s = self.sim.sim_time_s
         percentile_stats(self.rtt_s, st.command_round_trip)
@@ -164,8 +172,13 @@ class SimNode:
             try:
                 push = pb.PushCommand.FromString(raw)
                 tick = self.sim.add_push(push)
-                log.info("push %s %s N for %.3f s starts at tick %d", push.id,
-                         [push.force_world_n.x, push.force_world_n.y, push.force_world_n.z], push.duration_s, tick)
+                log.info(
+                    "push %s %s N for %.3f s starts at tick %d",
+                    push.id,
+                    [push.force_world_n.x, push.force_world_n.y, push.force_world_n.z],
+                    push.duration_s,
+                    tick,
+                )
             except Exception as e:
                 log.warning("rejected push on %s: %s", self.keys.cmd_push, e)
 
@@ -253,8 +266,9 @@ class SimNode:
                 return MotorCommand.from_proto(msg, self.sim.njoints)
             except Exception as e:
                 self._reject(str(e))
-                raise RunEnded(pb.SIM_STATE_ERROR,
-                               f"lockstep: invalid joint command on {self.keys.joint_cmd} for tick {k}: {e}") from e
+                raise RunEnded(
+                    pb.SIM_STATE_ERROR, f"lockstep: invalid joint command on {self.keys.joint_cmd} for tick {k}: {e}"
+                ) from e
 
     def _silence_error(self, k: int) -> str:
         alive = set()
@@ -265,9 +279,11 @@ class SimNode:
         except Exception:
             pass
         state = "alive but silent" if "control" in alive else "not alive"
-        return (f"lockstep: no joint command for tick {k} on {self.keys.joint_cmd} within "
-                f"{self.cfg.lockstep_timeout_s:.1f} s: service 'control' is {state} "
-                f"(alive: {', '.join(sorted(alive)) or 'none'})")
+        return (
+            f"lockstep: no joint command for tick {k} on {self.keys.joint_cmd} within "
+            f"{self.cfg.lockstep_timeout_s:.1f} s: service 'control' is {state} "
+            f"(alive: {', '.join(sorted(alive)) or 'none'})"
+        )
 
     def _run_realtime(self) -> None:
         sim, cfg = self.sim, self.cfg

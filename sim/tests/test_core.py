@@ -4,7 +4,6 @@ import math
 
 import numpy as np
 import pytest
-
 from brace_sim.config import SimConfig
 from brace_sim.core import InvalidCommand, MotorCommand, Simulator
 from brace_sim.proto import brace_pb2 as pb
@@ -26,8 +25,13 @@ def hold(sim: Simulator) -> MotorCommand:
 
 
 def joint_command(n: int, **override) -> pb.JointCommand:
-    fields = dict(q_des_rad=[0.0] * n, qd_des_rad_s=[0.0] * n, kp_nm_per_rad=[1.0] * n,
-                  kd_nm_s_per_rad=[0.1] * n, tau_ff_nm=[0.0] * n)
+    fields = dict(
+        q_des_rad=[0.0] * n,
+        qd_des_rad_s=[0.0] * n,
+        kp_nm_per_rad=[1.0] * n,
+        kd_nm_s_per_rad=[0.1] * n,
+        tau_ff_nm=[0.0] * n,
+    )
     fields.update(override)
     return pb.JointCommand(**fields)
 
@@ -116,8 +120,10 @@ def test_walls_turn_and_lean_as_documented():
 
 
 def test_lidar_sees_the_corridor_walls_at_their_distance():
-    walls = [pb.Wall(side=pb.WALL_SIDE_LEFT, distance_m=0.5, length_m=20, height_m=1.2),
-             pb.Wall(side=pb.WALL_SIDE_RIGHT, distance_m=0.6, length_m=20, height_m=1.2)]
+    walls = [
+        pb.Wall(side=pb.WALL_SIDE_LEFT, distance_m=0.5, length_m=20, height_m=1.2),
+        pb.Wall(side=pb.WALL_SIDE_RIGHT, distance_m=0.6, length_m=20, height_m=1.2),
+    ]
     sim = Simulator(SimConfig(lidar_range_noise_std_m=0.0))
     sim.reset(pb.Scenario(name="c", duration_s=1, seed=1, walls=walls))
     scan = pb.LidarScan()

@@ -7,7 +7,6 @@ import subprocess
 
 import mujoco
 import numpy as np
-
 from brace_sim import MODEL_PATH
 
 from .conftest import brace_env
@@ -50,8 +49,9 @@ def test_rust_kinematics_match_mujoco_on_100_random_configurations(brace_bin, tm
     configs = random_configs(m, 100)
     inp = tmp_path / "configs.json"
     inp.write_text(json.dumps({"qpos": [q.tolist() for q in configs], "sites": SITES, "bodies": BODIES}))
-    out = subprocess.run([str(brace_bin), "kinematics", "--input", str(inp)], env=brace_env(),
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [str(brace_bin), "kinematics", "--input", str(inp)], env=brace_env(), capture_output=True, text=True, check=True
+    )
     rust = json.loads(out.stdout)
     assert abs(rust["total_mass_kg"] - float(m.body_subtreemass[1])) < TOL
     worst = 0.0

@@ -9,7 +9,6 @@ import time
 
 import pytest
 import zenoh
-
 from brace_sim.config import SimConfig
 from brace_sim.keys import Keys
 from brace_sim.proto import brace_pb2 as pb
@@ -41,10 +40,12 @@ class Stack:
         self.statuses: queue.SimpleQueue = queue.SimpleQueue()
         self.sensors: queue.SimpleQueue = queue.SimpleQueue()
         self._subs = [
-            self.session.declare_subscriber(self.keys.sim_status,
-                                            lambda s: self.statuses.put(pb.SimStatus.FromString(s.payload.to_bytes()))),
-            self.session.declare_subscriber(self.keys.sim_sensors,
-                                            lambda s: self.sensors.put(pb.SensorFrame.FromString(s.payload.to_bytes()))),
+            self.session.declare_subscriber(
+                self.keys.sim_status, lambda s: self.statuses.put(pb.SimStatus.FromString(s.payload.to_bytes()))
+            ),
+            self.session.declare_subscriber(
+                self.keys.sim_sensors, lambda s: self.sensors.put(pb.SensorFrame.FromString(s.payload.to_bytes()))
+            ),
         ]
         time.sleep(0.3)
 
@@ -55,8 +56,13 @@ class Stack:
         raise AssertionError("no reply to reset")
 
     def command(self, tick: int, n: int = 18, **override) -> None:
-        fields = dict(q_des_rad=[0.0] * n, qd_des_rad_s=[0.0] * n, kp_nm_per_rad=[0.0] * n,
-                      kd_nm_s_per_rad=[1.0] * n, tau_ff_nm=[0.0] * n)
+        fields = dict(
+            q_des_rad=[0.0] * n,
+            qd_des_rad_s=[0.0] * n,
+            kp_nm_per_rad=[0.0] * n,
+            kd_nm_s_per_rad=[1.0] * n,
+            tau_ff_nm=[0.0] * n,
+        )
         fields.update(override)
         msg = pb.JointCommand(**fields)
         msg.header.tick = tick

@@ -109,8 +109,8 @@ impl Evaluator {
             let v_heading = heading * v;
             let c = self.command_at(t);
             let e = [v_heading.x - c[0], v_heading.y - c[1], w.z - c[2]];
-            for i in 0..3 {
-                self.tracking[i] += e[i] * e[i];
+            for (acc, err) in self.tracking.iter_mut().zip(e) {
+                *acc += err * err;
             }
             self.tracking_samples += 1;
         }

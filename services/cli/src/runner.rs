@@ -82,7 +82,8 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         Some(p) => Some(TruthCsv::create(p)?),
         None => None,
     };
-    let result = drive(&session, &keys, &config, scenario, &truth_sub, &status_sub, &mut services, csv.as_mut()).await;
+    let feeds = Feeds { truth: &truth_sub, status: &status_sub };
+    let result = drive(&session, &keys, &config, scenario, feeds, &mut services, csv.as_mut()).await;
     if let Some(c) = csv {
         c.finish()?;
     }
@@ -94,13 +95,20 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     Ok(summary)
 }
 
+type SampleSubscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+/// The simulator's outputs the runner listens to.
+struct Feeds<'a> {
+    truth: &'a SampleSubscriber,
+    status: &'a SampleSubscriber,
+}
+
 async fn drive(
     session: &zenoh::Session,
     keys: &Keys,
     config: &BraceConfig,
     scenario: msg::Scenario,
-    truth_sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
-    status_sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    feeds: Feeds<'_>,
     services: &mut Services,
     mut csv: Option<&mut TruthCsv>,
 ) -> Result<RunSummary> {
@@ -119,7 +127,7 @@ async fn drive(
     let mut stop_sent = false;
     loop {
         tokio::select! {
-            s = truth_sub.recv_async() => {
+            s = feeds.truth.recv_async() => {
                 let truth: GroundTruth = decode(&s.map_err(|e| anyhow::anyhow!("truth: {e}"))?)?;
                 let tick = truth.header.map(|h| h.tick).unwrap_or(0);
                 let ev = evaluator.get_or_insert_with(|| {
@@ -140,7 +148,7 @@ async fn drive(
                     stop_sent = true;
                 }
             }
-            s = status_sub.recv_async() => {
+            s = feeds.status.recv_async() => {
                 let status: SimStatus = decode(&s.map_err(|e| anyhow::anyhow!("status: {e}"))?)?;
                 match status.state() {
                     SimState::Error => anyhow::bail!("simulator: {}", status.error),

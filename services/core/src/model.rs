@@ -150,10 +150,8 @@ impl RobotModel {
         };
         for child in root.children().filter(|n| n.is_element()) {
             match child.tag_name().name() {
-                "compiler" => {
-                    if child.attribute("angle") != Some("radian") {
-                        return Err(unsupported(child, "compiler angle must be \"radian\""));
-                    }
+                "compiler" if child.attribute("angle") != Some("radian") => {
+                    return Err(unsupported(child, "compiler angle must be \"radian\""));
                 }
                 "option" => {
                     if let Some(g) = child.attribute("gravity") {
@@ -240,10 +238,8 @@ fn parse_body(model: &mut RobotModel, node: roxmltree::Node, parent: Option<usiz
     let mut has_inertial = false;
     for child in node.children().filter(|n| n.is_element()) {
         match child.tag_name().name() {
-            "freejoint" => {
-                if parent.is_some() {
-                    return Err(unsupported(child, "a freejoint is only allowed on the root body"));
-                }
+            "freejoint" if parent.is_some() => {
+                return Err(unsupported(child, "a freejoint is only allowed on the root body"));
             }
             "joint" => {
                 if parent.is_none() {
