@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+
 from brace_sim.config import SimConfig
 from brace_sim.core import InvalidCommand, MotorCommand, Simulator
 from brace_sim.proto import brace_pb2 as pb

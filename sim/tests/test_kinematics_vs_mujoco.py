@@ -7,9 +7,9 @@ import subprocess
 
 import mujoco
 import numpy as np
-from brace_sim import MODEL_PATH
+from conftest import brace_env
 
-from .conftest import brace_env
+from brace_sim import MODEL_PATH
 
 SITES = ["left_foot", "right_foot", "left_hand", "right_hand", "left_shoulder", "right_shoulder", "imu", "lidar"]
 BODIES = ["torso", "left_foot", "right_foot", "left_forearm", "right_forearm", "left_thigh"]

@@ -9,6 +9,7 @@ import time
 
 import pytest
 import zenoh
+
 from brace_sim.config import SimConfig
 from brace_sim.keys import Keys
 from brace_sim.proto import brace_pb2 as pb
