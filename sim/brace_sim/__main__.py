@@ -56,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        node.close()
         session.close()
     return 0
 

@@ -25,6 +25,7 @@ class SimConfig:
     joint_velocity_noise_std_rad_s: float = 0.0
     lockstep_timeout_s: float = 10.0
     lockstep_resend_s: float = 0.2
+    lockstep_spin_us: float = 1000.0
     realtime_command_deadline_s: float = 0.02
     realtime_damping_nm_s_per_rad: float = 2.0
     status_period_s: float = 1.0

@@ -16,6 +16,12 @@ NOMINAL_KEY = "nominal"
 TORSO_GEOMS = ("torso_geom", "neck_geom", "head_geom")
 
 
+def _as_slice(index: np.ndarray) -> slice | np.ndarray:
+    if len(index) and np.array_equal(index, np.arange(index[0], index[0] + len(index))):
+        return slice(int(index[0]), int(index[0]) + len(index))
+    return index
+
+
 class InvalidCommand(ValueError):
     """A joint command that the motor drivers refuse (wrong size, non-finite, negative gain)."""
 
@@ -31,27 +37,24 @@ class MotorCommand:
     kd: np.ndarray
     tau_ff: np.ndarray
 
+    FIELDS = ("q_des_rad", "qd_des_rad_s", "kp_nm_per_rad", "kd_nm_s_per_rad", "tau_ff_nm")
+
     @staticmethod
     def from_proto(msg: "pb.JointCommand", njoints: int) -> "MotorCommand":
-        arrays = []
-        for name, gain in (
-            ("q_des_rad", False),
-            ("qd_des_rad_s", False),
-            ("kp_nm_per_rad", True),
-            ("kd_nm_s_per_rad", True),
-            ("tau_ff_nm", False),
-        ):
-            values = np.asarray(getattr(msg, name), dtype=float)
-            if values.shape != (njoints,):
-                raise InvalidCommand(f"{name}: expected {njoints} values, got {values.size}")
-            bad = np.flatnonzero(~np.isfinite(values))
-            if bad.size:
-                raise InvalidCommand(f"{name}[{bad[0]}] is not finite ({values[bad[0]]})")
-            if gain and (values < 0).any():
-                i = int(np.flatnonzero(values < 0)[0])
-                raise InvalidCommand(f"{name}[{i}] = {values[i]} is negative")
-            arrays.append(values)
-        return MotorCommand(msg.header.tick, *arrays)
+        fields = [getattr(msg, name) for name in MotorCommand.FIELDS]
+        for name, values in zip(MotorCommand.FIELDS, fields, strict=True):
+            if len(values) != njoints:
+                raise InvalidCommand(f"{name}: expected {njoints} values, got {len(values)}")
+        table = np.array(fields, dtype=float)  # one conversion for all five fields
+        finite = np.isfinite(table)
+        if not finite.all():
+            row, col = np.argwhere(~finite)[0]
+            raise InvalidCommand(f"{MotorCommand.FIELDS[row]}[{col}] is not finite ({table[row, col]})")
+        gains = table[2:4]
+        if (gains < 0).any():
+            row, col = np.argwhere(gains < 0)[0]
+            raise InvalidCommand(f"{MotorCommand.FIELDS[2 + row]}[{col}] = {gains[row, col]} is negative")
+        return MotorCommand(msg.header.tick, *table)
 
 
 @dataclass
@@ -95,6 +98,10 @@ class Simulator:
         self.njoints = m.nu
         self.act_qpos = np.array([m.jnt_qposadr[m.actuator_trnid[i, 0]] for i in range(m.nu)])
         self.act_dof = np.array([m.jnt_dofadr[m.actuator_trnid[i, 0]] for i in range(m.nu)])
+        # The motor driver reads q and qd every physics step: use views when the joints are contiguous.
+        self._q_index = _as_slice(self.act_qpos)
+        self._qd_index = _as_slice(self.act_dof)
+        self._xfrc_dirty = False
         self.torque_limit = m.actuator_ctrlrange[:, 1].copy()
         self.joint_names = [m.joint(int(m.actuator_trnid[i, 0])).name for i in range(m.nu)]
         self.torso = m.body("torso").id
@@ -198,12 +205,15 @@ class Simulator:
         return start // self.decimation
 
     def _apply_pushes(self) -> None:
-        m, d = self.model, self.data
+        d = self.data
         while self.pending_scenario_pushes and self.pending_scenario_pushes[0][0] <= self.step:
             start, push = self.pending_scenario_pushes.pop(0)
             self.add_push(push, start_step=start)
+        if not self.pushes and not self._xfrc_dirty:
+            return
         d.xfrc_applied[self.torso] = 0.0
         self.push_force_now[:] = 0.0
+        self._xfrc_dirty = False
         if not self.pushes:
             return
         self.pushes = [p for p in self.pushes if p.end_step > self.step]
@@ -216,7 +226,7 @@ class Simulator:
                 d.xfrc_applied[self.torso, :3] += p.force_world_n
                 d.xfrc_applied[self.torso, 3:] += torque
                 self.push_force_now += p.force_world_n
-        del m
+                self._xfrc_dirty = True
 
     def advance(self, cmd: MotorCommand | None, damping_only: bool = False) -> None:
         """Runs one control tick (decimation physics steps) of the motor drivers:
@@ -224,8 +234,8 @@ class Simulator:
         physics step. Without a command (or with damping_only) the drivers apply damping only."""
         m, d = self.model, self.data
         for _ in range(self.decimation):
-            q = d.qpos[self.act_qpos]
-            qd = d.qvel[self.act_dof]
+            q = d.qpos[self._q_index]
+            qd = d.qvel[self._qd_index]
             if cmd is None or damping_only:
                 tau = -self.cfg.realtime_damping_nm_s_per_rad * qd
             else:

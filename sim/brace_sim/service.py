@@ -9,6 +9,7 @@ a command older than `realtime_command_deadline_s` gives damping only and counts
 """
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -22,6 +23,9 @@ from brace_sim.keys import Keys
 from brace_sim.proto import brace_pb2 as pb
 
 log = logging.getLogger("brace.sim")
+
+# Attachment of the watchdog's session-local wake-up sample on the joint-command key.
+WAKE = b"brace-sim-wake"
 
 
 class RunEnded(Exception):
@@ -52,16 +56,22 @@ class SimNode:
         self.session, self.keys, self.cfg = session, keys, cfg
         self.sim = Simulator(cfg)
         self.events: queue.SimpleQueue = queue.SimpleQueue()
-        self.commands: queue.SimpleQueue = queue.SimpleQueue()
         self.push_inbox: queue.SimpleQueue = queue.SimpleQueue()
         block = zenoh.CongestionControl.BLOCK
         self.pub_sensors = session.declare_publisher(keys.sim_sensors, congestion_control=block, express=True)
         self.pub_truth = session.declare_publisher(keys.sim_truth, congestion_control=block, express=True)
         self.pub_lidar = session.declare_publisher(keys.sim_lidar, congestion_control=block, express=True)
         self.pub_status = session.declare_publisher(keys.sim_status, congestion_control=block)
-        # A callback into a SimpleQueue: the main loop waits on it with a timeout (zenoh's own channel
-        # has no timed recv; measured here, the two hand-offs cost the same).
-        self.sub_cmd = session.declare_subscriber(keys.joint_cmd, lambda s: self.commands.put(s.payload.to_bytes()))
+        # Joint commands arrive in a zenoh FIFO. Measured here (Python <-> Rust round trip, p50/p99):
+        # polling try_recv 57/188 us, blocking recv() 208/426 us, a Python callback into a queue
+        # 217/597 us. So lockstep polls (yielding the core) for up to lockstep_spin_us, then blocks.
+        # recv() has no timeout: a watchdog thread wakes the wait with a session-local sample tagged
+        # WAKE (never seen outside this process).
+        self.sub_cmd = session.declare_subscriber(keys.joint_cmd, zenoh.handlers.FifoChannel(4096))
+        self._waiting_since: float | None = None
+        self._closed = threading.Event()
+        self._watchdog = threading.Thread(target=self._wake_lockstep_wait, name="lockstep-watchdog", daemon=True)
+        self._watchdog.start()
         self.sub_push = session.declare_subscriber(keys.cmd_push, lambda s: self.push_inbox.put(s.payload.to_bytes()))
         self.q_reset = session.declare_queryable(keys.sim_reset, self._on_reset)
         self.q_control = session.declare_queryable(keys.sim_control, self._on_control)
@@ -199,8 +209,8 @@ class SimNode:
                 log.error("run ended: %s", e.error)
             self._publish_status(e.state, e.error)
         # Anything queued for the old run is stale now.
-        while not self.commands.empty():
-            self.commands.get_nowait()
+        while self.sub_cmd.try_recv() is not None:
+            pass
 
     def _check_events(self) -> None:
         while True:
@@ -241,34 +251,63 @@ class SimNode:
         sim.truth(truth)
         self.pub_truth.put(truth.SerializeToString())
 
+    def _wake_lockstep_wait(self) -> None:
+        """Watchdog: while the main thread waits for a command, wake it every lockstep_resend_s."""
+        period = self.cfg.lockstep_resend_s
+        last_wake = 0.0
+        while not self._closed.wait(period / 4):
+            since = self._waiting_since
+            now = time.perf_counter()
+            if since is not None and now - since >= period and now - last_wake >= period:
+                last_wake = now
+                try:
+                    self.session.put(
+                        self.keys.joint_cmd, b"", attachment=WAKE, allowed_destination=zenoh.Locality.SESSION_LOCAL
+                    )
+                except Exception:  # the session is closing
+                    return
+
+    def close(self) -> None:
+        self._closed.set()
+
     def _await_command(self, k: int, payload: bytes, t_sent: float) -> MotorCommand:
         cfg = self.cfg
         deadline = t_sent + cfg.lockstep_timeout_s
         next_resend = t_sent + cfg.lockstep_resend_s
-        while True:
-            now = time.perf_counter()
-            if now >= deadline:
-                raise RunEnded(pb.SIM_STATE_ERROR, self._silence_error(k))
-            try:
-                raw = self.commands.get(timeout=min(deadline, next_resend) - now)
-            except queue.Empty:
-                if time.perf_counter() >= next_resend:
-                    self.pub_sensors.put(payload)
-                    next_resend += cfg.lockstep_resend_s
+        self._waiting_since = t_sent
+        try:
+            spin_until = t_sent + cfg.lockstep_spin_us * 1e-6
+            while True:
+                sample = self.sub_cmd.try_recv()
+                if sample is None:
+                    if time.perf_counter() < spin_until:
+                        os.sched_yield()
+                        continue
+                    sample = self.sub_cmd.recv()
+                if sample.attachment is not None and sample.attachment.to_bytes() == WAKE:
+                    now = time.perf_counter()
+                    if now >= deadline:
+                        raise RunEnded(pb.SIM_STATE_ERROR, self._silence_error(k))
+                    if now >= next_resend:
+                        self.pub_sensors.put(payload)
+                        next_resend = now + cfg.lockstep_resend_s
                     self._check_events()
-                continue
-            try:
-                msg = pb.JointCommand.FromString(raw)
-                if msg.header.tick < k:
-                    continue  # an answer to a re-sent tick
-                if msg.header.tick > k:
-                    raise InvalidCommand(f"header.tick = {msg.header.tick} is ahead of the simulator (tick {k})")
-                return MotorCommand.from_proto(msg, self.sim.njoints)
-            except Exception as e:
-                self._reject(str(e))
-                raise RunEnded(
-                    pb.SIM_STATE_ERROR, f"lockstep: invalid joint command on {self.keys.joint_cmd} for tick {k}: {e}"
-                ) from e
+                    continue
+                try:
+                    msg = pb.JointCommand.FromString(sample.payload.to_bytes())
+                    if msg.header.tick < k:
+                        continue  # an answer to a re-sent tick
+                    if msg.header.tick > k:
+                        raise InvalidCommand(f"header.tick = {msg.header.tick} is ahead of the simulator (tick {k})")
+                    return MotorCommand.from_proto(msg, self.sim.njoints)
+                except Exception as e:
+                    self._reject(str(e))
+                    raise RunEnded(
+                        pb.SIM_STATE_ERROR,
+                        f"lockstep: invalid joint command on {self.keys.joint_cmd} for tick {k}: {e}",
+                    ) from e
+        finally:
+            self._waiting_since = None
 
     def _silence_error(self, k: int) -> str:
         alive = set()
@@ -300,12 +339,13 @@ class SimNode:
             self.pub_sensors.put(sensors.SerializeToString())
             self._publish_observers(truth, lidar)
             while True:
-                try:
-                    raw = self.commands.get_nowait()
-                except queue.Empty:
+                sample = self.sub_cmd.try_recv()
+                if sample is None:
                     break
+                if sample.attachment is not None and sample.attachment.to_bytes() == WAKE:
+                    continue
                 try:
-                    cmd = MotorCommand.from_proto(pb.JointCommand.FromString(raw), sim.njoints)
+                    cmd = MotorCommand.from_proto(pb.JointCommand.FromString(sample.payload.to_bytes()), sim.njoints)
                 except Exception as e:
                     self._reject(str(e))  # keep running on the last valid command
             stale = cmd is None or (k - cmd.tick) > stale_ticks

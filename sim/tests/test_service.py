@@ -82,6 +82,7 @@ class Stack:
         req = pb.SimControlRequest(action=pb.SimControlRequest.ACTION_SHUTDOWN)
         list(self.session.get(self.keys.sim_control, payload=req.SerializeToString(), timeout=2.0))
         self.thread.join(5.0)
+        self.node.close()
         self.sim_session.close()
         self.session.close()
 
