@@ -81,6 +81,8 @@ class SimNode:
         self.deadline_misses = 0
         self.shutdown = False
         self.state = pb.SIM_STATE_IDLE
+        self.mode = pb.TIMING_MODE_UNSPECIFIED
+        self._pending_event = None
 
     # ------------------------------------------------------------------ queryables (zenoh threads)
 
@@ -116,13 +118,17 @@ class SimNode:
         """Waits for resets and runs them until shut down."""
         log.info("simulator ready on %s", self.keys.sim_reset)
         while not self.shutdown:
-            try:
-                event = self.events.get(timeout=0.5)
-            except queue.Empty:
-                continue
-            self._handle_event(event, running=False)
             if self.state == pb.SIM_STATE_RUNNING:
                 self._run()
+                continue
+            if self._pending_event is not None:
+                event, self._pending_event = self._pending_event, None
+            else:
+                try:
+                    event = self.events.get(timeout=0.5)
+                except queue.Empty:
+                    continue
+            self._handle_event(event, running=False)
 
     def _handle_event(self, event, running: bool) -> None:
         kind, req, box, done = event
@@ -133,6 +139,10 @@ class SimNode:
                 raise RunEnded(pb.SIM_STATE_STOPPED)
             return
         if kind == "reset":
+            if running:
+                # End the current run first (its final status goes out), then take the reset.
+                self._pending_event = event
+                raise RunEnded(pb.SIM_STATE_STOPPED)
             try:
                 if req.mode not in (pb.TIMING_MODE_LOCKSTEP, pb.TIMING_MODE_REAL_TIME):
                     raise ValueError("mode must be LOCKSTEP or REAL_TIME")
@@ -149,8 +159,6 @@ class SimNode:
                 box["reply"] = pb.ResetReply(ok=False, error=str(e))
             finally:
                 done.set()
-            if running:
-                raise RunEnded(pb.SIM_STATE_STOPPED, "reset")
 
     def _publish_status(self, state: int, error: str = "") -> None:
         st = pb.SimStatus(

@@ -151,3 +151,19 @@ def test_real_time_keeps_running_on_the_last_valid_command_and_counts_rejections
     while not stack.statuses.empty():
         latest = stack.statuses.get()
     assert latest.header.tick > ticks_then, "the simulator kept running"
+
+
+def test_a_reset_during_a_run_ends_it_and_starts_the_new_one(stack):
+    assert stack.reset(pb.TIMING_MODE_REAL_TIME).ok
+    time.sleep(1.0)
+    assert stack.reset(pb.TIMING_MODE_REAL_TIME).ok
+    ended = stack.final_status()
+    assert ended.state == pb.SIM_STATE_STOPPED and ended.header.tick > 0
+    while not stack.sensors.empty():
+        stack.sensors.get()
+    time.sleep(0.3)
+    ticks = []
+    while not stack.sensors.empty():
+        ticks.append(stack.sensors.get().header.tick)
+    assert ticks, "the new run is running"
+    assert max(ticks) < ended.header.tick, "its ticks started again from 0"
