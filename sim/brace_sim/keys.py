@@ -17,6 +17,7 @@ class Keys:
     sim_status: str
     sim_reset: str
     sim_control: str
+    estimator_state: str
     joint_cmd: str
     cmd_push: str
     cmd_velocity: str
@@ -37,6 +38,7 @@ class Keys:
             sim_status=full["sim_status"],
             sim_reset=full["sim_reset"],
             sim_control=full["sim_control"],
+            estimator_state=full["estimator_state"],
             joint_cmd=full["joint_cmd"],
             cmd_push=full["cmd_push"],
             cmd_velocity=full["cmd_velocity"],

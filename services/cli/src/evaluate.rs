@@ -208,3 +208,67 @@ mod tests {
         assert_ne!(a.trajectory_sha256(), b.trajectory_sha256());
     }
 }
+
+/// Estimator accuracy against truth, matched by tick (either may arrive first).
+#[derive(Default)]
+pub struct EstimateErrors {
+    estimates: std::collections::HashMap<u64, [f64; 5]>,
+    truths: std::collections::HashMap<u64, [f64; 5]>,
+    sum_sq_velocity: f64,
+    sum_sq_tilt: f64,
+    pub samples: u64,
+}
+
+impl EstimateErrors {
+    /// `[vx, vy, vz, roll, pitch]` of the CoM velocity (world) and torso tilt.
+    pub fn estimate(&mut self, tick: u64, value: [f64; 5]) {
+        match self.truths.remove(&tick) {
+            Some(truth) => self.accumulate(&value, &truth),
+            None => {
+                self.estimates.insert(tick, value);
+            }
+        }
+    }
+
+    pub fn truth(&mut self, tick: u64, value: [f64; 5]) {
+        match self.estimates.remove(&tick) {
+            Some(est) => self.accumulate(&est, &value),
+            None => {
+                self.truths.insert(tick, value);
+            }
+        }
+    }
+
+    fn accumulate(&mut self, est: &[f64; 5], truth: &[f64; 5]) {
+        self.sum_sq_velocity += (0..3).map(|i| (est[i] - truth[i]).powi(2)).sum::<f64>();
+        // Per-axis RMS over roll and pitch.
+        self.sum_sq_tilt += ((est[3] - truth[3]).powi(2) + (est[4] - truth[4]).powi(2)) / 2.0;
+        self.samples += 1;
+    }
+
+    /// (CoM velocity RMSE as the norm of the error vector, m/s; roll/pitch RMS error, rad).
+    pub fn rmse(&self) -> Option<(f64, f64)> {
+        (self.samples > 0).then(|| {
+            let n = self.samples as f64;
+            ((self.sum_sq_velocity / n).sqrt(), (self.sum_sq_tilt / n).sqrt())
+        })
+    }
+}
+
+#[cfg(test)]
+mod estimate_tests {
+    use super::*;
+
+    #[test]
+    fn matches_by_tick_in_either_order() {
+        let mut e = EstimateErrors::default();
+        e.estimate(1, [0.1, 0.0, 0.0, 0.0, 0.0]);
+        e.truth(2, [0.0; 5]);
+        e.truth(1, [0.0; 5]);
+        e.estimate(2, [0.0, 0.1, 0.0, 0.02, 0.0]);
+        let (v, tilt) = e.rmse().unwrap();
+        assert_eq!(e.samples, 2);
+        assert!((v - 0.1).abs() < 1e-12);
+        assert!((tilt - (0.02f64.powi(2) / 2.0 / 2.0).sqrt()).abs() < 1e-12);
+    }
+}

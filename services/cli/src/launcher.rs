@@ -18,7 +18,12 @@ use tokio::task::JoinHandle;
 use zenoh::Session;
 
 /// Every service the CLI can host; `brace service NAME` runs one of them alone.
-pub const SERVICES: &[&str] = &["control"];
+pub const SERVICES: &[&str] = &["estimator", "control"];
+
+/// Everything a stack runs: the simulator and every service (their liveliness token names).
+pub fn stack_members() -> Vec<&'static str> {
+    std::iter::once("sim").chain(SERVICES.iter().copied()).collect()
+}
 
 /// The Python interpreter of the project's environment (BRACE_PYTHON overrides).
 pub fn python(root: &Path) -> PathBuf {
@@ -169,6 +174,7 @@ pub fn spawn_service(
     shutdown: watch::Receiver<bool>,
 ) -> JoinHandle<Result<()>> {
     match name {
+        "estimator" => tokio::spawn(brace_estimator::node::run(session, keys, model, shutdown)),
         "control" => {
             let controller = controller.to_string();
             tokio::spawn(brace_control::node::run(session, keys, model, config, controller, shutdown))

@@ -9,11 +9,11 @@ use anyhow::{Context, Result};
 use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
-use brace_core::msg::{self, GroundTruth, SimState, SimStatus};
+use brace_core::msg::{self, BaseState, GroundTruth, SimState, SimStatus};
 use brace_core::node::{Role, decode, open_session, wait_alive};
 use serde::Serialize;
 
-use crate::evaluate::{Evaluator, Failure};
+use crate::evaluate::{EstimateErrors, Evaluator, Failure};
 use crate::launcher::{self, Services, SimProcess};
 
 #[derive(Debug, Serialize)]
@@ -39,6 +39,10 @@ pub struct RunSummary {
     pub wz_rmse_rad_s: Option<f64>,
     pub hand_contact_s: f64,
     pub max_push_force_n: f64,
+    /// Estimator accuracy against truth over the run: CoM velocity error (vector norm) and the RMS of
+    /// the roll and pitch errors.
+    pub estimator_com_velocity_rmse_m_s: Option<f64>,
+    pub estimator_roll_pitch_rmse_rad: Option<f64>,
     pub rejected_commands: u64,
     pub rtt_p50_us: f64,
     pub rtt_p99_us: f64,
@@ -71,6 +75,11 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         .with(zenoh::handlers::FifoChannel::new(1 << 16))
         .await
         .map_err(|e| anyhow::anyhow!("subscribe truth: {e}"))?;
+    let estimate_sub = session
+        .declare_subscriber(keys.estimator_state.clone())
+        .with(zenoh::handlers::FifoChannel::new(1 << 16))
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe estimator state: {e}"))?;
     let status_sub = session
         .declare_subscriber(keys.sim_status.clone())
         .with(zenoh::handlers::FifoChannel::new(1024))
@@ -82,7 +91,7 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         Some(p) => Some(TruthCsv::create(p)?),
         None => None,
     };
-    let feeds = Feeds { truth: &truth_sub, status: &status_sub };
+    let feeds = Feeds { truth: &truth_sub, status: &status_sub, estimate: &estimate_sub };
     let result = drive(&session, &keys, &config, scenario, feeds, &mut services, csv.as_mut()).await;
     if let Some(c) = csv {
         c.finish()?;
@@ -101,6 +110,7 @@ type SampleSubscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHa
 struct Feeds<'a> {
     truth: &'a SampleSubscriber,
     status: &'a SampleSubscriber,
+    estimate: &'a SampleSubscriber,
 }
 
 async fn drive(
@@ -112,7 +122,9 @@ async fn drive(
     services: &mut Services,
     mut csv: Option<&mut TruthCsv>,
 ) -> Result<RunSummary> {
-    wait_alive(session, keys, &["sim", "control"], Duration::from_secs(60)).await.context("starting the stack")?;
+    wait_alive(session, keys, &launcher::stack_members(), Duration::from_secs(60))
+        .await
+        .context("starting the stack")?;
     if let Some(name) = services.failed() {
         anyhow::bail!("service {name} ended during start-up");
     }
@@ -125,8 +137,16 @@ async fn drive(
     let mut evaluator: Option<Evaluator> = None;
     let mut final_status: Option<SimStatus> = None;
     let mut stop_sent = false;
+    let mut estimate_errors = EstimateErrors::default();
     loop {
         tokio::select! {
+            s = feeds.estimate.recv_async() => {
+                let est: BaseState = decode(&s.map_err(|e| anyhow::anyhow!("estimate: {e}"))?)?;
+                let tick = est.header.map(|h| h.tick).unwrap_or(0);
+                let v = est.com_velocity_world_m_s.unwrap_or_default();
+                let rpy = est.rpy_rad.unwrap_or_default();
+                estimate_errors.estimate(tick, [v.x, v.y, v.z, rpy.x, rpy.y]);
+            }
             s = feeds.truth.recv_async() => {
                 let truth: GroundTruth = decode(&s.map_err(|e| anyhow::anyhow!("truth: {e}"))?)?;
                 let tick = truth.header.map(|h| h.tick).unwrap_or(0);
@@ -138,6 +158,10 @@ async fn drive(
                     continue;
                 }
                 ev.push(&truth);
+                let v = truth.com_velocity_world_m_s.unwrap_or_default();
+                let q = truth.base_orientation_world_wxyz.unwrap_or_default();
+                let (roll, pitch, _) = crate::evaluate::euler_zyx([q.w, q.x, q.y, q.z]);
+                estimate_errors.truth(tick, [v.x, v.y, v.z, roll, pitch]);
                 if let Some(c) = csv.as_deref_mut() {
                     c.write(&truth)?;
                 }
@@ -195,6 +219,8 @@ async fn drive(
         wz_rmse_rad_s: tracking.map(|t| t[2]),
         hand_contact_s: ev.hand_contact_s,
         max_push_force_n: ev.max_push_force_n,
+        estimator_com_velocity_rmse_m_s: estimate_errors.rmse().map(|e| e.0),
+        estimator_roll_pitch_rmse_rad: estimate_errors.rmse().map(|e| e.1),
         rejected_commands: status.rejected_commands,
         rtt_p50_us: rtt.p50_us,
         rtt_p99_us: rtt.p99_us,

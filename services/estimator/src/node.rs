@@ -1,0 +1,88 @@
+//! The estimator's Zenoh node: sim/sensors in, estimator/state out, in the subscriber's callback
+//! (tick k from tick k's sensors). A re-sent tick gets the same answer; a tick 0 after a later one is
+//! a new run and resets the filter.
+
+use std::sync::{Arc, Mutex};
+
+use anyhow::Result;
+use brace_core::RobotModel;
+use brace_core::keys::Keys;
+use brace_core::msg::{BaseState, SensorFrame};
+use brace_core::node::{decode, tick_publisher};
+use prost::Message;
+use tokio::sync::watch;
+use zenoh::{Session, Wait};
+
+use crate::Estimator;
+use crate::filter::FilterNoise;
+
+struct TickState {
+    core: Estimator,
+    out: BaseState,
+    last: Option<(u64, Vec<u8>)>,
+    rejected: u64,
+}
+
+pub async fn run(
+    session: Session,
+    keys: Keys,
+    model: Arc<RobotModel>,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<()> {
+    let core = Estimator::new(model, FilterNoise::default())?;
+    let publisher = Arc::new(tick_publisher(&session, &keys.estimator_state).await?);
+    let state = Arc::new(Mutex::new(TickState { core, out: BaseState::default(), last: None, rejected: 0 }));
+    let key = keys.sim_sensors.clone();
+    let cb_publisher = publisher.clone();
+    let subscriber = session
+        .declare_subscriber(keys.sim_sensors.clone())
+        .callback(move |sample| {
+            let Ok(mut s) = state.lock() else { return };
+            let frame: SensorFrame = match decode(&sample) {
+                Ok(f) => f,
+                Err(e) => {
+                    s.rejected += 1;
+                    tracing::warn!(key = %key, rejected = s.rejected, "rejected sensor frame: {e:#}");
+                    return;
+                }
+            };
+            let tick = frame.header.map(|h| h.tick).unwrap_or(0);
+            let bytes = match &s.last {
+                Some((last, bytes)) if *last == tick => bytes.clone(),
+                Some((last, _)) if tick < *last && tick != 0 => return,
+                _ => {
+                    if tick == 0 {
+                        s.core.reset();
+                    }
+                    let TickState { core, out, .. } = &mut *s;
+                    if let Err(e) = core.step(&frame, out) {
+                        s.rejected += 1;
+                        tracing::warn!(key = %key, tick, rejected = s.rejected, "rejected sensor frame: {e}");
+                        return;
+                    }
+                    let bytes = s.out.encode_to_vec();
+                    s.last = Some((tick, bytes.clone()));
+                    bytes
+                }
+            };
+            drop(s);
+            if let Err(e) = cb_publisher.put(bytes).wait() {
+                tracing::error!("publish estimator state: {e}");
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.sim_sensors))?;
+    let token = session
+        .liveliness()
+        .declare_token(keys.alive("estimator"))
+        .await
+        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
+    while !*shutdown.borrow() {
+        if shutdown.changed().await.is_err() {
+            break;
+        }
+    }
+    let _ = token.undeclare().await;
+    let _ = subscriber.undeclare().await;
+    Ok(())
+}
