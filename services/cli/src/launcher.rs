@@ -115,26 +115,19 @@ pub struct Services {
 }
 
 impl Services {
-    /// Starts every service on `session`; `controller` selects the joint-level controller.
+    /// Starts every service on `session` for `scenario` (its controller and command schedule).
     pub fn start(
         session: &Session,
         keys: &Keys,
         model: Arc<RobotModel>,
         config: &BraceConfig,
-        controller: &str,
+        scenario: &msg::Scenario,
     ) -> Self {
         let (tx, rx) = watch::channel(false);
         let mut tasks = Vec::new();
         for name in SERVICES {
-            let handle = spawn_service(
-                name,
-                session.clone(),
-                keys.clone(),
-                model.clone(),
-                config.clone(),
-                controller,
-                rx.clone(),
-            );
+            let handle =
+                spawn_service(name, session.clone(), keys.clone(), model.clone(), config.clone(), scenario, rx.clone());
             tasks.push((name.to_string(), handle));
         }
         Services { shutdown: tx, tasks }
@@ -170,14 +163,15 @@ pub fn spawn_service(
     keys: Keys,
     model: Arc<RobotModel>,
     config: BraceConfig,
-    controller: &str,
+    scenario: &msg::Scenario,
     shutdown: watch::Receiver<bool>,
 ) -> JoinHandle<Result<()>> {
     match name {
         "estimator" => tokio::spawn(brace_estimator::node::run(session, keys, model, shutdown)),
         "control" => {
-            let controller = controller.to_string();
-            tokio::spawn(brace_control::node::run(session, keys, model, config, controller, shutdown))
+            let controller = scenario.controller.clone();
+            let schedule = scenario.commands.clone();
+            tokio::spawn(brace_control::node::run(session, keys, model, config, controller, schedule, shutdown))
         }
         other => {
             let other = other.to_string();

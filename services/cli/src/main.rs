@@ -214,7 +214,8 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
             let keys = Keys::new(&config.robot_id)?;
             let session = open_session(&config.zenoh, Role::Member).await?;
             let (tx, rx) = tokio::sync::watch::channel(false);
-            let task = launcher::spawn_service(&name, session.clone(), keys, model, config, &controller, rx);
+            let scenario = brace_core::msg::Scenario { controller, ..Default::default() };
+            let task = launcher::spawn_service(&name, session.clone(), keys, model, config, &scenario, rx);
             tokio::select! {
                 r = task => r.context("service task")??,
                 _ = tokio::signal::ctrl_c() => { let _ = tx.send(true); }

@@ -85,7 +85,7 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         .with(zenoh::handlers::FifoChannel::new(1024))
         .await
         .map_err(|e| anyhow::anyhow!("subscribe status: {e}"))?;
-    let mut services = Services::start(&session, &keys, model, &config, &scenario.controller);
+    let mut services = Services::start(&session, &keys, model, &config, &scenario);
     let sim = SimProcess::spawn(&root, config_path.as_deref(), &robot_id, &config.zenoh.endpoint, quiet_sim)?;
     let mut csv = match &truth_csv {
         Some(p) => Some(TruthCsv::create(p)?),

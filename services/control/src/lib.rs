@@ -3,19 +3,23 @@
 //! kinematics: τ_ff = −Σ_b J_bᵀ m_b g − Σ_feet J_fᵀ F_f, where F_f is the share of the body weight
 //! that foot f carries (split by where the CoM lies between the feet, only over feet in contact).
 //!
-//! [`StandController`] is the pure core; [`node::run`] is the Zenoh wiring.
+//! Controllers: `stand` ([`StandController`]) and `hlip` ([`hlip::HlipController`], the paper's
+//! pure-HLIP walking baseline). Both read the estimator's [`BaseState`] (which carries the tick's joint
+//! state); [`node::run`] is the Zenoh wiring.
 
+pub mod hlip;
+pub mod ik;
 pub mod node;
 
 use std::sync::Arc;
 
 use brace_core::config::StandConfig;
-use brace_core::msg::{JointCommand, SensorFrame};
+use brace_core::msg::{BaseState, JointCommand};
 use brace_core::{Kinematics, RobotModel};
 use nalgebra::{DVector, Vector3};
 
 /// Names of the controllers this crate provides.
-pub const CONTROLLERS: &[&str] = &["stand"];
+pub const CONTROLLERS: &[&str] = &["stand", "hlip"];
 
 /// A foot carries load only above this measured normal force, N.
 const FOOT_CONTACT_THRESHOLD_N: f64 = 5.0;
@@ -36,11 +40,7 @@ pub struct StandController {
     kp: Vec<f64>,
     kd: Vec<f64>,
     gravity_compensation: bool,
-    left_foot_site: usize,
-    right_foot_site: usize,
-    /// Joint indices of each leg (all joints between the torso and that foot).
-    left_leg: Vec<usize>,
-    right_leg: Vec<usize>,
+    legs: [ik::Leg; 2],
     qpos: Vec<f64>,
 }
 
@@ -61,43 +61,29 @@ impl StandController {
             kp.push(kps[slot]);
             kd.push(kds[slot]);
         }
-        let left_foot_site = model.site_index("left_foot")?;
-        let right_foot_site = model.site_index("right_foot")?;
-        let leg = |site: usize| -> Vec<usize> {
-            let body = model.sites[site].body;
-            (0..model.joints.len()).filter(|&j| model.is_ancestor_or_self(model.joints[j].body, body)).collect()
-        };
-        let left_leg = leg(left_foot_site);
-        let right_leg = leg(right_foot_site);
+        let legs = [ik::Leg::new(&model, "left_foot")?, ik::Leg::new(&model, "right_foot")?];
         let qpos = key.qpos.clone();
-        Ok(StandController {
-            model,
-            nominal_q_rad,
-            kp,
-            kd,
-            gravity_compensation: cfg.gravity_compensation,
-            left_foot_site,
-            right_foot_site,
-            left_leg,
-            right_leg,
-            qpos,
-        })
+        Ok(StandController { model, nominal_q_rad, kp, kd, gravity_compensation: cfg.gravity_compensation, legs, qpos })
     }
 
-    /// Computes the joint command for one sensor frame, writing into `out` (same tick).
-    pub fn step(&mut self, sensors: &SensorFrame, out: &mut JointCommand) -> Result<(), ControlError> {
+    /// The per-joint PD gains of this controller (also used by `hlip`).
+    pub fn gains(&self) -> (Vec<f64>, Vec<f64>) {
+        (self.kp.clone(), self.kd.clone())
+    }
+
+    /// Computes the joint command for one estimator state, writing into `out` (same tick).
+    pub fn step(&mut self, state: &BaseState, out: &mut JointCommand) -> Result<(), ControlError> {
         let n = self.model.joints.len();
-        let joints = sensors.joints.as_ref().ok_or(ControlError::Missing("joints"))?;
-        let imu = sensors.imu.as_ref().ok_or(ControlError::Missing("imu"))?;
+        let joints = state.joints.as_ref().ok_or(ControlError::Missing("joints"))?;
         check_len("joints.position_rad", &joints.position_rad, n)?;
         check_len("joints.velocity_rad_s", &joints.velocity_rad_s, n)?;
-        let quat = imu.orientation_world_wxyz.ok_or(ControlError::Missing("imu.orientation_world_wxyz"))?;
+        let quat = state.orientation_world_wxyz.ok_or(ControlError::Missing("orientation_world_wxyz"))?;
         let q = [quat.w, quat.x, quat.y, quat.z];
         if !q.iter().all(|v| v.is_finite()) || q.iter().map(|v| v * v).sum::<f64>() < 1e-6 {
-            return Err(ControlError::NotFinite { field: "imu.orientation_world_wxyz" });
+            return Err(ControlError::NotFinite { field: "orientation_world_wxyz" });
         }
 
-        out.header = sensors.header;
+        out.header = state.header;
         out.controller = "stand".into();
         out.q_des_rad.clear();
         out.q_des_rad.extend_from_slice(&self.nominal_q_rad);
@@ -119,18 +105,12 @@ impl StandController {
         }
         let model = &*self.model;
         let kin = Kinematics::new(model, &self.qpos);
-        let gravity = model.gravity_m_s2;
-        let mut tau = DVector::<f64>::zeros(model.nv());
-        for (b, body) in model.bodies.iter().enumerate().skip(1) {
-            let jac = kin.point_jacobian(model, b, &kin.body_com_world_m[b]);
-            tau -= jac.jacp.transpose() * (gravity * body.mass_kg);
-        }
-        let contacts = sensors.contacts.unwrap_or_default();
+        let contacts = state.contacts.unwrap_or_default();
         let left_loaded = contacts.left_foot_normal_force_n > FOOT_CONTACT_THRESHOLD_N;
         let right_loaded = contacts.right_foot_normal_force_n > FOOT_CONTACT_THRESHOLD_N;
         let com = kin.com_world_m(model);
-        let pl = kin.site_pos_world_m(model, self.left_foot_site);
-        let pr = kin.site_pos_world_m(model, self.right_foot_site);
+        let pl = kin.site_pos_world_m(model, self.legs[0].site);
+        let pr = kin.site_pos_world_m(model, self.legs[1].site);
         let share_left = match (left_loaded, right_loaded) {
             (true, true) => {
                 let lateral = pl - pr;
@@ -141,24 +121,49 @@ impl StandController {
             (false, true) => 0.0,
             (false, false) => 0.5,
         };
-        let weight = -gravity * model.total_mass_kg();
-        for (site, share, leg) in [
-            (self.left_foot_site, share_left, &self.left_leg),
-            (self.right_foot_site, 1.0 - share_left, &self.right_leg),
-        ] {
-            let force: Vector3<f64> = weight * share;
-            let jac = kin.site_jacobian(model, site);
-            let t = jac.jacp.transpose() * force;
-            for &j in leg {
-                let dof = model.joints[j].dof_index;
-                tau[dof] -= t[dof];
-            }
-        }
-        for (j, joint) in model.joints.iter().enumerate() {
-            let limit = joint.torque_limit_nm;
-            out.tau_ff_nm[j] = tau[joint.dof_index].clamp(-limit, limit);
-        }
+        gravity_feedforward(
+            model,
+            &kin,
+            [&self.legs[0], &self.legs[1]],
+            [share_left, 1.0 - share_left],
+            &mut out.tau_ff_nm,
+        );
         Ok(())
+    }
+}
+
+/// Gravity feed-forward into `tau_ff` (one entry per joint), clipped to the torque limits:
+/// τ = −Σ_b J_bᵀ m_b g − Σ_feet J_fᵀ (share_f · m g_up), where share_f is the fraction of the body
+/// weight foot f carries. `kin` must hold the measured joints and the torso's orientation.
+pub fn gravity_feedforward(
+    model: &RobotModel,
+    kin: &Kinematics,
+    legs: [&ik::Leg; 2],
+    shares: [f64; 2],
+    tau_ff: &mut [f64],
+) {
+    let gravity = model.gravity_m_s2;
+    let mut tau = DVector::<f64>::zeros(model.nv());
+    for (b, body) in model.bodies.iter().enumerate().skip(1) {
+        let jac = kin.point_jacobian(model, b, &kin.body_com_world_m[b]);
+        tau -= jac.jacp.transpose() * (gravity * body.mass_kg);
+    }
+    let weight = -gravity * model.total_mass_kg();
+    for (leg, share) in legs.into_iter().zip(shares) {
+        if share == 0.0 {
+            continue;
+        }
+        let force: Vector3<f64> = weight * share;
+        let jac = kin.site_jacobian(model, leg.site);
+        let t = jac.jacp.transpose() * force;
+        for &j in &leg.joints {
+            let dof = model.joints[j].dof_index;
+            tau[dof] -= t[dof];
+        }
+    }
+    for (j, joint) in model.joints.iter().enumerate() {
+        let limit = joint.torque_limit_nm;
+        tau_ff[j] = tau[joint.dof_index].clamp(-limit, limit);
     }
 }
 
@@ -179,7 +184,7 @@ fn joint_slot(name: &str) -> Option<usize> {
     SLOTS.iter().find(|(suffix, _)| name.ends_with(suffix)).map(|&(_, s)| s)
 }
 
-fn check_len(field: &'static str, v: &[f64], expected: usize) -> Result<(), ControlError> {
+pub(crate) fn check_len(field: &'static str, v: &[f64], expected: usize) -> Result<(), ControlError> {
     if v.len() != expected {
         return Err(ControlError::WrongLength { field, expected, got: v.len() });
     }
@@ -192,7 +197,7 @@ fn check_len(field: &'static str, v: &[f64], expected: usize) -> Result<(), Cont
 #[cfg(test)]
 mod tests {
     use super::*;
-    use brace_core::msg::{ContactSensors, Imu, JointState, Quat};
+    use brace_core::msg::{ContactSensors, JointState, Quat};
 
     fn model() -> Arc<RobotModel> {
         Arc::new(RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap())
@@ -216,6 +221,7 @@ mod tests {
                 right_foot_normal_force_n: 98.0,
                 ..Default::default()
             }),
+            ..Default::default()
         }
     }
 
@@ -247,7 +253,7 @@ mod tests {
         f.joints.as_mut().unwrap().velocity_rad_s[2] = f64::NAN;
         assert!(matches!(c.step(&f, &mut out), Err(ControlError::NotFinite { .. })));
         let mut f = frame(&m);
-        f.imu = None;
-        assert_eq!(c.step(&f, &mut out), Err(ControlError::Missing("imu")));
+        f.orientation_world_wxyz = None;
+        assert_eq!(c.step(&f, &mut out), Err(ControlError::Missing("orientation_world_wxyz")));
     }
 }

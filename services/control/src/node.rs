@@ -1,8 +1,11 @@
-//! The control service's Zenoh node: sim/sensors in, control/joint_cmd out, one answer per tick
-//! (lockstep answers tick k from tick k's sensors). The answer is computed and published inside the
-//! subscriber's callback: no queue and no task hop on the control path, which halves the round trip.
-//! A tick seen again (the simulator re-sends while waiting) gets the same answer again; an older tick
-//! is ignored; a bad frame gets no answer (in lockstep the simulator then reports the silence).
+//! The control service's Zenoh node: estimator/state in, control/joint_cmd out, one answer per tick
+//! (lockstep answers tick k from tick k's estimate). The answer is computed and published inside the
+//! subscriber's callback: no queue and no task hop on the control path. A tick seen again (the
+//! simulator re-sends while waiting) gets the same answer again; an older tick is ignored; a bad
+//! state gets no answer (in lockstep the simulator then reports the silence).
+//!
+//! Velocity commands: the scenario's schedule (evaluated at each tick's simulated time, so lockstep
+//! runs stay deterministic), replaced by the newest valid message on cmd/velocity once one arrives.
 
 use std::sync::{Arc, Mutex};
 
@@ -10,36 +13,75 @@ use anyhow::Result;
 use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
-use brace_core::msg::{JointCommand, SensorFrame};
+use brace_core::msg::{BaseState, JointCommand, ScheduledVelocity, VelocityCommand};
 use brace_core::node::{decode, tick_publisher};
 use prost::Message;
 use tokio::sync::watch;
-use zenoh::pubsub::Publisher;
-use zenoh::sample::Sample;
 use zenoh::{Session, Wait};
 
 use crate::StandController;
+use crate::hlip::{HlipController, HlipParams, Velocity};
 
-/// What the callback owns between ticks.
+enum Controller {
+    Stand(StandController),
+    Hlip(Box<HlipController>),
+}
+
+/// The command in force: the schedule until a live command arrives.
+pub struct CommandSource {
+    schedule: Vec<ScheduledVelocity>,
+    live: Option<Velocity>,
+    pub rejected: u64,
+}
+
+impl CommandSource {
+    pub fn new(schedule: Vec<ScheduledVelocity>) -> Self {
+        CommandSource { schedule, live: None, rejected: 0 }
+    }
+
+    pub fn at(&self, t_s: f64) -> Velocity {
+        if let Some(v) = self.live {
+            return v;
+        }
+        let mut c = [0.0; 3];
+        for s in &self.schedule {
+            if s.t_s <= t_s + 1e-12 {
+                let v = s.command.unwrap_or_default();
+                c = [v.vx_m_s, v.vy_m_s, v.wz_rad_s];
+            }
+        }
+        c
+    }
+
+    /// Takes a live command if it is finite and within the scenario limits; else counts it.
+    pub fn offer(&mut self, cmd: &VelocityCommand) -> Result<(), String> {
+        use brace_core::scenario::limits::*;
+        for (name, v, lim) in [
+            ("vx_m_s", cmd.vx_m_s, MAX_ABS_VX_M_S),
+            ("vy_m_s", cmd.vy_m_s, MAX_ABS_VY_M_S),
+            ("wz_rad_s", cmd.wz_rad_s, MAX_ABS_WZ_RAD_S),
+        ] {
+            if !(v.is_finite() && v.abs() <= lim) {
+                self.rejected += 1;
+                return Err(format!("{name} = {v} is outside [-{lim}, {lim}]"));
+            }
+        }
+        self.live = Some([cmd.vx_m_s, cmd.vy_m_s, cmd.wz_rad_s]);
+        Ok(())
+    }
+}
+
 struct TickState {
-    core: StandController,
+    controller: Controller,
+    commands: Arc<Mutex<CommandSource>>,
     out: JointCommand,
     last: Option<(u64, Vec<u8>)>,
     rejected: u64,
 }
 
 impl TickState {
-    /// Handles one sensor frame; returns the payload to publish, if any.
-    fn on_sample(&mut self, sample: &Sample, key: &str) -> Option<Vec<u8>> {
-        let frame: SensorFrame = match decode(sample) {
-            Ok(f) => f,
-            Err(e) => {
-                self.rejected += 1;
-                tracing::warn!(key, rejected = self.rejected, "rejected sensor frame: {e:#}");
-                return None;
-            }
-        };
-        let tick = frame.header.map(|h| h.tick).unwrap_or(0);
+    fn on_state(&mut self, state: &BaseState, key: &str) -> Option<Vec<u8>> {
+        let tick = state.header.map(|h| h.tick).unwrap_or(0);
         if let Some((last_tick, bytes)) = &self.last {
             if tick == *last_tick {
                 return Some(bytes.clone());
@@ -48,9 +90,20 @@ impl TickState {
                 return None;
             }
         }
-        if let Err(e) = self.core.step(&frame, &mut self.out) {
+        let t = state.header.map(|h| h.sim_time_s).unwrap_or(0.0);
+        let command = self.commands.lock().map(|c| c.at(t)).unwrap_or([0.0; 3]);
+        let result = match &mut self.controller {
+            Controller::Stand(c) => c.step(state, &mut self.out),
+            Controller::Hlip(c) => {
+                if tick == 0 {
+                    c.reset();
+                }
+                c.step(state, command, &mut self.out)
+            }
+        };
+        if let Err(e) = result {
             self.rejected += 1;
-            tracing::warn!(key, tick, rejected = self.rejected, "rejected sensor frame: {e}");
+            tracing::warn!(key, tick, rejected = self.rejected, "rejected estimator state: {e}");
             return None;
         }
         let bytes = self.out.encode_to_vec();
@@ -66,20 +119,40 @@ pub async fn run(
     model: Arc<RobotModel>,
     config: BraceConfig,
     controller: String,
+    schedule: Vec<ScheduledVelocity>,
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
-    if !crate::CONTROLLERS.contains(&controller.as_str()) {
-        anyhow::bail!("unknown controller {controller:?}; known controllers: {}", crate::CONTROLLERS.join(", "));
-    }
-    let core = StandController::new(model, &config.control.stand)?;
-    let publisher: Arc<Publisher<'static>> = Arc::new(tick_publisher(&session, &keys.joint_cmd).await?);
-    let state = Arc::new(Mutex::new(TickState { core, out: JointCommand::default(), last: None, rejected: 0 }));
-    let sensors_key = keys.sim_sensors.clone();
+    let stand = StandController::new(model.clone(), &config.control.stand)?;
+    let controller = match controller.as_str() {
+        "stand" => Controller::Stand(stand),
+        "hlip" => {
+            let (kp, kd) = stand.gains();
+            Controller::Hlip(Box::new(HlipController::new(model, kp, kd, HlipParams::default())?))
+        }
+        other => anyhow::bail!("unknown controller {other:?}; known controllers: {}", crate::CONTROLLERS.join(", ")),
+    };
+    let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
+    let publisher = Arc::new(tick_publisher(&session, &keys.joint_cmd).await?);
+    let state = Arc::new(Mutex::new(TickState {
+        controller,
+        commands: commands.clone(),
+        out: JointCommand::default(),
+        last: None,
+        rejected: 0,
+    }));
+    let state_key = keys.estimator_state.clone();
     let cb_publisher = publisher.clone();
     let subscriber = session
-        .declare_subscriber(keys.sim_sensors.clone())
+        .declare_subscriber(keys.estimator_state.clone())
         .callback(move |sample| {
-            let Some(bytes) = state.lock().map(|mut s| s.on_sample(&sample, &sensors_key)).unwrap_or(None) else {
+            let estimate: BaseState = match decode(&sample) {
+                Ok(s) => s,
+                Err(e) => {
+                    tracing::warn!(key = %state_key, "rejected estimator state: {e:#}");
+                    return;
+                }
+            };
+            let Some(bytes) = state.lock().map(|mut s| s.on_state(&estimate, &state_key)).unwrap_or(None) else {
                 return;
             };
             if let Err(e) = cb_publisher.put(bytes).wait() {
@@ -87,7 +160,20 @@ pub async fn run(
             }
         })
         .await
-        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.sim_sensors))?;
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.estimator_state))?;
+    let velocity_key = keys.cmd_velocity.clone();
+    let velocity_sub = session
+        .declare_subscriber(keys.cmd_velocity.clone())
+        .callback(move |sample| {
+            let result = decode::<VelocityCommand>(&sample)
+                .map_err(|e| format!("{e:#}"))
+                .and_then(|cmd| commands.lock().map_err(|e| e.to_string())?.offer(&cmd));
+            if let Err(e) = result {
+                tracing::warn!(key = %velocity_key, "rejected velocity command: {e}");
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.cmd_velocity))?;
     let token = session
         .liveliness()
         .declare_token(keys.alive("control"))
@@ -99,6 +185,29 @@ pub async fn run(
         }
     }
     let _ = token.undeclare().await;
+    let _ = velocity_sub.undeclare().await;
     let _ = subscriber.undeclare().await;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedule_then_live_commands_and_bad_ones_are_refused() {
+        let schedule = vec![
+            ScheduledVelocity { t_s: 0.0, command: Some(VelocityCommand { vx_m_s: 0.1, ..Default::default() }) },
+            ScheduledVelocity { t_s: 2.0, command: Some(VelocityCommand { vx_m_s: 0.3, ..Default::default() }) },
+        ];
+        let mut c = CommandSource::new(schedule);
+        assert_eq!(c.at(1.0)[0], 0.1);
+        assert_eq!(c.at(2.5)[0], 0.3);
+        assert!(c.offer(&VelocityCommand { vx_m_s: f64::NAN, ..Default::default() }).is_err());
+        assert!(c.offer(&VelocityCommand { vy_m_s: 3.0, ..Default::default() }).is_err());
+        assert_eq!(c.rejected, 2);
+        assert_eq!(c.at(2.5)[0], 0.3, "the last valid command stays in force");
+        c.offer(&VelocityCommand { vx_m_s: 0.2, wz_rad_s: 0.1, ..Default::default() }).unwrap();
+        assert_eq!(c.at(0.0), [0.2, 0.0, 0.1]);
+    }
 }

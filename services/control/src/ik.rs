@@ -1,0 +1,94 @@
+//! Leg inverse kinematics by damped least squares on the MJCF kinematics.
+//!
+//! Task (5 equations for the 5 leg joints): the foot site's position and the direction of the foot's
+//! x axis (its pitch and yaw; a line foot has no roll to control). Each iteration solves
+//! Δq = (JᵀJ + μ² 1)⁻¹ Jᵀ e with e = [p* − p; a × a*] and J the site Jacobian's leg columns.
+
+use brace_core::{Kinematics, RobotModel};
+use nalgebra::{SMatrix, SVector, Vector3};
+
+/// Joint indices (into `model.joints`) of one leg, hip yaw first, and its foot site.
+#[derive(Debug, Clone)]
+pub struct Leg {
+    pub joints: Vec<usize>,
+    pub site: usize,
+}
+
+impl Leg {
+    pub fn new(model: &RobotModel, site_name: &str) -> anyhow::Result<Self> {
+        let site = model.site_index(site_name)?;
+        let body = model.sites[site].body;
+        let joints: Vec<usize> =
+            (0..model.joints.len()).filter(|&j| model.is_ancestor_or_self(model.joints[j].body, body)).collect();
+        if joints.len() != 5 {
+            anyhow::bail!("leg of {site_name} has {} joints, the IK expects 5", joints.len());
+        }
+        Ok(Leg { joints, site })
+    }
+}
+
+/// Solves the leg's joints in `qpos` (whose base pose is the one the target refers to) so that the
+/// foot site reaches `target_world_m` with its x axis along `x_axis_world`. Returns the remaining
+/// position error, m.
+pub fn solve_leg(
+    model: &RobotModel,
+    qpos: &mut [f64],
+    leg: &Leg,
+    target_world_m: &Vector3<f64>,
+    x_axis_world: &Vector3<f64>,
+    iterations: usize,
+) -> f64 {
+    const DAMPING: f64 = 1e-3;
+    let mut error = f64::INFINITY;
+    let axis_des = x_axis_world.normalize();
+    for _ in 0..iterations {
+        let kin = Kinematics::new(model, qpos);
+        let site = &model.sites[leg.site];
+        let p = kin.site_pos_world_m(model, leg.site);
+        let a = kin.body_rot_world[site.body].column(0).into_owned();
+        let e_p = target_world_m - p;
+        error = e_p.norm();
+        let e_r = a.cross(&axis_des);
+        let jac = kin.site_jacobian(model, leg.site);
+        let mut j = SMatrix::<f64, 6, 5>::zeros();
+        for (c, &ji) in leg.joints.iter().enumerate() {
+            let dof = model.joints[ji].dof_index;
+            for r in 0..3 {
+                j[(r, c)] = jac.jacp[(r, dof)];
+                j[(3 + r, c)] = jac.jacr[(r, dof)];
+            }
+        }
+        let e = SVector::<f64, 6>::new(e_p.x, e_p.y, e_p.z, e_r.x, e_r.y, e_r.z);
+        let jtj = j.transpose() * j + SMatrix::<f64, 5, 5>::identity() * (DAMPING * DAMPING);
+        let Some(dq) = jtj.cholesky().map(|c| c.solve(&(j.transpose() * e))) else { break };
+        for (c, &ji) in leg.joints.iter().enumerate() {
+            let joint = &model.joints[ji];
+            let q = &mut qpos[joint.qpos_index];
+            *q = (*q + dq[c]).clamp(joint.range_rad[0], joint.range_rad[1]);
+        }
+        if error < 1e-6 && e_r.norm() < 1e-6 {
+            break;
+        }
+    }
+    error
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reaches_a_reachable_target_from_the_nominal_pose() {
+        let model = RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap();
+        let leg = Leg::new(&model, "left_foot").unwrap();
+        let mut q = model.keyframe("nominal").unwrap().qpos.clone();
+        let kin = Kinematics::new(&model, &q);
+        let start = kin.site_pos_world_m(&model, leg.site);
+        let target = start + Vector3::new(0.12, 0.04, 0.06);
+        let err = solve_leg(&model, &mut q, &leg, &target, &Vector3::x(), 20);
+        assert!(err < 1e-5, "residual {err}");
+        let kin = Kinematics::new(&model, &q);
+        let a = kin.body_rot_world[model.sites[leg.site].body].column(0).into_owned();
+        assert!((a - Vector3::x()).norm() < 1e-4, "foot stays flat and straight: {a:?}");
+    }
+}
