@@ -28,6 +28,8 @@ pub struct HlipParams {
     pub max_step_forward_m: f64,
     pub max_step_lateral_m: f64,
     pub min_step_lateral_m: f64,
+    /// The command the gait follows changes at most this fast: m/s² for vx and vy, rad/s² for wz.
+    pub max_accel: [f64; 3],
 }
 
 impl Default for HlipParams {
@@ -40,6 +42,7 @@ impl Default for HlipParams {
             max_step_forward_m: 0.5,
             max_step_lateral_m: 0.4,
             min_step_lateral_m: 0.12,
+            max_accel: [0.4, 0.4, 1.0],
         }
     }
 }
@@ -62,6 +65,8 @@ pub struct HlipController {
     heading_rad: f64,
     last_time_s: Option<f64>,
     pub fast_steps: bool,
+    /// The rate-limited command the gait follows.
+    pub command_followed: Velocity,
     qpos: Vec<f64>,
     /// Last step lengths (heading frame), for the plan.
     pub last_step_m: [f64; 2],
@@ -93,6 +98,7 @@ impl HlipController {
             heading_rad: 0.0,
             last_time_s: None,
             fast_steps: false,
+            command_followed: [0.0; 3],
             qpos,
             last_step_m: [0.0; 2],
         })
@@ -100,6 +106,7 @@ impl HlipController {
 
     pub fn reset(&mut self) {
         self.last_time_s = None;
+        self.command_followed = [0.0; 3];
         self.stance = 1;
         self.step_start_s = 0.0;
     }
@@ -134,6 +141,10 @@ impl HlipController {
             Some(last) => (t - last).max(0.0),
         };
         self.last_time_s = Some(t);
+        for ((followed, wanted), accel) in self.command_followed.iter_mut().zip(command).zip(self.params.max_accel) {
+            *followed += (wanted - *followed).clamp(-accel * dt, accel * dt);
+        }
+        let command = self.command_followed;
         self.heading_rad += command[2] * dt;
 
         // Gait clock: switch stance at the end of each single-support phase.
