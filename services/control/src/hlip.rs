@@ -28,6 +28,9 @@ pub struct HlipParams {
     pub max_step_forward_m: f64,
     pub max_step_lateral_m: f64,
     pub min_step_lateral_m: f64,
+    /// Torso damping through the stance hip (roll, pitch), N m s/rad: τ_hip += D ω_torso (the hip's
+    /// reaction on the torso opposes its rotation).
+    pub torso_damping: [f64; 2],
     /// The command the gait follows changes at most this fast: m/s² for vx and vy, rad/s² for wz.
     pub max_accel: [f64; 3],
 }
@@ -43,6 +46,7 @@ impl Default for HlipParams {
             max_step_lateral_m: 0.4,
             min_step_lateral_m: 0.12,
             max_accel: [0.4, 0.4, 1.0],
+            torso_damping: [25.0, 25.0],
         }
     }
 }
@@ -254,6 +258,18 @@ impl HlipController {
         loads[self.stance] = 1.0;
         let legs = [&self.legs[0], &self.legs[1]];
         gravity_feedforward(model, &kin_measured, legs, loads, &mut out.tau_ff_nm);
+        if let Some(w) = state.angular_velocity_world_rad_s {
+            let w_heading = heading.inverse() * w.to_vector();
+            let stance_joints = &self.legs[self.stance].joints;
+            // Leg joints are hip yaw, hip roll, hip pitch, knee, ankle.
+            for (slot, (rate, gain)) in
+                [(1, (w_heading.x, self.params.torso_damping[0])), (2, (w_heading.y, self.params.torso_damping[1]))]
+            {
+                let j = stance_joints[slot];
+                let limit = model.joints[j].torque_limit_nm;
+                out.tau_ff_nm[j] = (out.tau_ff_nm[j] + gain * rate).clamp(-limit, limit);
+            }
+        }
         Ok(())
     }
 
