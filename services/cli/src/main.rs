@@ -4,6 +4,7 @@ mod evaluate;
 mod kinematics_cmd;
 mod launcher;
 mod runner;
+mod sweep;
 mod up;
 
 use std::path::PathBuf;
@@ -42,6 +43,25 @@ enum Cmd {
     },
     /// One lockstep run of a scenario, evaluated from ground truth.
     Run(RunArgs),
+    /// Many lockstep trials (a push grid) in parallel private stacks: trials.csv, summary.json, figures.
+    Sweep {
+        /// paper (1440 trials) | in-place (384) | smoke (12).
+        #[arg(long)]
+        grid: String,
+        #[arg(long, default_value = "hlip")]
+        controller: String,
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+        /// Output directory (a rerun with the same one resumes).
+        #[arg(long)]
+        out: PathBuf,
+        /// Run only the first N trials of the grid.
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Skip the figures.
+        #[arg(long)]
+        no_plots: bool,
+    },
     /// The robot model read from the MJCF.
     Model {
         #[arg(long)]
@@ -221,6 +241,32 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 _ = tokio::signal::ctrl_c() => { let _ = tx.send(true); }
             }
             let _ = session.close().await;
+        }
+        Cmd::Sweep { grid, controller, jobs, out, limit, no_plots } => {
+            check_controller(&controller)?;
+            let summary = sweep::sweep(sweep::SweepOptions {
+                root: root.clone(),
+                config,
+                config_path,
+                grid,
+                controller,
+                jobs,
+                out: out.clone(),
+                limit,
+            })
+            .await?;
+            if !no_plots {
+                let status = std::process::Command::new(launcher::python(&root))
+                    .args(["-m", "brace_sim.sweep_plots"])
+                    .arg(&out)
+                    .env("PYTHONPATH", root.join("sim"))
+                    .status()
+                    .context("run the plotting script")?;
+                if !status.success() {
+                    anyhow::bail!("plotting the sweep failed ({status})");
+                }
+            }
+            println!("{}", serde_json::to_string(&summary)?);
         }
         Cmd::Up { port, scenario, controller } => {
             up::up(root, config, config_path, port, &scenario, controller).await?;

@@ -282,6 +282,37 @@ pub fn load(root: &Path, name_or_path: &str) -> Result<(msg::Scenario, PathBuf),
     Ok((parse(&text, &file, &stem)?, path))
 }
 
+/// Writes a scenario in the file format (the inverse of [`parse`]; floats in Rust's shortest
+/// round-trip form, so parsing the text gives the same values).
+pub fn to_toml(s: &msg::Scenario) -> String {
+    use std::fmt::Write;
+    let f = |x: f64| format!("{x:?}");
+    let mut out = String::new();
+    let _ = writeln!(out, "name = {:?}", s.name);
+    let _ = writeln!(out, "duration = {}", f(s.duration_s));
+    let _ = writeln!(out, "controller = {:?}", s.controller);
+    let _ = writeln!(out, "seed = {}", s.seed);
+    for w in &s.walls {
+        let side = if w.side == msg::WallSide::Left as i32 { "left" } else { "right" };
+        let _ = writeln!(out, "\n[[walls]]\nside = {side:?}\ndistance = {}", f(w.distance_m));
+        let _ = writeln!(out, "yaw_deg = {}\ntilt_deg = {}", f(w.yaw_deg), f(w.tilt_deg));
+        let _ = writeln!(out, "length = {}\nheight = {}", f(w.length_m), f(w.height_m));
+    }
+    for c in &s.commands {
+        let v = c.command.unwrap_or_default();
+        let _ = writeln!(out, "\n[[commands]]\nt = {}", f(c.t_s));
+        let _ = writeln!(out, "vx = {}\nvy = {}\nwz = {}", f(v.vx_m_s), f(v.vy_m_s), f(v.wz_rad_s));
+    }
+    for p in &s.pushes {
+        let push = p.push.clone().unwrap_or_default();
+        let force = push.force_world_n.unwrap_or_default();
+        let _ = writeln!(out, "\n[[pushes]]\nt = {}", f(p.t_s));
+        let _ = writeln!(out, "force = [{}, {}, {}]", f(force.x), f(force.y), f(force.z));
+        let _ = writeln!(out, "height = {}\nduration = {}", f(push.height_above_com_m), f(push.duration_s));
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -345,6 +376,14 @@ duration = 0.2
         let bad = EXAMPLE.replace("force = [-20.0, 30.0, 0.0]", "force = [1.0, 2.0]");
         let e = parse(&bad, "f.toml", "x").unwrap_err().to_string();
         assert!(e.contains("line 20") && e.contains("pushes[0].force"), "{e}");
+    }
+
+    #[test]
+    fn written_scenarios_parse_back_to_the_same_values() {
+        let s = parse(EXAMPLE, "example.toml", "x").unwrap();
+        let again = parse(&to_toml(&s), "again.toml", "y").unwrap();
+        // Push ids are positional ("scenario-<i>") in both.
+        assert_eq!(s, again);
     }
 
     #[test]

@@ -1,0 +1,444 @@
+//! `brace sweep`: many lockstep trials, each on its own private stack (own loopback port and robot id,
+//! so parallel stacks never hear each other), written to DIR/trials.csv as they finish (a restarted
+//! sweep skips the trials already there), summarised in DIR/summary.json, plotted by
+//! `python -m brace_sim.sweep_plots DIR`. A failing trial never stops the sweep.
+//!
+//! Grids:
+//! - `paper`: the paper's 1440 trials (REFERENCE.md §1): force 30..100 N step 10, both sides, height
+//!   0.1..0.5 m above the CoM, vx 0..0.5 m/s, push at 2.0 / 2.5 / 3.0 s for 0.2 s, in the default
+//!   corridor (walls at y = ±0.5 m). A push "from the left" pushes toward −y.
+//! - `in-place`: stepping in place, no walls, pushes at CoM height in 8 directions, 5..80 N step 5,
+//!   at three phases of the gait (push at 2.0 s + 0, 1/3, 2/3 of a step), 0.2 s.
+//! - `smoke`: 12 trials spread over the paper grid, for CI.
+//!
+//! Every trial runs 6 s unless it fails first (at least 2.8 s after its push ends).
+
+use std::collections::HashSet;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use brace_core::config::BraceConfig;
+use brace_core::msg;
+use serde::Serialize;
+use tokio::sync::Semaphore;
+
+use crate::runner::{self, RunOptions};
+
+pub const TRIAL_DURATION_S: f64 = 6.0;
+pub const PUSH_DURATION_S: f64 = 0.2;
+pub const GRIDS: &[&str] = &["paper", "in-place", "smoke"];
+/// Step period of the default gait, s (the in-place grid's phases are fractions of it).
+const STEP_PERIOD_S: f64 = 1.0 / 3.0;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Trial {
+    pub id: String,
+    pub force_n: f64,
+    /// "left" | "right" for the paper grid (the side the push comes from), "" otherwise.
+    pub side: String,
+    /// Push direction in the world frame, degrees (0 = +x, 90 = +y).
+    pub direction_deg: f64,
+    pub height_m: f64,
+    pub vx_m_s: f64,
+    pub push_t_s: f64,
+    /// In-place grid: 0, 1, 2 for the push at 0, 1/3, 2/3 of a step; paper grid: index of push_t_s.
+    pub phase: u32,
+    pub walls: bool,
+}
+
+impl Trial {
+    pub fn scenario(&self, controller: &str) -> msg::Scenario {
+        let rad = self.direction_deg.to_radians();
+        let force = [self.force_n * rad.cos(), self.force_n * rad.sin(), 0.0];
+        let walls = if self.walls {
+            [msg::WallSide::Left, msg::WallSide::Right]
+                .into_iter()
+                .map(|side| msg::Wall {
+                    side: side as i32,
+                    distance_m: brace_core::scenario::DEFAULT_WALL_DISTANCE_M,
+                    yaw_deg: 0.0,
+                    tilt_deg: 0.0,
+                    length_m: brace_core::scenario::DEFAULT_WALL_LENGTH_M,
+                    height_m: brace_core::scenario::DEFAULT_WALL_HEIGHT_M,
+                })
+                .collect()
+        } else {
+            vec![]
+        };
+        msg::Scenario {
+            name: self.id.clone(),
+            duration_s: TRIAL_DURATION_S,
+            controller: controller.to_string(),
+            seed: 1,
+            walls,
+            commands: vec![msg::ScheduledVelocity {
+                t_s: 0.0,
+                command: Some(msg::VelocityCommand { vx_m_s: self.vx_m_s, vy_m_s: 0.0, wz_rad_s: 0.0 }),
+            }],
+            pushes: vec![msg::ScheduledPush {
+                t_s: self.push_t_s,
+                push: Some(msg::PushCommand {
+                    id: "scenario-0".into(),
+                    force_world_n: Some(msg::Vec3::from_array(force)),
+                    height_above_com_m: self.height_m,
+                    duration_s: PUSH_DURATION_S,
+                }),
+            }],
+        }
+    }
+}
+
+fn round(x: f64) -> f64 {
+    (x * 1e6).round() / 1e6
+}
+
+pub fn paper_grid() -> Vec<Trial> {
+    let mut out = Vec::new();
+    for f in 0..8 {
+        let force = 30.0 + 10.0 * f as f64;
+        for side in ["left", "right"] {
+            for h in 1..=5 {
+                let height = round(0.1 * h as f64);
+                for v in 0..6 {
+                    let vx = round(0.1 * v as f64);
+                    for (phase, push_t) in [2.0, 2.5, 3.0].into_iter().enumerate() {
+                        // From the left pushes toward -y, from the right toward +y.
+                        let direction = if side == "left" { -90.0 } else { 90.0 };
+                        out.push(Trial {
+                            id: format!("paper-f{force:.0}-{side}-h{height:.1}-v{vx:.1}-t{push_t:.1}"),
+                            force_n: force,
+                            side: side.into(),
+                            direction_deg: direction,
+                            height_m: height,
+                            vx_m_s: vx,
+                            push_t_s: push_t,
+                            phase: phase as u32,
+                            walls: true,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+pub fn in_place_grid() -> Vec<Trial> {
+    let mut out = Vec::new();
+    for f in 1..=16 {
+        let force = 5.0 * f as f64;
+        for d in 0..8 {
+            let direction = 45.0 * d as f64;
+            for phase in 0..3u32 {
+                let push_t = round(2.0 + STEP_PERIOD_S * phase as f64 / 3.0);
+                out.push(Trial {
+                    id: format!("inplace-f{force:.0}-d{direction:.0}-p{phase}"),
+                    force_n: force,
+                    side: String::new(),
+                    direction_deg: direction,
+                    height_m: 0.0,
+                    vx_m_s: 0.0,
+                    push_t_s: push_t,
+                    phase,
+                    walls: false,
+                });
+            }
+        }
+    }
+    out
+}
+
+/// 12 trials spread over the paper grid: every speed, both sides, low and high pushes, each time.
+pub fn smoke_grid() -> Vec<Trial> {
+    let all = paper_grid();
+    let pick = |force: f64, side: &str, height: f64, vx: f64, t: f64| {
+        all.iter()
+            .find(|tr| {
+                tr.force_n == force && tr.side == side && tr.height_m == height && tr.vx_m_s == vx && tr.push_t_s == t
+            })
+            .cloned()
+            .expect("trial in the paper grid")
+    };
+    vec![
+        pick(30.0, "left", 0.1, 0.0, 2.0),
+        pick(40.0, "right", 0.1, 0.1, 2.5),
+        pick(50.0, "left", 0.2, 0.2, 3.0),
+        pick(60.0, "right", 0.3, 0.3, 2.0),
+        pick(70.0, "left", 0.4, 0.4, 2.5),
+        pick(80.0, "right", 0.5, 0.5, 3.0),
+        pick(90.0, "left", 0.1, 0.3, 2.0),
+        pick(100.0, "right", 0.2, 0.0, 2.5),
+        pick(30.0, "right", 0.5, 0.5, 3.0),
+        pick(50.0, "left", 0.3, 0.1, 2.5),
+        pick(70.0, "right", 0.2, 0.2, 2.0),
+        pick(100.0, "left", 0.5, 0.4, 3.0),
+    ]
+}
+
+pub fn grid(name: &str) -> Result<Vec<Trial>> {
+    match name {
+        "paper" => Ok(paper_grid()),
+        "in-place" => Ok(in_place_grid()),
+        "smoke" => Ok(smoke_grid()),
+        other => anyhow::bail!("unknown grid {other:?}; grids: {}", GRIDS.join(", ")),
+    }
+}
+
+const CSV_HEADER: &str = "id,force_n,side,direction_deg,height_m,vx_m_s,push_t_s,phase,walls,survived,failure,t_fail_s,\
+max_abs_roll_rad,max_abs_pitch_rad,max_com_drop_m,hand_contact_s,wall_s,rtf,error,scenario_file";
+
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    pub id: String,
+    pub force_n: f64,
+    pub survived: bool,
+    pub error: bool,
+}
+
+/// Reads the finished trials of an earlier (interrupted) sweep.
+fn read_done(path: &Path) -> Result<Vec<Outcome>> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(vec![]) };
+    let mut lines = text.lines();
+    match lines.next() {
+        Some(h) if h == CSV_HEADER => {}
+        Some(_) => anyhow::bail!("{} has another header: remove it or use another --out", path.display()),
+        None => return Ok(vec![]),
+    }
+    let mut out = Vec::new();
+    for line in lines.filter(|l| !l.trim().is_empty()) {
+        let cols: Vec<&str> = line.split(',').collect();
+        if cols.len() < 19 {
+            continue; // a row cut short by an interruption is run again
+        }
+        out.push(Outcome {
+            id: cols[0].to_string(),
+            force_n: cols[1].parse().unwrap_or(f64::NAN),
+            survived: cols[9] == "true",
+            error: !cols[18].is_empty(),
+        });
+    }
+    Ok(out)
+}
+
+#[derive(Debug, Serialize)]
+pub struct SweepSummary {
+    pub grid: String,
+    pub controller: String,
+    pub trials: usize,
+    pub survived: usize,
+    pub safe_set_pct: f64,
+    /// Trials that ended in an error of the stack rather than a verdict (counted as not survived).
+    pub errors: usize,
+    pub wall_s: f64,
+    pub jobs: usize,
+    /// In-place grid: the largest F such that every trial with force <= F survived, N.
+    pub worst_case_all_direction_n: Option<f64>,
+}
+
+pub fn worst_case_all_direction(outcomes: &[Outcome]) -> f64 {
+    let mut forces: Vec<f64> = outcomes.iter().map(|o| o.force_n).collect();
+    forces.sort_by(f64::total_cmp);
+    forces.dedup();
+    let mut best = 0.0;
+    for f in forces {
+        if outcomes.iter().filter(|o| o.force_n <= f).all(|o| o.survived) {
+            best = f;
+        } else {
+            break;
+        }
+    }
+    best
+}
+
+pub struct SweepOptions {
+    pub root: PathBuf,
+    pub config: BraceConfig,
+    pub config_path: Option<PathBuf>,
+    pub grid: String,
+    pub controller: String,
+    pub jobs: usize,
+    pub out: PathBuf,
+    pub limit: Option<usize>,
+}
+
+fn fmt_duration(s: f64) -> String {
+    let s = s.max(0.0).round() as u64;
+    if s >= 3600 { format!("{}h{:02}m", s / 3600, (s % 3600) / 60) } else { format!("{}m{:02}s", s / 60, s % 60) }
+}
+
+pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
+    let mut trials = grid(&opts.grid)?;
+    if let Some(n) = opts.limit {
+        trials.truncate(n);
+    }
+    let jobs = opts.jobs.max(1);
+    std::fs::create_dir_all(opts.out.join("trials")).with_context(|| format!("create {}", opts.out.display()))?;
+    let csv_path = opts.out.join("trials.csv");
+    let earlier = read_done(&csv_path)?;
+    let done_ids: HashSet<String> = earlier.iter().map(|o| o.id.clone()).collect();
+    let mut csv = std::fs::OpenOptions::new().create(true).append(true).open(&csv_path)?;
+    if earlier.is_empty() && std::fs::metadata(&csv_path)?.len() == 0 {
+        writeln!(csv, "{CSV_HEADER}")?;
+    }
+    let todo: Vec<Trial> = trials.iter().filter(|t| !done_ids.contains(&t.id)).cloned().collect();
+    let wanted: HashSet<&str> = trials.iter().map(|t| t.id.as_str()).collect();
+    let mut outcomes: Vec<Outcome> = earlier.into_iter().filter(|o| wanted.contains(o.id.as_str())).collect();
+    eprintln!(
+        "brace sweep: grid {} controller {}: {} trials, {} already done, {} to run with {} jobs",
+        opts.grid,
+        opts.controller,
+        trials.len(),
+        trials.len() - todo.len(),
+        todo.len(),
+        jobs
+    );
+    let started = Instant::now();
+    let semaphore = Arc::new(Semaphore::new(jobs));
+    let mut set = tokio::task::JoinSet::new();
+    for trial in todo.iter().cloned() {
+        let permit = semaphore.clone().acquire_owned().await?;
+        let scenario = trial.scenario(&opts.controller);
+        let file = opts.out.join("trials").join(format!("{}.toml", trial.id));
+        std::fs::write(&file, brace_core::scenario::to_toml(&scenario))?;
+        let run_opts = RunOptions {
+            root: opts.root.clone(),
+            config: opts.config.clone(),
+            config_path: opts.config_path.clone(),
+            scenario,
+            quiet_sim: true,
+            truth_csv: None,
+        };
+        set.spawn(async move {
+            let t0 = Instant::now();
+            let result = runner::run(run_opts).await;
+            drop(permit);
+            (trial, file, result, t0.elapsed().as_secs_f64())
+        });
+        // Collect whatever finished while we were starting this one.
+        while let Some(done) = set.try_join_next() {
+            record(done?, &mut csv, &mut outcomes, trials.len(), started)?;
+        }
+    }
+    while let Some(done) = set.join_next().await {
+        record(done?, &mut csv, &mut outcomes, trials.len(), started)?;
+    }
+    eprintln!();
+    let survived = outcomes.iter().filter(|o| o.survived).count();
+    let summary = SweepSummary {
+        grid: opts.grid.clone(),
+        controller: opts.controller.clone(),
+        trials: outcomes.len(),
+        survived,
+        safe_set_pct: if outcomes.is_empty() { 0.0 } else { 100.0 * survived as f64 / outcomes.len() as f64 },
+        errors: outcomes.iter().filter(|o| o.error).count(),
+        wall_s: started.elapsed().as_secs_f64(),
+        jobs,
+        worst_case_all_direction_n: (opts.grid == "in-place").then(|| worst_case_all_direction(&outcomes)),
+    };
+    std::fs::write(opts.out.join("summary.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
+    Ok(summary)
+}
+
+type Finished = (Trial, PathBuf, Result<runner::RunSummary>, f64);
+
+fn record(
+    done: Finished,
+    csv: &mut std::fs::File,
+    outcomes: &mut Vec<Outcome>,
+    total: usize,
+    started: Instant,
+) -> Result<()> {
+    let (t, file, result, wall) = done;
+    let (survived, failure, t_fail, roll, pitch, drop, hand, rtf, error) = match &result {
+        Ok(s) => (
+            !s.fell,
+            s.failure
+                .map(|f| serde_json::to_value(f).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default()),
+            s.t_fail_s,
+            s.max_abs_roll_rad,
+            s.max_abs_pitch_rad,
+            s.max_com_drop_m,
+            s.hand_contact_s,
+            s.rtf,
+            String::new(),
+        ),
+        Err(e) => (false, None, None, f64::NAN, f64::NAN, f64::NAN, f64::NAN, f64::NAN, format!("{e:#}")),
+    };
+    let clean = |s: &str| s.replace([',', '\n', '"'], ";");
+    writeln!(
+        csv,
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{},{},{}",
+        t.id,
+        t.force_n,
+        t.side,
+        t.direction_deg,
+        t.height_m,
+        t.vx_m_s,
+        t.push_t_s,
+        t.phase,
+        t.walls,
+        survived,
+        failure.unwrap_or_default(),
+        t_fail.map(|x| x.to_string()).unwrap_or_default(),
+        roll,
+        pitch,
+        drop,
+        hand,
+        wall,
+        rtf,
+        clean(&error),
+        file.display()
+    )?;
+    csv.flush()?;
+    if !error.is_empty() {
+        eprintln!("\rbrace sweep: trial {} failed to run: {error}", t.id);
+    }
+    outcomes.push(Outcome { id: t.id, force_n: t.force_n, survived, error: !error.is_empty() });
+    let n = outcomes.len();
+    let elapsed = started.elapsed().as_secs_f64();
+    let rate = elapsed / n.max(1) as f64;
+    let bar_len = 30;
+    let filled = bar_len * n / total.max(1);
+    eprint!(
+        "\r[{}{}] {n}/{total} {:5.1}%  survived {}  elapsed {}  ETA {}   ",
+        "#".repeat(filled),
+        "-".repeat(bar_len - filled),
+        100.0 * n as f64 / total.max(1) as f64,
+        outcomes.iter().filter(|o| o.survived).count(),
+        fmt_duration(elapsed),
+        fmt_duration(rate * (total - n) as f64)
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grids_have_the_papers_sizes_and_unique_ids() {
+        assert_eq!(paper_grid().len(), 1440);
+        assert_eq!(in_place_grid().len(), 384);
+        assert!(smoke_grid().len() <= 16);
+        for g in [paper_grid(), in_place_grid()] {
+            let ids: HashSet<_> = g.iter().map(|t| t.id.clone()).collect();
+            assert_eq!(ids.len(), g.len());
+        }
+        let p = paper_grid();
+        assert!(p.iter().all(|t| t.push_t_s + PUSH_DURATION_S + 2.8 <= TRIAL_DURATION_S + 1e-9));
+        let s = p[0].scenario("hlip");
+        assert_eq!(s.walls.len(), 2);
+        assert_eq!(s.pushes[0].push.clone().unwrap().duration_s, 0.2);
+    }
+
+    #[test]
+    fn worst_case_is_the_largest_force_below_every_failure() {
+        let o = |f: f64, ok: bool| Outcome { id: String::new(), force_n: f, survived: ok, error: false };
+        assert_eq!(worst_case_all_direction(&[o(5.0, true), o(10.0, true), o(15.0, false), o(20.0, true)]), 10.0);
+        assert_eq!(worst_case_all_direction(&[o(5.0, false), o(10.0, true)]), 0.0);
+        assert_eq!(worst_case_all_direction(&[o(5.0, true), o(10.0, true)]), 10.0);
+    }
+}
