@@ -146,6 +146,9 @@ async fn drive(
                 let v = est.com_velocity_world_m_s.unwrap_or_default();
                 let rpy = est.rpy_rad.unwrap_or_default();
                 estimate_errors.estimate(tick, [v.x, v.y, v.z, rpy.x, rpy.y]);
+                if let Some(c) = csv.as_deref_mut() {
+                    c.estimate(&est);
+                }
             }
             s = feeds.truth.recv_async() => {
                 let truth: GroundTruth = decode(&s.map_err(|e| anyhow::anyhow!("truth: {e}"))?)?;
@@ -163,7 +166,7 @@ async fn drive(
                 let (roll, pitch, _) = crate::evaluate::euler_zyx([q.w, q.x, q.y, q.z]);
                 estimate_errors.truth(tick, [v.x, v.y, v.z, roll, pitch]);
                 if let Some(c) = csv.as_deref_mut() {
-                    c.write(&truth)?;
+                    c.write(&truth, ev.command_at(truth.header.map(|h| h.sim_time_s).unwrap_or(0.0)))?;
                 }
                 if ev.failure.is_some() || tick >= n_ticks {
                     if ev.failure.is_some() {
@@ -266,60 +269,93 @@ pub fn apply_overrides(
     Ok(())
 }
 
-/// Ground truth as CSV, one row per control tick, for plots and tests.
+/// Ground truth as CSV, one row per control tick, with the command in force and the estimator's
+/// values of the same tick (empty where none arrived), for plots (Fig. 3) and tests. Rows are
+/// buffered and written by [`TruthCsv::finish`], so estimates that arrive after their truth still join.
 pub struct TruthCsv {
-    out: std::io::BufWriter<std::fs::File>,
+    path: PathBuf,
+    rows: Vec<(GroundTruth, [f64; 3])>,
+    estimates: std::collections::HashMap<u64, BaseState>,
 }
 
 impl TruthCsv {
     pub fn create(path: &std::path::Path) -> Result<Self> {
+        std::fs::write(path, "").with_context(|| format!("create {}", path.display()))?;
+        Ok(TruthCsv { path: path.to_path_buf(), rows: Vec::new(), estimates: Default::default() })
+    }
+
+    pub fn write(&mut self, t: &GroundTruth, command: [f64; 3]) -> Result<()> {
+        self.rows.push((t.clone(), command));
+        Ok(())
+    }
+
+    pub fn estimate(&mut self, e: &BaseState) {
+        if let Some(h) = e.header {
+            self.estimates.insert(h.tick, e.clone());
+        }
+    }
+
+    pub fn finish(self) -> Result<()> {
         use std::io::Write;
-        let file = std::fs::File::create(path).with_context(|| format!("create {}", path.display()))?;
+        let file = std::fs::File::create(&self.path).with_context(|| format!("create {}", self.path.display()))?;
         let mut out = std::io::BufWriter::new(file);
         writeln!(
             out,
             "tick,t_s,com_x_m,com_y_m,com_z_m,com_vx_m_s,com_vy_m_s,com_vz_m_s,roll_rad,pitch_rad,yaw_rad,\
-             push_fx_n,push_fy_n,push_fz_n,torso_ground,left_hand_wall,right_hand_wall"
+             push_fx_n,push_fy_n,push_fz_n,torso_ground,left_hand_wall,right_hand_wall,\
+             cmd_vx_m_s,cmd_vy_m_s,cmd_wz_rad_s,wz_rad_s,base_vx_m_s,base_vy_m_s,\
+             est_com_vx_m_s,est_com_vy_m_s,est_com_vz_m_s,est_roll_rad,est_pitch_rad,est_yaw_rad,est_wz_rad_s,\
+             est_base_vx_m_s,est_base_vy_m_s"
         )?;
-        Ok(TruthCsv { out })
-    }
-
-    pub fn write(&mut self, t: &GroundTruth) -> Result<()> {
-        use std::io::Write;
-        let h = t.header.unwrap_or_default();
-        let c = t.com_position_world_m.unwrap_or_default();
-        let v = t.com_velocity_world_m_s.unwrap_or_default();
-        let q = t.base_orientation_world_wxyz.unwrap_or_default();
-        let (roll, pitch, yaw) = crate::evaluate::euler_zyx([q.w, q.x, q.y, q.z]);
-        let f = t.push_force_world_n.unwrap_or_default();
-        let k = t.contacts.unwrap_or_default();
-        writeln!(
-            self.out,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
-            h.tick,
-            h.sim_time_s,
-            c.x,
-            c.y,
-            c.z,
-            v.x,
-            v.y,
-            v.z,
-            roll,
-            pitch,
-            yaw,
-            f.x,
-            f.y,
-            f.z,
-            k.torso_ground as u8,
-            k.left_hand_wall as u8,
-            k.right_hand_wall as u8
-        )?;
-        Ok(())
-    }
-
-    pub fn finish(mut self) -> Result<()> {
-        use std::io::Write;
-        self.out.flush()?;
+        for (t, cmd) in &self.rows {
+            let h = t.header.unwrap_or_default();
+            let c = t.com_position_world_m.unwrap_or_default();
+            let v = t.com_velocity_world_m_s.unwrap_or_default();
+            let q = t.base_orientation_world_wxyz.unwrap_or_default();
+            let (roll, pitch, yaw) = crate::evaluate::euler_zyx([q.w, q.x, q.y, q.z]);
+            let f = t.push_force_world_n.unwrap_or_default();
+            let k = t.contacts.unwrap_or_default();
+            let w = t.base_angular_velocity_world_rad_s.unwrap_or_default();
+            let bv = t.base_linear_velocity_world_m_s.unwrap_or_default();
+            write!(
+                out,
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+                h.tick,
+                h.sim_time_s,
+                c.x,
+                c.y,
+                c.z,
+                v.x,
+                v.y,
+                v.z,
+                roll,
+                pitch,
+                yaw,
+                f.x,
+                f.y,
+                f.z,
+                k.torso_ground as u8,
+                k.left_hand_wall as u8,
+                k.right_hand_wall as u8,
+                cmd[0],
+                cmd[1],
+                cmd[2],
+                w.z,
+                bv.x,
+                bv.y
+            )?;
+            match self.estimates.get(&h.tick) {
+                Some(e) => {
+                    let ev = e.com_velocity_world_m_s.unwrap_or_default();
+                    let r = e.rpy_rad.unwrap_or_default();
+                    let ew = e.angular_velocity_world_rad_s.unwrap_or_default();
+                    let eb = e.base_velocity_world_m_s.unwrap_or_default();
+                    writeln!(out, ",{},{},{},{},{},{},{},{},{}", ev.x, ev.y, ev.z, r.x, r.y, r.z, ew.z, eb.x, eb.y)?;
+                }
+                None => writeln!(out, ",,,,,,,,,")?,
+            }
+        }
+        out.flush()?;
         Ok(())
     }
 }
