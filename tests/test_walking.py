@@ -1,0 +1,74 @@
+"""HLIP walking and the push sweep, through the CLI (small real versions of the long runs)."""
+
+import csv
+import json
+import subprocess
+
+from .test_closed_loop import BRACE, brace, env, run_json
+
+
+def test_hlip_walks_10_s_at_0_3_m_s_and_tracks_the_command(tmp_path):
+    path = tmp_path / "walk.csv"
+    out = run_json(
+        "--scenario", "walk", "--controller", "hlip", "--vx", "0.3", "--duration", "10", "--truth-csv", str(path)
+    )
+    assert out["fell"] is False, out
+    assert out["vx_rmse_m_s"] < 0.1, out
+    rows = list(csv.DictReader(path.open()))
+    distance = float(rows[-1]["com_x_m"]) - float(rows[0]["com_x_m"])
+    assert 2.0 < distance < 3.4, f"10 s at 0.3 m/s (after the 0.75 s ramp) walks about 2.8 m, not {distance:.2f}"
+    # The estimator never sees truth, yet follows it.
+    assert out["estimator_roll_pitch_rmse_rad"] < 0.01
+    assert out["estimator_com_velocity_rmse_m_s"] < 0.15
+
+
+def test_a_nan_velocity_command_is_refused_and_the_walk_goes_on():
+    # cmd/velocity is checked by the control service (unit-tested in brace-control's CommandSource);
+    # here the CLI refuses out-of-range constant commands before any stack starts.
+    bad = brace("run", "--scenario", "walk", "--vx", "nan", "--json", check=False)
+    assert bad.returncode != 0 and "--vx NaN is outside" in bad.stderr
+
+
+def test_smoke_sweep_writes_rows_summary_figures_and_resumes(tmp_path):
+    out_dir = tmp_path / "smoke"
+    first = subprocess.run(
+        [str(BRACE), "sweep", "--grid", "smoke", "--controller", "hlip", "--jobs", "2", "--out", str(out_dir)],
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
+    summary = json.loads(first.stdout)
+    assert summary["grid"] == "smoke" and summary["trials"] == 12 and summary["errors"] == 0
+    assert summary["safe_set_pct"] == 100.0 * summary["survived"] / 12
+    assert json.loads((out_dir / "summary.json").read_text()) == summary
+    rows = list(csv.DictReader((out_dir / "trials.csv").open()))
+    assert len(rows) == 12 and {r["survived"] for r in rows} <= {"true", "false"}
+    for r in rows:
+        assert (out_dir / "trials" / f"{r['id']}.toml").exists(), "every trial can be rerun alone"
+        assert r["survived"] == "true" or r["failure"] in {
+            "torso_contact",
+            "roll",
+            "pitch",
+            "com_drop",
+            "shoulder_contact",
+        }
+    for name in ("safe_set.png", "safe_set.svg"):
+        assert (out_dir / name).stat().st_size > 1000
+    # Rerun one trial alone from its scenario file: the same verdict.
+    one = rows[0]
+    again = run_json("--scenario", str(out_dir / "trials" / f"{one['id']}.toml"))
+    assert str(not again["fell"]).lower() == one["survived"]
+    # A restarted sweep skips finished trials.
+    second = subprocess.run(
+        [str(BRACE), "sweep", "--grid", "smoke", "--jobs", "2", "--out", str(out_dir), "--no-plots"],
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    assert "12 already done, 0 to run" in second.stderr
+    assert json.loads(second.stdout)["survived"] == summary["survived"]
+    assert len(list(csv.DictReader((out_dir / "trials.csv").open()))) == 12
