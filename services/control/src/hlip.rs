@@ -28,9 +28,9 @@ pub struct HlipParams {
     pub max_step_forward_m: f64,
     pub max_step_lateral_m: f64,
     pub min_step_lateral_m: f64,
-    /// Torso damping through the stance hip (roll, pitch), N m s/rad: τ_hip += D ω_torso (the hip's
-    /// reaction on the torso opposes its rotation).
-    pub torso_damping: [f64; 2],
+    /// Torso damping through the stance hip (roll, pitch, yaw), N m s/rad: τ_hip += D (ω_torso − ω_cmd)
+    /// (the hip's reaction on the torso opposes its rotation; yaw relative to the commanded turn).
+    pub torso_damping: [f64; 3],
     /// The command the gait follows changes at most this fast: m/s² for vx and vy, rad/s² for wz.
     pub max_accel: [f64; 3],
 }
@@ -46,7 +46,7 @@ impl Default for HlipParams {
             max_step_lateral_m: 0.4,
             min_step_lateral_m: 0.12,
             max_accel: [0.4, 0.4, 1.0],
-            torso_damping: [25.0, 25.0],
+            torso_damping: [25.0, 25.0, 5.0],
         }
     }
 }
@@ -262,9 +262,9 @@ impl HlipController {
             let w_heading = heading.inverse() * w.to_vector();
             let stance_joints = &self.legs[self.stance].joints;
             // Leg joints are hip yaw, hip roll, hip pitch, knee, ankle.
-            for (slot, (rate, gain)) in
-                [(1, (w_heading.x, self.params.torso_damping[0])), (2, (w_heading.y, self.params.torso_damping[1]))]
-            {
+            let d = self.params.torso_damping;
+            let rates = [(1, w_heading.x, d[0]), (2, w_heading.y, d[1]), (0, w_heading.z - command[2], d[2])];
+            for (slot, rate, gain) in rates {
                 let j = stance_joints[slot];
                 let limit = model.joints[j].torque_limit_nm;
                 out.tau_ff_nm[j] = (out.tau_ff_nm[j] + gain * rate).clamp(-limit, limit);
@@ -276,5 +276,96 @@ impl HlipController {
     /// The current stance foot (0 left, 1 right) and the phase of the step in [0, 1].
     pub fn gait(&self, t_s: f64) -> (usize, f64) {
         (self.stance, ((t_s - self.step_start_s) / self.t_ssp()).clamp(0.0, 1.0))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use brace_core::msg::{ContactSensors, Header, JointState, Quat, Vec3};
+
+    fn nominal_state(model: &RobotModel, t: f64) -> BaseState {
+        let key = model.keyframe("nominal").unwrap();
+        let mut q0 = key.qpos.clone();
+        q0[0..3].fill(0.0);
+        let kin = Kinematics::new(model, &q0);
+        let sole = ["left_foot", "right_foot"].map(|s| kin.site_pos_world_m(model, model.site_index(s).unwrap()));
+        let lift = -sole[0].z;
+        let v = |p: Vector3<f64>| Vec3 { x: p.x, y: p.y, z: p.z + lift };
+        BaseState {
+            header: Some(Header { tick: (t / 0.002).round() as u64, sim_time_s: t }),
+            orientation_world_wxyz: Some(Quat { w: 1.0, x: 0.0, y: 0.0, z: 0.0 }),
+            rpy_rad: Some(Vec3::default()),
+            angular_velocity_world_rad_s: Some(Vec3::default()),
+            com_position_world_m: Some(v(kin.com_world_m(model))),
+            com_velocity_world_m_s: Some(Vec3::default()),
+            base_position_world_m: Some(Vec3 { x: 0.0, y: 0.0, z: lift }),
+            base_velocity_world_m_s: Some(Vec3::default()),
+            left_foot_world_m: Some(v(sole[0])),
+            right_foot_world_m: Some(v(sole[1])),
+            left_foot_contact: true,
+            right_foot_contact: true,
+            joints: Some(JointState {
+                position_rad: model.joints.iter().map(|j| key.qpos[j.qpos_index]).collect(),
+                velocity_rad_s: vec![0.0; model.joints.len()],
+                applied_torque_nm: vec![],
+            }),
+            contacts: Some(ContactSensors::default()),
+        }
+    }
+
+    fn controller() -> (Arc<RobotModel>, HlipController) {
+        let model = Arc::new(
+            RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap(),
+        );
+        let n = model.joints.len();
+        let c = HlipController::new(model.clone(), vec![100.0; n], vec![1.0; n], HlipParams::default()).unwrap();
+        (model, c)
+    }
+
+    #[test]
+    fn commands_are_finite_within_limits_and_alternate_stance_every_step() {
+        let (model, mut c) = controller();
+        let mut out = JointCommand::default();
+        let mut stances = Vec::new();
+        for k in 0..400 {
+            let t = k as f64 * 0.002;
+            c.step(&nominal_state(&model, t), [0.3, 0.0, 0.0], &mut out).unwrap();
+            assert!(out.q_des_rad.iter().chain(&out.tau_ff_nm).all(|v| v.is_finite()));
+            for (j, joint) in model.joints.iter().enumerate() {
+                assert!(out.tau_ff_nm[j].abs() <= joint.torque_limit_nm + 1e-9);
+            }
+            stances.push(c.gait(t).0);
+        }
+        let switches = stances.windows(2).filter(|w| w[0] != w[1]).count();
+        assert_eq!(switches, 2, "0.8 s at 1/3 s per step switches stance twice");
+        // The first swing is the left foot (right stance) and steps to the left.
+        assert_eq!(stances[0], 1);
+    }
+
+    #[test]
+    fn missing_estimates_are_errors_not_nan() {
+        let (model, mut c) = controller();
+        let mut out = JointCommand::default();
+        let mut s = nominal_state(&model, 0.0);
+        s.com_velocity_world_m_s = None;
+        assert_eq!(c.step(&s, [0.0; 3], &mut out), Err(ControlError::Missing("com_velocity_world_m_s")));
+        let mut s = nominal_state(&model, 0.0);
+        s.joints.as_mut().unwrap().position_rad[3] = f64::NAN;
+        assert!(matches!(c.step(&s, [0.0; 3], &mut out), Err(ControlError::NotFinite { .. })));
+    }
+
+    #[test]
+    fn fast_steps_shorten_the_step_period_to_a_fifth_of_a_second() {
+        let (model, mut c) = controller();
+        c.fast_steps = true;
+        let mut out = JointCommand::default();
+        let mut stance = Vec::new();
+        for k in 0..250 {
+            let t = k as f64 * 0.002;
+            c.step(&nominal_state(&model, t), [0.0; 3], &mut out).unwrap();
+            stance.push(c.gait(t).0);
+        }
+        assert_eq!(stance.windows(2).filter(|w| w[0] != w[1]).count(), 2, "0.5 s at 1/5 s per step");
     }
 }

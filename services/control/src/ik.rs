@@ -50,12 +50,16 @@ pub fn solve_leg(
         error = e_p.norm();
         let e_r = a.cross(&axis_des);
         let jac = kin.site_jacobian(model, leg.site);
+        // Roll about the foot's own x axis is free (a line foot): only the angular velocity
+        // perpendicular to a turns a, so project the rotational rows onto that plane.
+        let perpendicular = nalgebra::Matrix3::identity() - a * a.transpose();
         let mut j = SMatrix::<f64, 6, 5>::zeros();
         for (c, &ji) in leg.joints.iter().enumerate() {
             let dof = model.joints[ji].dof_index;
+            let w = perpendicular * Vector3::new(jac.jacr[(0, dof)], jac.jacr[(1, dof)], jac.jacr[(2, dof)]);
             for r in 0..3 {
                 j[(r, c)] = jac.jacp[(r, dof)];
-                j[(3 + r, c)] = jac.jacr[(r, dof)];
+                j[(3 + r, c)] = w[r];
             }
         }
         let e = SVector::<f64, 6>::new(e_p.x, e_p.y, e_p.z, e_r.x, e_r.y, e_r.z);
@@ -67,10 +71,11 @@ pub fn solve_leg(
             *q = (*q + dq[c]).clamp(joint.range_rad[0], joint.range_rad[1]);
         }
         if error < 1e-6 && e_r.norm() < 1e-6 {
-            break;
+            return error;
         }
     }
-    error
+    let kin = Kinematics::new(model, qpos);
+    (target_world_m - kin.site_pos_world_m(model, leg.site)).norm().min(error)
 }
 
 #[cfg(test)]

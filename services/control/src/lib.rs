@@ -203,14 +203,11 @@ mod tests {
         Arc::new(RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap())
     }
 
-    fn frame(model: &RobotModel) -> SensorFrame {
+    fn frame(model: &RobotModel) -> BaseState {
         let key = model.keyframe("nominal").unwrap();
-        SensorFrame {
+        BaseState {
             header: Some(brace_core::msg::Header { tick: 7, sim_time_s: 0.014 }),
-            imu: Some(Imu {
-                orientation_world_wxyz: Some(Quat { w: 1.0, x: 0.0, y: 0.0, z: 0.0 }),
-                ..Default::default()
-            }),
+            orientation_world_wxyz: Some(Quat { w: 1.0, x: 0.0, y: 0.0, z: 0.0 }),
             joints: Some(JointState {
                 position_rad: model.joints.iter().map(|j| key.qpos[j.qpos_index]).collect(),
                 velocity_rad_s: vec![0.0; 18],
