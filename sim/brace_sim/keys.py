@@ -18,6 +18,7 @@ class Keys:
     sim_reset: str
     sim_control: str
     estimator_state: str
+    step_plan: str
     joint_cmd: str
     cmd_push: str
     cmd_velocity: str
@@ -39,6 +40,7 @@ class Keys:
             sim_reset=full["sim_reset"],
             sim_control=full["sim_control"],
             estimator_state=full["estimator_state"],
+            step_plan=full["step_plan"],
             joint_cmd=full["joint_cmd"],
             cmd_push=full["cmd_push"],
             cmd_velocity=full["cmd_velocity"],

@@ -9,7 +9,7 @@
 
 use std::sync::Arc;
 
-use brace_core::msg::{BaseState, JointCommand};
+use brace_core::msg::{BaseState, ContactWindow, Foot, JointCommand, StepPlan, Vec3, VelocityCommand};
 use brace_core::{Kinematics, RobotModel};
 use brace_stepping::bezier;
 use brace_stepping::hlip::Hlip;
@@ -74,6 +74,8 @@ pub struct HlipController {
     qpos: Vec<f64>,
     /// Last step lengths (heading frame), for the plan.
     pub last_step_m: [f64; 2],
+    /// The step plan of the last tick (published on stepping/plan).
+    pub plan: StepPlan,
 }
 
 impl HlipController {
@@ -105,6 +107,7 @@ impl HlipController {
             command_followed: [0.0; 3],
             qpos,
             last_step_m: [0.0; 2],
+            plan: StepPlan::default(),
         })
     }
 
@@ -215,6 +218,7 @@ impl HlipController {
         let mut swing_des = current * (1.0 - b) + target * b;
         swing_des.z = bezier::swing_height_m(p.swing_apex_m, tau);
         let heading_axis = heading * Vector3::x();
+        self.fill_plan(state, t, tau, &feet[self.stance], &target, &swing_des, command);
 
         // Joint targets: start from the measured joints.
         self.qpos[3..7].copy_from_slice(&[q.w, q.x, q.y, q.z]);
@@ -271,6 +275,44 @@ impl HlipController {
             }
         }
         Ok(())
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn fill_plan(
+        &mut self,
+        state: &BaseState,
+        t: f64,
+        tau: f64,
+        stance_foot: &Vector3<f64>,
+        foothold: &Vector3<f64>,
+        swing_reference: &Vector3<f64>,
+        command: Velocity,
+    ) {
+        const STEPS_AHEAD: usize = 4;
+        let period = self.t_ssp();
+        let v3 = |p: &Vector3<f64>| Vec3 { x: p.x, y: p.y, z: p.z };
+        let touchdown = self.step_start_s + period;
+        let plan = &mut self.plan;
+        plan.header = state.header;
+        plan.stance_foot = if self.stance == 0 { Foot::Left } else { Foot::Right } as i32;
+        plan.step_period_s = period;
+        plan.phase = tau;
+        plan.touchdown_time_s = touchdown;
+        plan.foothold_world_m = Some(v3(foothold));
+        plan.swing_reference_world_m = Some(v3(swing_reference));
+        plan.stance_foot_world_m = Some(v3(stance_foot));
+        plan.command = Some(VelocityCommand { vx_m_s: command[0], vy_m_s: command[1], wz_rad_s: command[2] });
+        plan.schedule.clear();
+        for k in 0..STEPS_AHEAD {
+            let stance_left = (self.stance == 0) == (k % 2 == 0);
+            let start = if k == 0 { t } else { touchdown + (k - 1) as f64 * period };
+            plan.schedule.push(ContactWindow {
+                t_start_s: start,
+                t_end_s: touchdown + k as f64 * period,
+                left_foot: stance_left,
+                right_foot: !stance_left,
+            });
+        }
     }
 
     /// The current stance foot (0 left, 1 right) and the phase of the step in [0, 1].
@@ -339,6 +381,12 @@ mod tests {
         }
         let switches = stances.windows(2).filter(|w| w[0] != w[1]).count();
         assert_eq!(switches, 2, "0.8 s at 1/3 s per step switches stance twice");
+        let plan = &c.plan;
+        assert_eq!(plan.schedule.len(), 4);
+        // Steps start at the first control tick at or after the period ends (2 ms ticks): 0, 0.334, 0.668.
+        assert!((plan.touchdown_time_s - 1.0).abs() < 0.005, "third step lands at 1.0 s: {}", plan.touchdown_time_s);
+        assert!(plan.schedule.windows(2).all(|w| (w[0].t_end_s - w[1].t_start_s).abs() < 1e-12));
+        assert!(plan.schedule.windows(2).all(|w| w[0].left_foot != w[1].left_foot));
         // The first swing is the left foot (right stance) and steps to the left.
         assert_eq!(stances[0], 1);
     }

@@ -80,6 +80,14 @@ struct TickState {
 }
 
 impl TickState {
+    /// The step plan of the last computed tick, if the controller steps.
+    fn plan(&self) -> Option<Vec<u8>> {
+        match &self.controller {
+            Controller::Hlip(c) => Some(c.plan.encode_to_vec()),
+            Controller::Stand(_) => None,
+        }
+    }
+
     fn on_state(&mut self, state: &BaseState, key: &str) -> Option<Vec<u8>> {
         let tick = state.header.map(|h| h.tick).unwrap_or(0);
         if let Some((last_tick, bytes)) = &self.last {
@@ -133,6 +141,11 @@ pub async fn run(
     };
     let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
     let publisher = Arc::new(tick_publisher(&session, &keys.joint_cmd).await?);
+    let plan_publisher = session
+        .declare_publisher(keys.step_plan.clone())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .await
+        .map_err(|e| anyhow::anyhow!("declare publisher {}: {e}", keys.step_plan))?;
     let state = Arc::new(Mutex::new(TickState {
         controller,
         commands: commands.clone(),
@@ -152,11 +165,18 @@ pub async fn run(
                     return;
                 }
             };
-            let Some(bytes) = state.lock().map(|mut s| s.on_state(&estimate, &state_key)).unwrap_or(None) else {
-                return;
-            };
+            let Ok(mut s) = state.lock() else { return };
+            let Some(bytes) = s.on_state(&estimate, &state_key) else { return };
+            let plan = s.plan();
+            drop(s);
             if let Err(e) = cb_publisher.put(bytes).wait() {
                 tracing::error!("publish joint command: {e}");
+            }
+            // After the joint command: the plan is for observers (and the MPC), not on the control path.
+            if let Some(plan) = plan
+                && let Err(e) = plan_publisher.put(plan).wait()
+            {
+                tracing::error!("publish step plan: {e}");
             }
         })
         .await
