@@ -242,22 +242,13 @@ impl HlipController {
         q_stance[3..7].copy_from_slice(&[level.w, level.i, level.j, level.k]);
         solve_leg(model, &mut q_stance, &self.legs[self.stance], &feet[self.stance], &foot_axis, 4);
 
-        out.header = state.header;
-        out.controller = "hlip".into();
-        out.q_des_rad.clear();
-        out.q_des_rad.extend_from_slice(&self.nominal_q);
+        crate::start_command(out, state, "hlip", &self.nominal_q, &self.kp, &self.kd);
         for &j in &self.legs[swing].joints {
             out.q_des_rad[j] = q_swing[model.joints[j].qpos_index];
         }
         for &j in &self.legs[self.stance].joints {
             out.q_des_rad[j] = q_stance[model.joints[j].qpos_index];
         }
-        out.qd_des_rad_s.clear();
-        out.qd_des_rad_s.resize(n, 0.0);
-        out.kp_nm_per_rad.clone_from(&self.kp);
-        out.kd_nm_s_per_rad.clone_from(&self.kd);
-        out.tau_ff_nm.clear();
-        out.tau_ff_nm.resize(n, 0.0);
         let mut loads = [0.0; 2];
         loads[self.stance] = 1.0;
         let legs = [&self.legs[0], &self.legs[1]];

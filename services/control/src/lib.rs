@@ -83,16 +83,7 @@ impl StandController {
             return Err(ControlError::NotFinite { field: "orientation_world_wxyz" });
         }
 
-        out.header = state.header;
-        out.controller = "stand".into();
-        out.q_des_rad.clear();
-        out.q_des_rad.extend_from_slice(&self.nominal_q_rad);
-        out.qd_des_rad_s.clear();
-        out.qd_des_rad_s.resize(n, 0.0);
-        out.kp_nm_per_rad.clone_from(&self.kp);
-        out.kd_nm_s_per_rad.clone_from(&self.kd);
-        out.tau_ff_nm.clear();
-        out.tau_ff_nm.resize(n, 0.0);
+        start_command(out, state, "stand", &self.nominal_q_rad, &self.kp, &self.kd);
         if !self.gravity_compensation {
             return Ok(());
         }
@@ -130,6 +121,30 @@ impl StandController {
         );
         Ok(())
     }
+}
+
+/// Starts a joint command for `state`'s tick: targets `q_des` at rest, the gains, no feed-forward.
+pub(crate) fn start_command(
+    out: &mut JointCommand,
+    state: &BaseState,
+    controller: &str,
+    q_des: &[f64],
+    kp: &[f64],
+    kd: &[f64],
+) {
+    let n = q_des.len();
+    out.header = state.header;
+    out.controller = controller.into();
+    out.q_des_rad.clear();
+    out.q_des_rad.extend_from_slice(q_des);
+    out.qd_des_rad_s.clear();
+    out.qd_des_rad_s.resize(n, 0.0);
+    out.kp_nm_per_rad.clear();
+    out.kp_nm_per_rad.extend_from_slice(kp);
+    out.kd_nm_s_per_rad.clear();
+    out.kd_nm_s_per_rad.extend_from_slice(kd);
+    out.tau_ff_nm.clear();
+    out.tau_ff_nm.resize(n, 0.0);
 }
 
 /// Gravity feed-forward into `tau_ff` (one entry per joint), clipped to the torque limits:

@@ -14,7 +14,7 @@ use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{BaseState, JointCommand, ScheduledVelocity, VelocityCommand};
-use brace_core::node::{decode, tick_publisher};
+use brace_core::node::{decode, stay_alive_until_shutdown, tick_publisher};
 use prost::Message;
 use tokio::sync::watch;
 use zenoh::{Session, Wait};
@@ -128,7 +128,7 @@ pub async fn run(
     config: BraceConfig,
     controller: String,
     schedule: Vec<ScheduledVelocity>,
-    mut shutdown: watch::Receiver<bool>,
+    shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
     let stand = StandController::new(model.clone(), &config.control.stand)?;
     let controller = match controller.as_str() {
@@ -194,17 +194,7 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.cmd_velocity))?;
-    let token = session
-        .liveliness()
-        .declare_token(keys.alive("control"))
-        .await
-        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
-    while !*shutdown.borrow() {
-        if shutdown.changed().await.is_err() {
-            break;
-        }
-    }
-    let _ = token.undeclare().await;
+    stay_alive_until_shutdown(&session, &keys, "control", shutdown).await?;
     let _ = velocity_sub.undeclare().await;
     let _ = subscriber.undeclare().await;
     Ok(())

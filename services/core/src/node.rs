@@ -94,6 +94,28 @@ pub fn decode<M: Message + Default>(sample: &Sample) -> Result<M> {
     M::decode(bytes.as_ref()).with_context(|| format!("cannot decode payload on {}", sample.key_expr()))
 }
 
+/// Holds the service's liveliness token (`alive/<service>`) until `shutdown` turns true (or its
+/// sender is gone), then withdraws it. A service's `run` ends with this after declaring its entities.
+pub async fn stay_alive_until_shutdown(
+    session: &Session,
+    keys: &crate::keys::Keys,
+    service: &str,
+    mut shutdown: tokio::sync::watch::Receiver<bool>,
+) -> Result<()> {
+    let token = session
+        .liveliness()
+        .declare_token(keys.alive(service))
+        .await
+        .map_err(|e| anyhow::anyhow!("liveliness token for {service}: {e}"))?;
+    while !*shutdown.borrow() {
+        if shutdown.changed().await.is_err() {
+            break;
+        }
+    }
+    let _ = token.undeclare().await;
+    Ok(())
+}
+
 /// Waits until every service in `names` holds a liveliness token, or fails after `timeout` naming
 /// the missing ones.
 pub async fn wait_alive(session: &Session, keys: &crate::keys::Keys, names: &[&str], timeout: Duration) -> Result<()> {

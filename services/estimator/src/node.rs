@@ -8,7 +8,7 @@ use anyhow::Result;
 use brace_core::RobotModel;
 use brace_core::keys::Keys;
 use brace_core::msg::{BaseState, SensorFrame};
-use brace_core::node::{decode, tick_publisher};
+use brace_core::node::{decode, stay_alive_until_shutdown, tick_publisher};
 use prost::Message;
 use tokio::sync::watch;
 use zenoh::{Session, Wait};
@@ -23,12 +23,7 @@ struct TickState {
     rejected: u64,
 }
 
-pub async fn run(
-    session: Session,
-    keys: Keys,
-    model: Arc<RobotModel>,
-    mut shutdown: watch::Receiver<bool>,
-) -> Result<()> {
+pub async fn run(session: Session, keys: Keys, model: Arc<RobotModel>, shutdown: watch::Receiver<bool>) -> Result<()> {
     let core = Estimator::new(model, FilterNoise::default())?;
     let publisher = Arc::new(tick_publisher(&session, &keys.estimator_state).await?);
     let state = Arc::new(Mutex::new(TickState { core, out: BaseState::default(), last: None, rejected: 0 }));
@@ -72,17 +67,7 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.sim_sensors))?;
-    let token = session
-        .liveliness()
-        .declare_token(keys.alive("estimator"))
-        .await
-        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))?;
-    while !*shutdown.borrow() {
-        if shutdown.changed().await.is_err() {
-            break;
-        }
-    }
-    let _ = token.undeclare().await;
+    stay_alive_until_shutdown(&session, &keys, "estimator", shutdown).await?;
     let _ = subscriber.undeclare().await;
     Ok(())
 }
