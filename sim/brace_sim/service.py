@@ -173,7 +173,11 @@ class SimNode:
         )
         st.header.tick = self.sim.tick
         st.header.sim_time_s = self.sim.sim_time_s
-        percentile_stats(self.rtt_s, st.command_round_trip)
+        # While running: the round trips since the previous status (bounded work at 1 Hz however long
+        # the run); the final status covers the whole run.
+        final = state != pb.SIM_STATE_RUNNING
+        percentile_stats(self.rtt_s if final else self.rtt_s[self._rtt_reported :], st.command_round_trip)
+        self._rtt_reported = len(self.rtt_s)
         self.pub_status.put(st.SerializeToString())
 
     def _reject(self, why: str) -> None:
@@ -202,6 +206,7 @@ class SimNode:
 
     def _run(self) -> None:
         self.rtt_s: list[float] = []
+        self._rtt_reported = 0
         self.rejected, self.last_rejection, self.deadline_misses = 0, "", 0
         self.t_start = time.perf_counter()
         try:

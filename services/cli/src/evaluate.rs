@@ -71,14 +71,7 @@ impl Evaluator {
 
     /// The scheduled velocity command at time t (the last entry with t_s <= t; zero before any).
     pub fn command_at(&self, t: f64) -> [f64; 3] {
-        let mut c = [0.0; 3];
-        for s in &self.scenario.commands {
-            if s.t_s <= t + 1e-12 {
-                let v = s.command.unwrap_or_default();
-                c = [v.vx_m_s, v.vy_m_s, v.wz_rad_s];
-            }
-        }
-        c
+        brace_core::scenario::command_at(&self.scenario.commands, t)
     }
 
     /// Feeds one truth sample. Returns the failure if this sample is the first failing one.

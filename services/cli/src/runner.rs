@@ -240,7 +240,7 @@ pub fn apply_overrides(
     seed: Option<u64>,
     velocity: Option<[f64; 3]>,
 ) -> Result<()> {
-    use brace_core::scenario::limits::*;
+    use brace_core::scenario::limits::MAX_DURATION_S;
     if let Some(c) = controller {
         scenario.controller = c;
     }
@@ -254,12 +254,8 @@ pub fn apply_overrides(
         scenario.seed = s;
     }
     if let Some([vx, vy, wz]) = velocity {
-        for (name, v, lim) in
-            [("--vx", vx, MAX_ABS_VX_M_S), ("--vy", vy, MAX_ABS_VY_M_S), ("--wz", wz, MAX_ABS_WZ_RAD_S)]
-        {
-            if !(v.is_finite() && v.abs() <= lim) {
-                anyhow::bail!("{name} {v} is outside [-{lim}, {lim}]");
-            }
+        if let Some((i, value, lim)) = brace_core::scenario::velocity_out_of_limits([vx, vy, wz]) {
+            anyhow::bail!("{} {value} is outside [-{lim}, {lim}]", ["--vx", "--vy", "--wz"][i]);
         }
         scenario.commands = vec![msg::ScheduledVelocity {
             t_s: 0.0,

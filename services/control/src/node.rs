@@ -14,7 +14,7 @@ use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{BaseState, JointCommand, ScheduledVelocity, VelocityCommand};
-use brace_core::node::{decode, stay_alive_until_shutdown, tick_publisher};
+use brace_core::node::{TickAction, TickReplay, decode, stay_alive_until_shutdown, tick_publisher};
 use prost::Message;
 use tokio::sync::watch;
 use zenoh::{Session, Wait};
@@ -43,30 +43,18 @@ impl CommandSource {
         if let Some(v) = self.live {
             return v;
         }
-        let mut c = [0.0; 3];
-        for s in &self.schedule {
-            if s.t_s <= t_s + 1e-12 {
-                let v = s.command.unwrap_or_default();
-                c = [v.vx_m_s, v.vy_m_s, v.wz_rad_s];
-            }
-        }
-        c
+        brace_core::scenario::command_at(&self.schedule, t_s)
     }
 
     /// Takes a live command if it is finite and within the scenario limits; else counts it.
     pub fn offer(&mut self, cmd: &VelocityCommand) -> Result<(), String> {
-        use brace_core::scenario::limits::*;
-        for (name, v, lim) in [
-            ("vx_m_s", cmd.vx_m_s, MAX_ABS_VX_M_S),
-            ("vy_m_s", cmd.vy_m_s, MAX_ABS_VY_M_S),
-            ("wz_rad_s", cmd.wz_rad_s, MAX_ABS_WZ_RAD_S),
-        ] {
-            if !(v.is_finite() && v.abs() <= lim) {
-                self.rejected += 1;
-                return Err(format!("{name} = {v} is outside [-{lim}, {lim}]"));
-            }
+        let v = [cmd.vx_m_s, cmd.vy_m_s, cmd.wz_rad_s];
+        if let Some((i, value, lim)) = brace_core::scenario::velocity_out_of_limits(v) {
+            self.rejected += 1;
+            let name = ["vx_m_s", "vy_m_s", "wz_rad_s"][i];
+            return Err(format!("{name} = {value} is outside [-{lim}, {lim}]"));
         }
-        self.live = Some([cmd.vx_m_s, cmd.vy_m_s, cmd.wz_rad_s]);
+        self.live = Some(v);
         Ok(())
     }
 }
@@ -75,7 +63,7 @@ struct TickState {
     controller: Controller,
     commands: Arc<Mutex<CommandSource>>,
     out: JointCommand,
-    last: Option<(u64, Vec<u8>)>,
+    replay: TickReplay,
     rejected: u64,
 }
 
@@ -90,13 +78,10 @@ impl TickState {
 
     fn on_state(&mut self, state: &BaseState, key: &str) -> Option<Vec<u8>> {
         let tick = state.header.map(|h| h.tick).unwrap_or(0);
-        if let Some((last_tick, bytes)) = &self.last {
-            if tick == *last_tick {
-                return Some(bytes.clone());
-            }
-            if tick < *last_tick && tick != 0 {
-                return None;
-            }
+        match self.replay.check(tick) {
+            TickAction::Replay(bytes) => return Some(bytes),
+            TickAction::Ignore => return None,
+            TickAction::Compute => {}
         }
         let t = state.header.map(|h| h.sim_time_s).unwrap_or(0.0);
         let command = self.commands.lock().map(|c| c.at(t)).unwrap_or([0.0; 3]);
@@ -115,7 +100,7 @@ impl TickState {
             return None;
         }
         let bytes = self.out.encode_to_vec();
-        self.last = Some((tick, bytes.clone()));
+        self.replay.store(tick, &bytes);
         Some(bytes)
     }
 }
@@ -150,7 +135,7 @@ pub async fn run(
         controller,
         commands: commands.clone(),
         out: JointCommand::default(),
-        last: None,
+        replay: TickReplay::default(),
         rejected: 0,
     }));
     let state_key = keys.estimator_state.clone();

@@ -13,7 +13,6 @@ pub mod kinematics;
 pub mod model;
 pub mod node;
 pub mod scenario;
-pub mod validate;
 
 /// Generated protobuf messages (package `brace.v1`).
 pub mod msg {

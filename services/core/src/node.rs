@@ -94,6 +94,37 @@ pub fn decode<M: Message + Default>(sample: &Sample) -> Result<M> {
     M::decode(bytes.as_ref()).with_context(|| format!("cannot decode payload on {}", sample.key_expr()))
 }
 
+/// What a lockstep service does with an input stamped `tick` ([`TickReplay::check`]).
+#[derive(Debug, PartialEq)]
+pub enum TickAction {
+    /// The tick was answered already (the simulator re-sends while it waits): send this again.
+    Replay(Vec<u8>),
+    /// An older tick of the current run: ignore it.
+    Ignore,
+    /// A new tick (tick 0 after later ones is a new run): compute the answer and [`TickReplay::store`] it.
+    Compute,
+}
+
+/// The last answer of a per-tick service, so re-sent inputs get the same answer and stale ones none.
+#[derive(Debug, Default)]
+pub struct TickReplay {
+    last: Option<(u64, Vec<u8>)>,
+}
+
+impl TickReplay {
+    pub fn check(&self, tick: u64) -> TickAction {
+        match &self.last {
+            Some((last, bytes)) if *last == tick => TickAction::Replay(bytes.clone()),
+            Some((last, _)) if tick < *last && tick != 0 => TickAction::Ignore,
+            _ => TickAction::Compute,
+        }
+    }
+
+    pub fn store(&mut self, tick: u64, bytes: &[u8]) {
+        self.last = Some((tick, bytes.to_vec()));
+    }
+}
+
 /// Holds the service's liveliness token (`alive/<service>`) until `shutdown` turns true (or its
 /// sender is gone), then withdraws it. A service's `run` ends with this after declaring its entities.
 pub async fn stay_alive_until_shutdown(
@@ -149,6 +180,17 @@ pub async fn wait_alive(session: &Session, keys: &crate::keys::Keys, names: &[&s
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tick_replay_answers_again_ignores_old_ticks_and_restarts_at_zero() {
+        let mut r = TickReplay::default();
+        assert_eq!(r.check(0), TickAction::Compute);
+        r.store(5, b"five");
+        assert_eq!(r.check(5), TickAction::Replay(b"five".to_vec()));
+        assert_eq!(r.check(4), TickAction::Ignore);
+        assert_eq!(r.check(6), TickAction::Compute);
+        assert_eq!(r.check(0), TickAction::Compute, "a new run");
+    }
 
     #[test]
     fn default_config_stays_on_loopback_without_multicast() {

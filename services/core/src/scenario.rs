@@ -18,6 +18,8 @@ pub mod limits {
     pub const MAX_ABS_VX_M_S: f64 = 1.0;
     pub const MAX_ABS_VY_M_S: f64 = 0.5;
     pub const MAX_ABS_WZ_RAD_S: f64 = 1.5;
+    /// |vx|, |vy|, |wz| limits in that order.
+    pub const VELOCITY: [f64; 3] = [MAX_ABS_VX_M_S, MAX_ABS_VY_M_S, MAX_ABS_WZ_RAD_S];
     pub const MAX_PUSH_FORCE_N: f64 = 1000.0;
     pub const MAX_PUSH_DURATION_S: f64 = 5.0;
     pub const PUSH_HEIGHT_RANGE_M: [f64; 2] = [-0.4, 0.55];
@@ -280,6 +282,25 @@ pub fn load(root: &Path, name_or_path: &str) -> Result<(msg::Scenario, PathBuf),
         .map_err(|e| ScenarioError { file: file.clone(), message: format!("cannot read: {e}") })?;
     let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     Ok((parse(&text, &file, &stem)?, path))
+}
+
+/// The velocity command [vx, vy, wz] in force at `t_s`: the last schedule entry with t_s <= t
+/// (zero before any).
+pub fn command_at(schedule: &[msg::ScheduledVelocity], t_s: f64) -> [f64; 3] {
+    let mut c = [0.0; 3];
+    for s in schedule {
+        if s.t_s <= t_s + 1e-12 {
+            let v = s.command.unwrap_or_default();
+            c = [v.vx_m_s, v.vy_m_s, v.wz_rad_s];
+        }
+    }
+    c
+}
+
+/// The first component of [vx, vy, wz] that is not finite or beyond [`limits::VELOCITY`]:
+/// (index, value, limit).
+pub fn velocity_out_of_limits(v: [f64; 3]) -> Option<(usize, f64, f64)> {
+    (0..3).find(|&i| !(v[i].is_finite() && v[i].abs() <= limits::VELOCITY[i])).map(|i| (i, v[i], limits::VELOCITY[i]))
 }
 
 /// Writes a scenario in the file format (the inverse of [`parse`]; floats in Rust's shortest

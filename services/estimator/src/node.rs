@@ -8,7 +8,7 @@ use anyhow::Result;
 use brace_core::RobotModel;
 use brace_core::keys::Keys;
 use brace_core::msg::{BaseState, SensorFrame};
-use brace_core::node::{decode, stay_alive_until_shutdown, tick_publisher};
+use brace_core::node::{TickAction, TickReplay, decode, stay_alive_until_shutdown, tick_publisher};
 use prost::Message;
 use tokio::sync::watch;
 use zenoh::{Session, Wait};
@@ -19,14 +19,15 @@ use crate::filter::FilterNoise;
 struct TickState {
     core: Estimator,
     out: BaseState,
-    last: Option<(u64, Vec<u8>)>,
+    replay: TickReplay,
     rejected: u64,
 }
 
 pub async fn run(session: Session, keys: Keys, model: Arc<RobotModel>, shutdown: watch::Receiver<bool>) -> Result<()> {
     let core = Estimator::new(model, FilterNoise::default())?;
     let publisher = Arc::new(tick_publisher(&session, &keys.estimator_state).await?);
-    let state = Arc::new(Mutex::new(TickState { core, out: BaseState::default(), last: None, rejected: 0 }));
+    let state =
+        Arc::new(Mutex::new(TickState { core, out: BaseState::default(), replay: TickReplay::default(), rejected: 0 }));
     let key = keys.sim_sensors.clone();
     let cb_publisher = publisher.clone();
     let subscriber = session
@@ -42,10 +43,10 @@ pub async fn run(session: Session, keys: Keys, model: Arc<RobotModel>, shutdown:
                 }
             };
             let tick = frame.header.map(|h| h.tick).unwrap_or(0);
-            let bytes = match &s.last {
-                Some((last, bytes)) if *last == tick => bytes.clone(),
-                Some((last, _)) if tick < *last && tick != 0 => return,
-                _ => {
+            let bytes = match s.replay.check(tick) {
+                TickAction::Replay(bytes) => bytes,
+                TickAction::Ignore => return,
+                TickAction::Compute => {
                     if tick == 0 {
                         s.core.reset();
                     }
@@ -56,7 +57,7 @@ pub async fn run(session: Session, keys: Keys, model: Arc<RobotModel>, shutdown:
                         return;
                     }
                     let bytes = s.out.encode_to_vec();
-                    s.last = Some((tick, bytes.clone()));
+                    s.replay.store(tick, &bytes);
                     bytes
                 }
             };
