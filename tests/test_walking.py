@@ -19,7 +19,7 @@ def test_hlip_walks_10_s_at_0_3_m_s_and_tracks_the_command(tmp_path):
     assert 2.0 < distance < 3.4, f"10 s at 0.3 m/s (after the 0.75 s ramp) walks about 2.8 m, not {distance:.2f}"
     # The estimator never sees truth, yet follows it.
     assert out["estimator_roll_pitch_rmse_rad"] < 0.01
-    assert out["estimator_com_velocity_rmse_m_s"] < 0.15
+    assert out["estimator_com_velocity_rmse_m_s"] < 0.05, "the issue's accuracy target"
 
 
 def test_a_nan_velocity_command_is_refused_and_the_walk_goes_on():

@@ -147,6 +147,8 @@ class Simulator:
         mujoco.mj_forward(m, d)
         mujoco.mj_subtreeVel(m, d)
         self.nominal_com_height_m = float(d.subtree_com[self.torso][2])
+        self._accel_sum = self._sensor("imu_accel").copy()
+        self._accel_steps = 1
 
     def _classify_geoms(self) -> np.ndarray:
         """Per geom: 0 other robot part, 1 torso/head, 2 left shoulder, 3 right shoulder, 4 left hand,
@@ -233,6 +235,7 @@ class Simulator:
         tau = kp (q_des - q) + kd (qd_des - qd) + tau_ff, clipped to the actuator limits, at every
         physics step. Without a command (or with damping_only) the drivers apply damping only."""
         m, d = self.model, self.data
+        accel_steps = 0
         for _ in range(self.decimation):
             q = d.qpos[self._q_index]
             qd = d.qvel[self._qd_index]
@@ -246,6 +249,14 @@ class Simulator:
             self._apply_pushes()
             mujoco.mj_step(m, d)
             self.step += 1
+            # The accelerometer reads the state the step started from: summing it over the tick gives
+            # the tick's mean acceleration, what an IMU's delta-velocity output reports. One 1 kHz sample
+            # per tick would alias foot impacts (a few ms long) into a velocity bias.
+            if accel_steps == 0:
+                self._accel_sum[:] = 0.0
+            self._accel_sum += self._sensor("imu_accel")
+            accel_steps += 1
+        self._accel_steps = accel_steps
 
     # ------------------------------------------------------------------ outputs
 
@@ -265,7 +276,8 @@ class Simulator:
             mujoco.mju_axisAngle2Quat(dq, err / (np.linalg.norm(err) + 1e-300), np.linalg.norm(err))
             mujoco.mju_mulQuat(quat, dq, quat.copy())
         gyro = self._sensor("imu_gyro") + cfg.imu_gyro_bias_rad_s + rng.normal(0, cfg.imu_gyro_noise_std_rad_s, 3)
-        acc = self._sensor("imu_accel") + cfg.imu_accel_bias_m_s2 + rng.normal(0, cfg.imu_accel_noise_std_m_s2, 3)
+        acc_mean = self._accel_sum / self._accel_steps
+        acc = acc_mean + cfg.imu_accel_bias_m_s2 + rng.normal(0, cfg.imu_accel_noise_std_m_s2, 3)
         o = msg.imu.orientation_world_wxyz
         o.w, o.x, o.y, o.z = quat.tolist()
         g = msg.imu.angular_velocity_body_rad_s

@@ -153,3 +153,42 @@ def test_config_refuses_unknown_keys_and_bad_values():
         SimConfig.from_table({"lidar_rate": 10})
     with pytest.raises(ValueError, match="control_decimation"):
         SimConfig.from_table({"control_decimation": 3})
+
+
+def test_accelerometer_reports_the_ticks_mean_acceleration_through_foot_impacts():
+    """Dropped 3 cm onto its feet, the robot's IMU reading times the tick must equal the IMU point's
+    change of velocity over that tick (a delta-velocity IMU), impacts included: a single sample per
+    tick would alias the impacts, which last a few physics steps."""
+    import mujoco
+
+    sim = make_sim()
+    sim.cfg.imu_accel_noise_std_m_s2 = 0.0
+    sim.data.qpos[2] += 0.03
+    mujoco.mj_forward(sim.model, sim.data)
+    site = sim.model.site("imu").id
+    gravity = sim.model.opt.gravity
+
+    def imu_velocity_world() -> np.ndarray:
+        # After mj_step, cvel still describes the state the step started from: bring it up to date.
+        # (This also overwrites sensordata, so the frame is read before.)
+        mujoco.mj_forward(sim.model, sim.data)
+        v = np.zeros(6)
+        mujoco.mj_objectVelocity(sim.model, sim.data, mujoco.mjtObj.mjOBJ_SITE, site, v, 0)
+        return v[3:].copy()
+
+    worst, biggest = 0.0, 0.0
+    v0 = imu_velocity_world()
+    for _ in range(60):
+        rot = sim.data.site_xmat[site].reshape(3, 3).copy()
+        sim.advance(hold(sim))
+        measured = pb.SensorFrame()
+        sim.sensor_frame(measured)
+        v1 = imu_velocity_world()
+        a = measured.imu.linear_acceleration_body_m_s2
+        accel_world = rot @ np.array([a.x, a.y, a.z]) + gravity
+        actual = (v1 - v0) / sim.control_dt
+        v0 = v1
+        biggest = max(biggest, float(np.linalg.norm(actual)))
+        worst = max(worst, float(np.linalg.norm(accel_world - actual)))
+    assert biggest > 20.0, "the drop must produce a hard impact"
+    assert worst <= 0.02 * biggest

@@ -13,7 +13,7 @@ use brace_core::msg::{BaseState, ContactWindow, Foot, JointCommand, StepPlan, Ve
 use brace_core::{Kinematics, RobotModel};
 use brace_stepping::bezier;
 use brace_stepping::hlip::Hlip;
-use nalgebra::{Rotation3, Vector2, Vector3};
+use nalgebra::{Rotation3, UnitQuaternion, Vector2, Vector3};
 
 use crate::ik::{Leg, solve_leg};
 use crate::{ControlError, gravity_feedforward};
@@ -167,10 +167,14 @@ impl HlipController {
         // HLIP in the heading frame, relative to the stance foot.
         let heading = Rotation3::from_axis_angle(&Vector3::z_axis(), self.heading_rad);
         let rel = heading.inverse() * (com - feet[self.stance]);
-        // The torso's velocity, not the whole-body CoM's: the swing leg's momentum would otherwise
-        // feed back into the step it is taking (the torso carries 55 % of the mass).
+        // The torso's CoM velocity, not the whole-body CoM's: the swing leg's momentum would otherwise
+        // feed back into the step it is taking (the torso carries 55 % of the mass). Not the base
+        // origin's either: it sits 0.16 m above the torso's CoM and sways with every step's roll.
         let base_v = state.base_velocity_world_m_s.ok_or(ControlError::Missing("base_velocity_world_m_s"))?.to_vector();
-        let vel = heading.inverse() * base_v;
+        let omega = state.angular_velocity_world_rad_s.map(|w| w.to_vector()).unwrap_or_default();
+        let orientation = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+        let torso_com_v = base_v + omega.cross(&(orientation * model.bodies[0].com_in_body_m)); // body 0: the torso
+        let vel = heading.inverse() * torso_com_v;
         let _ = com_v;
         let hlip = Hlip::new(self.z0_m, -model.gravity_m_s2.z, t_ssp, 0.0).expect("valid HLIP parameters");
         let gain = hlip.deadbeat_gain();

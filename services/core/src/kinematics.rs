@@ -70,6 +70,12 @@ impl Kinematics {
         self.body_pos_world_m[s.body] + self.body_rot_world[s.body] * s.pos_in_body_m
     }
 
+    /// The lowest point of a contact sphere in the world frame (where it touches flat ground), m.
+    pub fn sphere_bottom_world_m(&self, model: &RobotModel, sphere: usize) -> Vector3<f64> {
+        let s = &model.contact_spheres[sphere];
+        self.body_pos_world_m[s.body] + self.body_rot_world[s.body] * s.center_in_body_m - Vector3::z() * s.radius_m
+    }
+
     /// Whole-body centre of mass in the world frame, m (MuJoCo's `subtree_com` of the root).
     pub fn com_world_m(&self, model: &RobotModel) -> Vector3<f64> {
         let mut acc = Vector3::zeros();

@@ -63,6 +63,15 @@ pub struct Site {
     pub pos_in_body_m: Vector3<f64>,
 }
 
+/// A named sphere geom (the feet's toe and heel, the hands): where the robot touches the world.
+#[derive(Debug, Clone)]
+pub struct ContactSphere {
+    pub name: String,
+    pub body: usize,
+    pub center_in_body_m: Vector3<f64>,
+    pub radius_m: f64,
+}
+
 /// A named pose of the model (MJCF `<key>`), full qpos.
 #[derive(Debug, Clone)]
 pub struct Keyframe {
@@ -77,6 +86,8 @@ pub struct RobotModel {
     /// Actuated joints in MJCF (= qpos and actuator) order.
     pub joints: Vec<Joint>,
     pub sites: Vec<Site>,
+    /// Named sphere geoms; other geoms are the simulator's business.
+    pub contact_spheres: Vec<ContactSphere>,
     pub keyframes: Vec<Keyframe>,
     pub gravity_m_s2: Vector3<f64>,
     pub timestep_s: f64,
@@ -99,6 +110,12 @@ impl RobotModel {
             .iter()
             .position(|s| s.name == name)
             .ok_or_else(|| ModelError::UnknownName { kind: "site", name: name.into() })
+    }
+    pub fn contact_sphere_index(&self, name: &str) -> Result<usize, ModelError> {
+        self.contact_spheres
+            .iter()
+            .position(|s| s.name == name)
+            .ok_or_else(|| ModelError::UnknownName { kind: "sphere geom", name: name.into() })
     }
     pub fn body_index(&self, name: &str) -> Result<usize, ModelError> {
         self.bodies
@@ -144,6 +161,7 @@ impl RobotModel {
             bodies: Vec::new(),
             joints: Vec::new(),
             sites: Vec::new(),
+            contact_spheres: Vec::new(),
             keyframes: Vec::new(),
             gravity_m_s2: Vector3::new(0.0, 0.0, -9.81),
             timestep_s: 0.002,
@@ -295,6 +313,19 @@ fn parse_body(model: &mut RobotModel, node: roxmltree::Node, parent: Option<usiz
                 }
                 model.sites.push(Site { name: required(child, "name")?.to_string(), body: index, pos_in_body_m: pos });
             }
+            "geom" if child.attribute("type") == Some("sphere") && child.attribute("name").is_some() => {
+                let center = match child.attribute("pos") {
+                    Some(p) => vec3(child, "pos", p)?,
+                    None => Vector3::zeros(),
+                };
+                let radius_m = vec_n(child, "size", required(child, "size")?, 1)?[0];
+                model.contact_spheres.push(ContactSphere {
+                    name: required(child, "name")?.to_string(),
+                    body: index,
+                    center_in_body_m: center,
+                    radius_m,
+                });
+            }
             "body" => parse_body(model, child, Some(index))?,
             _ => {}
         }
@@ -363,6 +394,14 @@ mod tests {
         assert_eq!(m.joints[17].name, "right_elbow");
         assert!(m.site_index("left_foot").is_ok());
         assert!(m.keyframe("nominal").is_ok());
+        // Toe and heel: 10.8 cm apart, 2 cm spheres, on the foot body; the sole site level with their bottoms.
+        let toe = &m.contact_spheres[m.contact_sphere_index("left_toe_geom").unwrap()];
+        let heel = &m.contact_spheres[m.contact_sphere_index("left_heel_geom").unwrap()];
+        assert_eq!(toe.body, m.body_index("left_foot").unwrap());
+        assert!((toe.center_in_body_m.x - heel.center_in_body_m.x - 0.108).abs() < 1e-12);
+        assert_eq!(toe.radius_m, 0.02);
+        let sole = &m.sites[m.site_index("left_foot").unwrap()];
+        assert!((sole.pos_in_body_m.z - (toe.center_in_body_m.z - toe.radius_m)).abs() < 1e-12);
     }
 
     #[test]

@@ -1,11 +1,12 @@
-//! The linear Kalman filter over base position, base velocity and both foot positions (world frame),
-//! with the IMU's orientation taken as known (the usual legged-robot filter, e.g. Bloesch et al.):
+//! The linear Kalman filter over the IMU's position and velocity and both foot positions (world frame),
+//! with the IMU's orientation taken as known (the usual legged-robot filter, e.g. Bloesch et al.).
+//! It tracks the accelerometer's own point so that the measured acceleration is that point's:
 //!
-//! - state x = [p_base (3), v_base (3), p_left (3), p_right (3)], m and m/s;
+//! - state x = [p_imu (3), v_imu (3), p_left (3), p_right (3)], m and m/s;
 //! - predict with the accelerometer: a = R f_body + g, p += v dt + a dt²/2, v += a dt; a foot in
 //!   contact stays put (small process noise), a foot in swing may move anywhere (large noise);
-//! - update with leg kinematics: R · r_foot(q) = p_foot − p_base for each foot, and, for a foot in
-//!   contact, its height on the (flat, z = 0) ground.
+//! - update with leg kinematics: R · r_foot(q) = p_foot − p_imu for each foot, and, for a foot in
+//!   contact, its height above the (flat, z = 0) ground given by how far the foot rolls on toe or heel.
 
 use nalgebra::{SMatrix, SVector, Vector3};
 
@@ -56,10 +57,10 @@ impl BaseFilter {
         BaseFilter { x: initial, p, noise }
     }
 
-    pub fn base_position(&self) -> Vector3<f64> {
+    pub fn imu_position(&self) -> Vector3<f64> {
         self.x.fixed_rows::<3>(0).into_owned()
     }
-    pub fn base_velocity(&self) -> Vector3<f64> {
+    pub fn imu_velocity(&self) -> Vector3<f64> {
         self.x.fixed_rows::<3>(3).into_owned()
     }
     pub fn foot(&self, side: usize) -> Vector3<f64> {
@@ -72,8 +73,8 @@ impl BaseFilter {
         for i in 0..3 {
             f[(i, 3 + i)] = dt_s;
         }
-        let p = self.base_position() + self.base_velocity() * dt_s + accel_world_m_s2 * (0.5 * dt_s * dt_s);
-        let v = self.base_velocity() + accel_world_m_s2 * dt_s;
+        let p = self.imu_position() + self.imu_velocity() * dt_s + accel_world_m_s2 * (0.5 * dt_s * dt_s);
+        let v = self.imu_velocity() + accel_world_m_s2 * dt_s;
         self.x.fixed_rows_mut::<3>(0).copy_from(&p);
         self.x.fixed_rows_mut::<3>(3).copy_from(&v);
         let mut q = Cov::zeros();
@@ -94,13 +95,14 @@ impl BaseFilter {
         self.p = f * self.p * f.transpose() + q;
     }
 
-    /// Update with the kinematic foot positions relative to the base (world-oriented), and the ground
-    /// height of feet in contact.
-    pub fn update(&mut self, foot_rel_world_m: [Vector3<f64>; 2], contact: [bool; 2]) {
+    /// Update with the kinematic foot positions relative to the IMU (world-oriented), and, for feet in
+    /// contact, the ground height: the foot point stands `sole_lift_m` above the ground (0 for a flat
+    /// foot, more when the foot rolls on its toe or heel).
+    pub fn update(&mut self, foot_rel_world_m: [Vector3<f64>; 2], sole_lift_m: [f64; 2], contact: [bool; 2]) {
         let rk = self.noise.kinematics_m.powi(2);
         for side in 0..2 {
             for axis in 0..3 {
-                // z = p_foot[axis] − p_base[axis]
+                // z = p_foot[axis] − p_imu[axis]
                 let mut h = SMatrix::<f64, 1, 12>::zeros();
                 h[(0, axis)] = -1.0;
                 h[(0, 6 + 3 * side + axis)] = 1.0;
@@ -109,7 +111,7 @@ impl BaseFilter {
             if contact[side] {
                 let mut h = SMatrix::<f64, 1, 12>::zeros();
                 h[(0, 6 + 3 * side + 2)] = 1.0;
-                self.scalar_update(&h, 0.0, self.noise.ground_height_m.powi(2));
+                self.scalar_update(&h, sole_lift_m[side], self.noise.ground_height_m.powi(2));
             }
         }
     }
@@ -154,15 +156,15 @@ mod tests {
             let noisy_a = truth_a(t) + Vector3::from_fn(|_, _| rng.random_range(-0.2..0.2));
             f.predict(dt, &noisy_a, [true, true]);
             let rel = feet.map(|p| p - truth_p(t) + Vector3::from_fn(|_, _| rng.random_range(-0.003..0.003)));
-            f.update(rel, [true, true]);
+            f.update(rel, [0.0; 2], [true, true]);
             if t > 1.0 {
-                sq += (f.base_velocity() - truth_v(t)).norm_squared();
+                sq += (f.imu_velocity() - truth_v(t)).norm_squared();
                 n += 1;
             }
         }
         let rmse = (sq / n as f64).sqrt();
         assert!(rmse < 0.02, "velocity RMSE {rmse}");
-        assert!((f.base_position() - truth_p(5000.0 * dt)).norm() < 0.01);
+        assert!((f.imu_position() - truth_p(5000.0 * dt)).norm() < 0.01);
     }
 
     #[test]
@@ -175,10 +177,10 @@ mod tests {
         for _ in 0..200 {
             f.predict(0.002, &Vector3::zeros(), [true, false]);
             // Right foot measured 10 cm forward and 5 cm up: it is swinging there.
-            f.update([Vector3::new(0.0, 0.09, -0.96), Vector3::new(0.1, -0.09, -0.91)], [true, false]);
+            f.update([Vector3::new(0.0, 0.09, -0.96), Vector3::new(0.1, -0.09, -0.91)], [0.0; 2], [true, false]);
         }
         assert!((f.foot(1) - Vector3::new(0.1, -0.09, 0.05)).norm() < 0.005, "{:?}", f.foot(1));
         assert!((f.foot(0) - Vector3::new(0.0, 0.09, 0.0)).norm() < 0.002);
-        assert!(f.base_velocity().norm() < 0.01);
+        assert!(f.imu_velocity().norm() < 0.01);
     }
 }

@@ -3,7 +3,10 @@
 //!
 //! [`Estimator`] is the pure core (one call per control tick); [`node::run`] is the Zenoh wiring.
 //! Orientation θ and ω come from the IMU (its attitude quaternion and gyro, rotated to the world);
-//! base position and velocity from the Kalman filter in [`filter`]; the CoM position and velocity from
+//! the IMU site's position and velocity from the Kalman filter in [`filter`] (the filter tracks the
+//! accelerometer's own point, so its input needs no lever-arm term: the IMU sits 0.14 m below the base
+//! origin, and ω̇ × r alone reaches about 1 m/s² while walking); the base from the IMU site through the
+//! rigid offset (v_base = v_imu − ω × R r_imu); the CoM position and velocity from
 //! the filter's base state, the IMU orientation and the MJCF kinematics (p_c = p_base + R c(q),
 //! ṗ_c = J_com(q) [v_base, ω_body, q̇]).
 //!
@@ -39,6 +42,9 @@ pub enum EstimatorError {
 pub struct Estimator {
     model: Arc<RobotModel>,
     feet: [usize; 2],
+    imu: usize,
+    /// Toe and heel spheres of each foot.
+    soles: [[usize; 2]; 2],
     filter: Option<BaseFilter>,
     noise: FilterNoise,
     contact: [bool; 2],
@@ -50,9 +56,26 @@ pub struct Estimator {
 impl Estimator {
     pub fn new(model: Arc<RobotModel>, noise: FilterNoise) -> anyhow::Result<Self> {
         let feet = [model.site_index("left_foot")?, model.site_index("right_foot")?];
+        let imu = model.site_index("imu")?;
+        let sphere = |name: &str| model.contact_sphere_index(name);
+        let soles = [
+            [sphere("left_toe_geom")?, sphere("left_heel_geom")?],
+            [sphere("right_toe_geom")?, sphere("right_heel_geom")?],
+        ];
         let qpos = vec![0.0; model.nq()];
         let qvel = DVector::zeros(model.nv());
-        Ok(Estimator { model, feet, filter: None, noise, contact: [true, true], last_time_s: 0.0, qpos, qvel })
+        Ok(Estimator {
+            model,
+            feet,
+            imu,
+            soles,
+            filter: None,
+            noise,
+            contact: [true, true],
+            last_time_s: 0.0,
+            qpos,
+            qvel,
+        })
     }
 
     /// Forgets the state (a new run).
@@ -91,14 +114,25 @@ impl Estimator {
         let orientation = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
         let rot = orientation.to_rotation_matrix();
 
-        // Feet relative to the base, world-oriented: kinematics with the base at the origin.
+        // Feet and IMU relative to the base, world-oriented: kinematics with the base at the origin.
         self.qpos[0..3].fill(0.0);
         self.qpos[3..7].copy_from_slice(&[orientation.w, orientation.i, orientation.j, orientation.k]);
         for (j, joint) in model.joints.iter().enumerate() {
             self.qpos[joint.qpos_index] = joints.position_rad[j];
         }
         let kin_rel = Kinematics::new(model, &self.qpos);
+        let imu_rel = kin_rel.site_pos_world_m(model, self.imu);
         let feet_rel = self.feet.map(|s| kin_rel.site_pos_world_m(model, s));
+        let feet_from_imu = feet_rel.map(|f| f - imu_rel);
+        // A loaded foot rolls on its toe or heel: the lower of the two rests on the ground, not the sole's
+        // centre (which would rise up to 2 cm off the ground and read as the body sinking).
+        let sole_lift = std::array::from_fn(|side| {
+            let lowest = self.soles[side]
+                .iter()
+                .map(|&s| kin_rel.sphere_bottom_world_m(model, s).z)
+                .fold(f64::INFINITY, f64::min);
+            feet_rel[side].z - lowest
+        });
 
         let forces = frame.contacts.unwrap_or_default();
         for (i, f) in [forces.left_foot_normal_force_n, forces.right_foot_normal_force_n].into_iter().enumerate() {
@@ -107,12 +141,12 @@ impl Estimator {
 
         match &mut self.filter {
             None => {
-                let lowest = feet_rel.iter().map(|f| f.z).fold(f64::INFINITY, f64::min);
-                let base = Vector3::new(0.0, 0.0, -lowest);
+                let lowest = (0..2).map(|i| feet_from_imu[i].z - sole_lift[i]).fold(f64::INFINITY, f64::min);
+                let imu_start = Vector3::new(imu_rel.x, imu_rel.y, -lowest);
                 let mut x0 = State::zeros();
-                x0.fixed_rows_mut::<3>(0).copy_from(&base);
-                x0.fixed_rows_mut::<3>(6).copy_from(&(base + feet_rel[0]));
-                x0.fixed_rows_mut::<3>(9).copy_from(&(base + feet_rel[1]));
+                x0.fixed_rows_mut::<3>(0).copy_from(&imu_start);
+                x0.fixed_rows_mut::<3>(6).copy_from(&(imu_start + feet_from_imu[0]));
+                x0.fixed_rows_mut::<3>(9).copy_from(&(imu_start + feet_from_imu[1]));
                 self.filter = Some(BaseFilter::new(x0, self.noise));
             }
             Some(filter) => {
@@ -125,13 +159,14 @@ impl Estimator {
                 }
                 let accel_world = rot * accel.to_vector() + model.gravity_m_s2;
                 filter.predict(dt, &accel_world, self.contact);
-                filter.update(feet_rel, self.contact);
+                filter.update(feet_from_imu, sole_lift, self.contact);
             }
         }
         self.last_time_s = header.sim_time_s;
         let filter = self.filter.as_ref().expect("initialised above");
-        let base_p = filter.base_position();
-        let base_v = filter.base_velocity();
+        let omega_world = rot * gyro.to_vector();
+        let base_p = filter.imu_position() - imu_rel;
+        let base_v = filter.imu_velocity() - omega_world.cross(&imu_rel);
 
         // CoM and its velocity from the full kinematics at the estimated base pose.
         self.qpos[0..3].copy_from_slice(base_p.as_slice());
@@ -143,7 +178,6 @@ impl Estimator {
             self.qvel[joint.dof_index] = joints.velocity_rad_s[j];
         }
         let com_v = kin.com_jacobian(model) * &self.qvel;
-        let omega_world = rot * gyro.to_vector();
         let (roll, pitch, yaw) = orientation.euler_angles();
 
         out.header = frame.header;
