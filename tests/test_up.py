@@ -1,10 +1,12 @@
 """`brace up`: the real-time stack starts, takes a push over Zenoh, and Ctrl-C stops every process."""
 
+import contextlib
 import os
 import signal
 import socket
 import subprocess
 import time
+from collections.abc import Iterator
 
 import zenoh
 
@@ -26,21 +28,36 @@ def children_of(pid: int) -> list[int]:
     return [int(p) for p in out.stdout.split()]
 
 
-def test_up_runs_in_real_time_takes_a_push_and_stops_cleanly_on_sigint(tmp_path):
+@contextlib.contextmanager
+def running_up(tmp_path, *args: str) -> Iterator[tuple[int, list[int]]]:
+    """`brace up ARGS` on a private port until the block ends, then SIGINT; yields (port, sim pids)."""
     port = free_port()
     e = env()
     e["BRACE_ZENOH_ENDPOINT"] = f"tcp/127.0.0.1:{port}"
-    log = (tmp_path / "up.log").open("w+")
-    proc = subprocess.Popen([str(BRACE), "up"], env=e, stdout=log, stderr=subprocess.STDOUT)
+    log_path = tmp_path / "up.log"
+    log = log_path.open("w+")
+    proc = subprocess.Popen([str(BRACE), "up", *args], env=e, stdout=log, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 60
-        while "running scenario" not in (tmp_path / "up.log").read_text():
-            assert proc.poll() is None, (tmp_path / "up.log").read_text()
+        while "running scenario" not in log_path.read_text():
+            assert proc.poll() is None, log_path.read_text()
             assert time.monotonic() < deadline, "brace up did not start"
             time.sleep(0.2)
         sims = children_of(proc.pid)
         assert sims, "the simulator runs as a child process"
+        yield port, sims
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            code = proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise
+    assert code == 0, log_path.read_text()
 
+
+def test_up_runs_in_real_time_takes_a_push_and_stops_cleanly_on_sigint(tmp_path):
+    with running_up(tmp_path) as (port, sims):
         keys = Keys.for_robot("brace")
         session = zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}"))
         pushes_seen, ticks = [], []
@@ -61,13 +78,48 @@ def test_up_runs_in_real_time_takes_a_push_and_stops_cleanly_on_sigint(tmp_path)
         session.close()
         assert ticks and ticks[-1] > ticks[0], "truth flows in real time"
         assert pushes_seen, "the push reached the simulator and shows in the truth"
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            code = proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            raise
-    assert code == 0, (tmp_path / "up.log").read_text()
     for pid in sims:
         assert not os.path.exists(f"/proc/{pid}") or "zombie" in open(f"/proc/{pid}/status").read().lower()
+
+
+def test_live_velocity_and_gait_commands_steer_the_walk_and_bad_ones_are_counted(tmp_path):
+    """Walking in real time: NaN and out-of-limit velocity commands are refused and counted in the
+    step plan while the last valid command stays in force; cmd/gait switches to 1/5 s steps."""
+    with running_up(tmp_path, "--scenario", "walk", "--controller", "hlip") as (port, _):
+        keys = Keys.for_robot("brace")
+        session = zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}"))
+        plans: list[pb.StepPlan] = []
+        lowest_com = [10.0]
+        sub = session.declare_subscriber(
+            keys.step_plan, lambda s: plans.append(pb.StepPlan.FromString(s.payload.to_bytes()))
+        )
+
+        def on_truth(sample):
+            lowest_com[0] = min(
+                lowest_com[0], pb.GroundTruth.FromString(sample.payload.to_bytes()).com_position_world_m.z
+            )
+
+        truth_sub = session.declare_subscriber(keys.sim_truth, on_truth)
+
+        def velocity(vx, vy=0.0, wz=0.0):
+            session.put(keys.cmd_velocity, pb.VelocityCommand(vx_m_s=vx, vy_m_s=vy, wz_rad_s=wz).SerializeToString())
+
+        time.sleep(0.5)
+        velocity(0.2)
+        time.sleep(1.0)
+        velocity(float("nan"))
+        velocity(0.2, vy=5.0)
+        time.sleep(1.0)
+        assert plans, "the stepping service publishes a plan every tick"
+        newest = plans[-1]
+        assert newest.rejected_velocity_commands == 2
+        assert abs(newest.command.vx_m_s - 0.2) < 1e-9, "the last valid command stays in force"
+        assert newest.step_period_s == 1.0 / 3.0 and not newest.fast_steps
+        session.put(keys.cmd_gait, pb.GaitCommand(fast_steps=True).SerializeToString())
+        time.sleep(1.0)
+        newest = plans[-1]
+        assert newest.fast_steps and newest.step_period_s == 0.2
+        sub.undeclare()
+        truth_sub.undeclare()
+        session.close()
+        assert lowest_com[0] > 0.6, "it kept walking (no fall)"

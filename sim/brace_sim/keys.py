@@ -22,6 +22,7 @@ class Keys:
     joint_cmd: str
     cmd_push: str
     cmd_velocity: str
+    cmd_gait: str
     alive_prefix: str
 
     @staticmethod
@@ -44,6 +45,7 @@ class Keys:
             joint_cmd=full["joint_cmd"],
             cmd_push=full["cmd_push"],
             cmd_velocity=full["cmd_velocity"],
+            cmd_gait=full["cmd_gait"],
             alive_prefix=full["alive"],
         )
 

@@ -18,11 +18,18 @@ use tokio::task::JoinHandle;
 use zenoh::Session;
 
 /// Every service the CLI can host; `brace service NAME` runs one of them alone.
-pub const SERVICES: &[&str] = &["estimator", "control"];
+pub const SERVICES: &[&str] = &["estimator", "stepping", "control"];
 
-/// Everything a stack runs: the simulator and every service (their liveliness token names).
-pub fn stack_members() -> Vec<&'static str> {
-    std::iter::once("sim").chain(SERVICES.iter().copied()).collect()
+/// The services a stack runs for `controller`: stepping only under a controller that steps (the
+/// stand controller has no use for step plans, and its loop should not pay for them).
+pub fn services_for(controller: &str) -> Vec<&'static str> {
+    let steps = brace_control::STEPPING_CONTROLLERS.contains(&controller);
+    SERVICES.iter().copied().filter(|s| *s != "stepping" || steps).collect()
+}
+
+/// Everything a stack runs for `controller`: the simulator and its services (liveliness token names).
+pub fn stack_members(controller: &str) -> Vec<&'static str> {
+    std::iter::once("sim").chain(services_for(controller)).collect()
 }
 
 /// The Python interpreter of the project's environment (BRACE_PYTHON overrides).
@@ -125,7 +132,7 @@ impl Services {
     ) -> Self {
         let (tx, rx) = watch::channel(false);
         let mut tasks = Vec::new();
-        for name in SERVICES {
+        for name in services_for(&scenario.controller) {
             let handle =
                 spawn_service(name, session.clone(), keys.clone(), model.clone(), config.clone(), scenario, rx.clone());
             tasks.push((name.to_string(), handle));
@@ -168,10 +175,13 @@ pub fn spawn_service(
 ) -> JoinHandle<Result<()>> {
     match name {
         "estimator" => tokio::spawn(brace_estimator::node::run(session, keys, model, shutdown)),
+        "stepping" => {
+            let schedule = scenario.commands.clone();
+            tokio::spawn(brace_stepping::node::run(session, keys, model, schedule, shutdown))
+        }
         "control" => {
             let controller = scenario.controller.clone();
-            let schedule = scenario.commands.clone();
-            tokio::spawn(brace_control::node::run(session, keys, model, config, controller, schedule, shutdown))
+            tokio::spawn(brace_control::node::run(session, keys, model, config, controller, shutdown))
         }
         other => {
             let other = other.to_string();

@@ -122,7 +122,7 @@ async fn drive(
     services: &mut Services,
     mut csv: Option<&mut TruthCsv>,
 ) -> Result<RunSummary> {
-    wait_alive(session, keys, &launcher::stack_members(), Duration::from_secs(60))
+    wait_alive(session, keys, &launcher::stack_members(&scenario.controller), Duration::from_secs(60))
         .await
         .context("starting the stack")?;
     if let Some(name) = services.failed() {

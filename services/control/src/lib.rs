@@ -20,6 +20,8 @@ use nalgebra::{DVector, Vector3};
 
 /// Names of the controllers this crate provides.
 pub const CONTROLLERS: &[&str] = &["stand", "hlip"];
+/// The controllers that follow the stepping service's plan.
+pub const STEPPING_CONTROLLERS: &[&str] = &["hlip"];
 
 /// A foot carries load only above this measured normal force, N.
 const FOOT_CONTACT_THRESHOLD_N: f64 = 5.0;

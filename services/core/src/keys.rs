@@ -25,6 +25,7 @@ struct Catalogue {
     joint_cmd: Entry,
     cmd_push: Entry,
     cmd_velocity: Entry,
+    cmd_gait: Entry,
     alive: Entry,
 }
 
@@ -43,6 +44,7 @@ pub struct Keys {
     pub joint_cmd: String,
     pub cmd_push: String,
     pub cmd_velocity: String,
+    pub cmd_gait: String,
     alive_prefix: String,
 }
 
@@ -67,6 +69,7 @@ impl Keys {
             joint_cmd: full(c.joint_cmd),
             cmd_push: full(c.cmd_push),
             cmd_velocity: full(c.cmd_velocity),
+            cmd_gait: full(c.cmd_gait),
             alive_prefix: full(c.alive),
         })
     }

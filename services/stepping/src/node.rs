@@ -1,0 +1,125 @@
+//! The stepping service's Zenoh node: estimator/state in, stepping/plan out, in the subscriber's
+//! callback (tick k's plan from tick k's estimate; control waits for both). A re-sent tick gets the
+//! same plan again, an older tick is ignored, a tick 0 after a later one is a new run; a bad state
+//! gets no plan (in lockstep the simulator then reports control's silence).
+//!
+//! Inputs besides the estimate: cmd/velocity (replaces the scenario's schedule; bad values are refused
+//! and counted in every plan) and cmd/gait (fast steps from the next step on).
+
+use std::sync::{Arc, Mutex};
+
+use anyhow::Result;
+use brace_core::RobotModel;
+use brace_core::keys::Keys;
+use brace_core::msg::{BaseState, GaitCommand, ScheduledVelocity, StepPlan, VelocityCommand};
+use brace_core::node::{TickAction, TickReplay, decode, stay_alive_until_shutdown, tick_publisher};
+use prost::Message;
+use tokio::sync::watch;
+use zenoh::{Session, Wait};
+
+use crate::command::CommandSource;
+use crate::planner::{StepParams, StepPlanner};
+
+struct TickState {
+    planner: StepPlanner,
+    plan: StepPlan,
+    replay: TickReplay,
+    rejected_states: u64,
+}
+
+/// Runs the stepping service until `shutdown` turns true.
+pub async fn run(
+    session: Session,
+    keys: Keys,
+    model: Arc<RobotModel>,
+    schedule: Vec<ScheduledVelocity>,
+    shutdown: watch::Receiver<bool>,
+) -> Result<()> {
+    let planner = StepPlanner::new(model, StepParams::default())?;
+    let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
+    let fast_steps = Arc::new(Mutex::new(false));
+    let publisher = Arc::new(tick_publisher(&session, &keys.step_plan).await?);
+    let state = Arc::new(Mutex::new(TickState {
+        planner,
+        plan: StepPlan::default(),
+        replay: TickReplay::default(),
+        rejected_states: 0,
+    }));
+    let key = keys.estimator_state.clone();
+    let (cb_commands, cb_fast) = (commands.clone(), fast_steps.clone());
+    let subscriber = session
+        .declare_subscriber(keys.estimator_state.clone())
+        .callback(move |sample| {
+            let Ok(mut s) = state.lock() else { return };
+            let estimate: BaseState = match decode(&sample) {
+                Ok(e) => e,
+                Err(e) => {
+                    s.rejected_states += 1;
+                    tracing::warn!(key = %key, rejected = s.rejected_states, "rejected estimator state: {e:#}");
+                    return;
+                }
+            };
+            let tick = estimate.header.map(|h| h.tick).unwrap_or(0);
+            let bytes = match s.replay.check(tick) {
+                TickAction::Replay(bytes) => bytes,
+                TickAction::Ignore => return,
+                TickAction::Compute => {
+                    if tick == 0 {
+                        s.planner.reset();
+                    }
+                    let t = estimate.header.map(|h| h.sim_time_s).unwrap_or(0.0);
+                    let (command, rejected) =
+                        cb_commands.lock().map(|c| (c.at(t), c.rejected)).unwrap_or(([0.0; 3], 0));
+                    s.planner.fast_steps = cb_fast.lock().map(|f| *f).unwrap_or(false);
+                    let TickState { planner, plan, .. } = &mut *s;
+                    if let Err(e) = planner.step(&estimate, command, plan) {
+                        s.rejected_states += 1;
+                        tracing::warn!(key = %key, tick, rejected = s.rejected_states, "rejected estimator state: {e}");
+                        return;
+                    }
+                    s.plan.rejected_velocity_commands = rejected;
+                    let bytes = s.plan.encode_to_vec();
+                    s.replay.store(tick, &bytes);
+                    bytes
+                }
+            };
+            drop(s);
+            if let Err(e) = publisher.put(bytes).wait() {
+                tracing::error!("publish step plan: {e}");
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.estimator_state))?;
+    let velocity_key = keys.cmd_velocity.clone();
+    let velocity_sub = session
+        .declare_subscriber(keys.cmd_velocity.clone())
+        .callback(move |sample| {
+            let result = decode::<VelocityCommand>(&sample)
+                .map_err(|e| format!("{e:#}"))
+                .and_then(|cmd| commands.lock().map_err(|e| e.to_string())?.offer(&cmd));
+            if let Err(e) = result {
+                tracing::warn!(key = %velocity_key, "rejected velocity command: {e}");
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.cmd_velocity))?;
+    let gait_key = keys.cmd_gait.clone();
+    let gait_sub = session
+        .declare_subscriber(keys.cmd_gait.clone())
+        .callback(move |sample| match decode::<GaitCommand>(&sample) {
+            Ok(g) => {
+                if let Ok(mut f) = fast_steps.lock() {
+                    *f = g.fast_steps;
+                }
+                tracing::info!(key = %gait_key, fast_steps = g.fast_steps, "gait command");
+            }
+            Err(e) => tracing::warn!(key = %gait_key, "rejected gait command: {e:#}"),
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.cmd_gait))?;
+    stay_alive_until_shutdown(&session, &keys, "stepping", shutdown).await?;
+    let _ = gait_sub.undeclare().await;
+    let _ = velocity_sub.undeclare().await;
+    let _ = subscriber.undeclare().await;
+    Ok(())
+}

@@ -1,0 +1,332 @@
+//! The step planner: the gait clock, HLIP stepping on the estimated state and the swing reference,
+//! one [`StepPlan`] per control tick (the stepping service's core: no I/O, no clock).
+//!
+//! Gait: single support only (T_DSP = 0), the stance foot switches every T_SSP (1/3 s, or 1/5 s with
+//! fast steps; a switch takes effect at the next step). The step of each plane is u = u* + K (x⁻ − x*)
+//! with x⁻ the pre-impact state predicted from the current one, K the deadbeat gain (eq. 23), clipped
+//! to what the legs reach. The swing reference blends from where the swing foot is now to the foothold
+//! (eqs. 24-25).
+
+use std::sync::Arc;
+
+use brace_core::msg::{BaseState, ContactWindow, Foot, StepPlan, Vec3, VelocityCommand};
+use brace_core::{Kinematics, RobotModel};
+use nalgebra::{Quaternion, Rotation3, UnitQuaternion, Vector2, Vector3};
+
+use crate::bezier;
+use crate::hlip::Hlip;
+
+/// How many single-support windows the plan's contact schedule covers (the current one included).
+pub const STEPS_AHEAD: usize = 4;
+
+#[derive(Debug, Clone)]
+pub struct StepParams {
+    pub t_ssp_s: f64,
+    pub t_ssp_fast_s: f64,
+    pub swing_apex_m: f64,
+    /// Nominal lateral distance between the feet, m.
+    pub step_width_m: f64,
+    pub max_step_forward_m: f64,
+    pub max_step_lateral_m: f64,
+    pub min_step_lateral_m: f64,
+    /// The command the gait follows changes at most this fast: m/s² for vx and vy, rad/s² for wz.
+    pub max_accel: [f64; 3],
+}
+
+impl Default for StepParams {
+    fn default() -> Self {
+        StepParams {
+            t_ssp_s: 1.0 / 3.0,
+            t_ssp_fast_s: 1.0 / 5.0,
+            swing_apex_m: 0.07,
+            step_width_m: 0.20,
+            max_step_forward_m: 0.5,
+            max_step_lateral_m: 0.4,
+            min_step_lateral_m: 0.12,
+            max_accel: [0.4, 0.4, 1.0],
+        }
+    }
+}
+
+/// The velocity command in the heading frame: vx, vy (m/s), wz (rad/s).
+pub type Velocity = [f64; 3];
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum PlanError {
+    #[error("base state has no {0}")]
+    Missing(&'static str),
+    #[error("base state field {0} is not finite")]
+    NotFinite(&'static str),
+}
+
+pub struct StepPlanner {
+    model: Arc<RobotModel>,
+    pub params: StepParams,
+    /// HLIP height: the nominal CoM above the soles, m.
+    z0_m: f64,
+    /// Gait state: 0 = left stance, 1 = right stance.
+    stance: usize,
+    step_start_s: f64,
+    /// The step period of the current step (a fast-steps switch waits for the next step).
+    step_period_s: f64,
+    heading_rad: f64,
+    last_time_s: Option<f64>,
+    /// Step fast (1/5 s) from the next step on.
+    pub fast_steps: bool,
+    /// The rate-limited command the gait follows.
+    pub command_followed: Velocity,
+    /// Last step lengths (heading frame), m.
+    pub last_step_m: [f64; 2],
+}
+
+impl StepPlanner {
+    pub fn new(model: Arc<RobotModel>, params: StepParams) -> anyhow::Result<Self> {
+        let key = model.keyframe("nominal")?;
+        let mut q0 = key.qpos.clone();
+        q0[0..3].fill(0.0);
+        let kin = Kinematics::new(&model, &q0);
+        let sole = ["left_foot", "right_foot"]
+            .iter()
+            .map(|s| model.site_index(s).map(|i| kin.site_pos_world_m(&model, i).z))
+            .collect::<Result<Vec<_>, _>>()?
+            .into_iter()
+            .fold(f64::INFINITY, f64::min);
+        let z0_m = kin.com_world_m(&model).z - sole;
+        let step_period_s = params.t_ssp_s;
+        Ok(StepPlanner {
+            model,
+            params,
+            z0_m,
+            stance: 1,
+            step_start_s: 0.0,
+            step_period_s,
+            heading_rad: 0.0,
+            last_time_s: None,
+            fast_steps: false,
+            command_followed: [0.0; 3],
+            last_step_m: [0.0; 2],
+        })
+    }
+
+    /// A new run: the first swing is the left foot again.
+    pub fn reset(&mut self) {
+        self.last_time_s = None;
+        self.command_followed = [0.0; 3];
+        self.stance = 1;
+        self.step_start_s = 0.0;
+        self.step_period_s = self.params.t_ssp_s;
+    }
+
+    /// The current stance foot (0 left, 1 right) and the phase of the step in [0, 1].
+    pub fn gait(&self, t_s: f64) -> (usize, f64) {
+        (self.stance, ((t_s - self.step_start_s) / self.step_period_s).clamp(0.0, 1.0))
+    }
+
+    /// Plans the tick of `state` under the velocity `command` into `plan` (every field rewritten).
+    pub fn step(&mut self, state: &BaseState, command: Velocity, plan: &mut StepPlan) -> Result<(), PlanError> {
+        let get = |v: Option<Vec3>, name: &'static str| -> Result<Vector3<f64>, PlanError> {
+            let v = v.ok_or(PlanError::Missing(name))?.to_vector();
+            if v.iter().all(|x| x.is_finite()) { Ok(v) } else { Err(PlanError::NotFinite(name)) }
+        };
+        let com = get(state.com_position_world_m, "com_position_world_m")?;
+        let base_v = get(state.base_velocity_world_m_s, "base_velocity_world_m_s")?;
+        let omega = get(state.angular_velocity_world_rad_s, "angular_velocity_world_rad_s")?;
+        let feet =
+            [get(state.left_foot_world_m, "left_foot_world_m")?, get(state.right_foot_world_m, "right_foot_world_m")?];
+        let q = state.orientation_world_wxyz.ok_or(PlanError::Missing("orientation_world_wxyz"))?;
+        if ![q.w, q.x, q.y, q.z].iter().all(|v| v.is_finite()) {
+            return Err(PlanError::NotFinite("orientation_world_wxyz"));
+        }
+        let orientation = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z));
+        let t = state.header.map(|h| h.sim_time_s).unwrap_or(0.0);
+        let dt = match self.last_time_s {
+            None => {
+                self.step_start_s = t;
+                self.heading_rad = orientation.euler_angles().2;
+                0.0
+            }
+            Some(last) => (t - last).max(0.0),
+        };
+        self.last_time_s = Some(t);
+        for ((followed, wanted), accel) in self.command_followed.iter_mut().zip(command).zip(self.params.max_accel) {
+            *followed += (wanted - *followed).clamp(-accel * dt, accel * dt);
+        }
+        let command = self.command_followed;
+        self.heading_rad += command[2] * dt;
+
+        // Gait clock: switch stance at the end of each single-support phase.
+        if t - self.step_start_s >= self.step_period_s - 1e-9 {
+            self.stance = 1 - self.stance;
+            self.step_start_s = t;
+            self.step_period_s = if self.fast_steps { self.params.t_ssp_fast_s } else { self.params.t_ssp_s };
+        }
+        let t_ssp = self.step_period_s;
+        let swing = 1 - self.stance;
+        let tau = ((t - self.step_start_s) / t_ssp).clamp(0.0, 1.0);
+        let remaining = (t_ssp - (t - self.step_start_s)).max(0.0);
+
+        // HLIP in the heading frame, relative to the stance foot.
+        let heading = Rotation3::from_axis_angle(&Vector3::z_axis(), self.heading_rad);
+        let rel = heading.inverse() * (com - feet[self.stance]);
+        // The torso's CoM velocity, not the whole-body CoM's: the swing leg's momentum would otherwise
+        // feed back into the step it is taking (the torso carries 55 % of the mass). Not the base
+        // origin's either: it sits 0.16 m above the torso's CoM and sways with every step's roll.
+        let torso_com_v = base_v + omega.cross(&(orientation * self.model.bodies[0].com_in_body_m)); // body 0: the torso
+        let vel = heading.inverse() * torso_com_v;
+        let hlip = Hlip::new(self.z0_m, -self.model.gravity_m_s2.z, t_ssp, 0.0).expect("valid HLIP parameters");
+        let gain = hlip.deadbeat_gain();
+        let x_pre = hlip.predict_pre_impact(Vector2::new(rel.x, vel.x), remaining);
+        let sagittal = hlip.period1_orbit(command[0]);
+        let mut u_x = hlip.step_length(x_pre, &sagittal, &gain);
+        let y_pre = hlip.predict_pre_impact(Vector2::new(rel.y, vel.y), remaining);
+        // Left swing (right stance) steps to +y: u_L = w + vy T; right swing: u_R = −w + vy T.
+        let p = &self.params;
+        let u_left = p.step_width_m + command[1] * hlip.period_s();
+        let (before_left, before_right) = hlip.period2_orbit(command[1], u_left);
+        let lateral = if swing == 0 { before_left } else { before_right };
+        let mut u_y = hlip.step_length(y_pre, &lateral, &gain);
+        u_x = u_x.clamp(-p.max_step_forward_m, p.max_step_forward_m);
+        u_y = if swing == 0 {
+            u_y.clamp(p.min_step_lateral_m, p.max_step_lateral_m)
+        } else {
+            u_y.clamp(-p.max_step_lateral_m, -p.min_step_lateral_m)
+        };
+        self.last_step_m = [u_x, u_y];
+        tracing::trace!(t, stance = self.stance, tau, rel_x = rel.x, rel_y = rel.y, vx = vel.x, vy = vel.y, u_x, u_y);
+        let foothold = feet[self.stance] + heading * Vector3::new(u_x, u_y, 0.0);
+
+        // Swing foot: horizontal Bézier from the current foot, vertical 7-point profile.
+        let b = bezier::bezier(&bezier::HORIZONTAL_BLEND, tau);
+        let mut swing_reference = feet[swing] * (1.0 - b) + foothold * b;
+        swing_reference.z = bezier::swing_height_m(p.swing_apex_m, tau);
+
+        let v3 = |p: &Vector3<f64>| Vec3 { x: p.x, y: p.y, z: p.z };
+        let touchdown = self.step_start_s + t_ssp;
+        // Steps after this one take the period in force when they start.
+        let later_period = if self.fast_steps { p.t_ssp_fast_s } else { p.t_ssp_s };
+        plan.header = state.header;
+        plan.stance_foot = if self.stance == 0 { Foot::Left } else { Foot::Right } as i32;
+        plan.step_period_s = t_ssp;
+        plan.phase = tau;
+        plan.touchdown_time_s = touchdown;
+        plan.foothold_world_m = Some(v3(&foothold));
+        plan.swing_reference_world_m = Some(v3(&swing_reference));
+        plan.stance_foot_world_m = Some(v3(&feet[self.stance]));
+        plan.command = Some(VelocityCommand { vx_m_s: command[0], vy_m_s: command[1], wz_rad_s: command[2] });
+        plan.heading_rad = self.heading_rad;
+        plan.fast_steps = self.fast_steps;
+        plan.schedule.clear();
+        for k in 0..STEPS_AHEAD {
+            let stance_left = (self.stance == 0) == (k % 2 == 0);
+            let start = if k == 0 { t } else { touchdown + (k - 1) as f64 * later_period };
+            plan.schedule.push(ContactWindow {
+                t_start_s: start,
+                t_end_s: touchdown + k as f64 * later_period,
+                left_foot: stance_left,
+                right_foot: !stance_left,
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use brace_core::msg::{Header, Quat};
+
+    fn nominal_state(model: &RobotModel, t: f64) -> BaseState {
+        let key = model.keyframe("nominal").unwrap();
+        let mut q0 = key.qpos.clone();
+        q0[0..3].fill(0.0);
+        let kin = Kinematics::new(model, &q0);
+        let sole = ["left_foot", "right_foot"].map(|s| kin.site_pos_world_m(model, model.site_index(s).unwrap()));
+        let lift = -sole[0].z;
+        let v = |p: Vector3<f64>| Vec3 { x: p.x, y: p.y, z: p.z + lift };
+        BaseState {
+            header: Some(Header { tick: (t / 0.002).round() as u64, sim_time_s: t }),
+            orientation_world_wxyz: Some(Quat { w: 1.0, x: 0.0, y: 0.0, z: 0.0 }),
+            angular_velocity_world_rad_s: Some(Vec3::default()),
+            com_position_world_m: Some(v(kin.com_world_m(model))),
+            com_velocity_world_m_s: Some(Vec3::default()),
+            base_position_world_m: Some(Vec3 { x: 0.0, y: 0.0, z: lift }),
+            base_velocity_world_m_s: Some(Vec3::default()),
+            left_foot_world_m: Some(v(sole[0])),
+            right_foot_world_m: Some(v(sole[1])),
+            left_foot_contact: true,
+            right_foot_contact: true,
+            ..Default::default()
+        }
+    }
+
+    fn planner() -> (Arc<RobotModel>, StepPlanner) {
+        let model = Arc::new(
+            RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap(),
+        );
+        let p = StepPlanner::new(model.clone(), StepParams::default()).unwrap();
+        (model, p)
+    }
+
+    #[test]
+    fn stance_alternates_every_step_and_the_schedule_chains() {
+        let (model, mut p) = planner();
+        let mut plan = StepPlan::default();
+        let mut stances = Vec::new();
+        for k in 0..400 {
+            let t = k as f64 * 0.002;
+            p.step(&nominal_state(&model, t), [0.3, 0.0, 0.0], &mut plan).unwrap();
+            stances.push(plan.stance_foot);
+            let f = plan.foothold_world_m.unwrap();
+            assert!(f.x.is_finite() && f.y.is_finite());
+        }
+        assert_eq!(stances[0], Foot::Right as i32, "the first swing is the left foot");
+        assert_eq!(stances.windows(2).filter(|w| w[0] != w[1]).count(), 2, "0.8 s at 1/3 s per step");
+        assert_eq!(plan.schedule.len(), STEPS_AHEAD);
+        // Steps start at the first control tick at or after the period ends (2 ms ticks): 0, 0.334, 0.668.
+        assert!((plan.touchdown_time_s - 1.0).abs() < 0.005, "third step lands at 1.0 s: {}", plan.touchdown_time_s);
+        assert!(plan.schedule.windows(2).all(|w| (w[0].t_end_s - w[1].t_start_s).abs() < 1e-12));
+        assert!(plan.schedule.windows(2).all(|w| w[0].left_foot != w[1].left_foot));
+        // A left swing (right stance) steps to the left of the stance foot, and the forward command
+        // (ramping up) moves the foothold ahead.
+        let left_swing = plan.stance_foot == Foot::Right as i32;
+        let (fh, st) = (plan.foothold_world_m.unwrap(), plan.stance_foot_world_m.unwrap());
+        assert_eq!(fh.y > st.y, left_swing);
+        assert!(plan.command.unwrap().vx_m_s > 0.0 && plan.command.unwrap().vx_m_s <= 0.3);
+    }
+
+    #[test]
+    fn fast_steps_take_effect_at_the_next_step() {
+        let (model, mut p) = planner();
+        let mut plan = StepPlan::default();
+        let mut switches = Vec::new();
+        let mut last = None;
+        for k in 0..300 {
+            let t = k as f64 * 0.002;
+            if k == 50 {
+                p.fast_steps = true; // mid-step: this step keeps 1/3 s
+            }
+            p.step(&nominal_state(&model, t), [0.0; 3], &mut plan).unwrap();
+            if last.is_some_and(|s| s != plan.stance_foot) {
+                switches.push(t);
+            }
+            last = Some(plan.stance_foot);
+        }
+        assert!(plan.fast_steps && plan.step_period_s == 0.2);
+        // Switches at 0.334, then every 0.2 s (rounded up to the 2 ms tick).
+        assert!((switches[0] - 0.334).abs() < 0.003, "{switches:?}");
+        assert!(switches.windows(2).all(|w| (w[1] - w[0] - 0.2).abs() < 0.003), "{switches:?}");
+        assert!(plan.schedule.iter().skip(1).all(|w| (w.t_end_s - w.t_start_s - 0.2).abs() < 1e-9));
+    }
+
+    #[test]
+    fn missing_or_nan_estimates_are_errors_not_plans() {
+        let (model, mut p) = planner();
+        let mut plan = StepPlan::default();
+        let mut s = nominal_state(&model, 0.0);
+        s.com_position_world_m = None;
+        assert_eq!(p.step(&s, [0.0; 3], &mut plan), Err(PlanError::Missing("com_position_world_m")));
+        let mut s = nominal_state(&model, 0.0);
+        s.base_velocity_world_m_s = Some(Vec3 { x: f64::NAN, y: 0.0, z: 0.0 });
+        assert_eq!(p.step(&s, [0.0; 3], &mut plan), Err(PlanError::NotFinite("base_velocity_world_m_s")));
+    }
+}
