@@ -19,6 +19,7 @@ class Keys:
     sim_control: str
     estimator_state: str
     step_plan: str
+    mpc_solution: str
     joint_cmd: str
     cmd_push: str
     cmd_velocity: str
@@ -42,6 +43,7 @@ class Keys:
             sim_control=full["sim_control"],
             estimator_state=full["estimator_state"],
             step_plan=full["step_plan"],
+            mpc_solution=full["mpc_solution"],
             joint_cmd=full["joint_cmd"],
             cmd_push=full["cmd_push"],
             cmd_velocity=full["cmd_velocity"],

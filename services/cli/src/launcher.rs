@@ -18,13 +18,14 @@ use tokio::task::JoinHandle;
 use zenoh::Session;
 
 /// Every service the CLI can host; `brace service NAME` runs one of them alone.
-pub const SERVICES: &[&str] = &["estimator", "stepping", "control"];
+pub const SERVICES: &[&str] = &["estimator", "stepping", "mpc", "control"];
 
-/// The services a stack runs for `controller`: stepping only under a controller that steps (the
-/// stand controller has no use for step plans, and its loop should not pay for them).
+/// The services a stack runs for `controller`: stepping only under a controller that steps, mpc only
+/// under one that applies its wrenches (a loop should not pay for answers nobody reads).
 pub fn services_for(controller: &str) -> Vec<&'static str> {
     let steps = brace_control::STEPPING_CONTROLLERS.contains(&controller);
-    SERVICES.iter().copied().filter(|s| *s != "stepping" || steps).collect()
+    let mpc = brace_control::MPC_CONTROLLERS.contains(&controller);
+    SERVICES.iter().copied().filter(|s| (*s != "stepping" || steps) && (*s != "mpc" || mpc)).collect()
 }
 
 /// Everything a stack runs for `controller`: the simulator and its services (liveliness token names).
@@ -122,19 +123,28 @@ pub struct Services {
 }
 
 impl Services {
-    /// Starts every service on `session` for `scenario` (its controller and command schedule).
+    /// Starts every service on `session` for `scenario` (its controller and command schedule);
+    /// `realtime` for a wall-clock stack (`brace up`), else lockstep.
     pub fn start(
         session: &Session,
         keys: &Keys,
         model: Arc<RobotModel>,
         config: &BraceConfig,
         scenario: &msg::Scenario,
+        realtime: bool,
     ) -> Self {
         let (tx, rx) = watch::channel(false);
         let mut tasks = Vec::new();
         for name in services_for(&scenario.controller) {
-            let handle =
-                spawn_service(name, session.clone(), keys.clone(), model.clone(), config.clone(), scenario, rx.clone());
+            let handle = spawn_service(
+                name,
+                session.clone(),
+                keys.clone(),
+                model.clone(),
+                config.clone(),
+                StartFor { scenario, realtime },
+                rx.clone(),
+            );
             tasks.push((name.to_string(), handle));
         }
         Services { shutdown: tx, tasks }
@@ -164,20 +174,33 @@ impl Services {
     }
 }
 
+/// What a service is started for: the scenario (controller, command schedule) and the timing.
+pub struct StartFor<'a> {
+    pub scenario: &'a msg::Scenario,
+    /// A wall-clock stack (`brace up`), else lockstep.
+    pub realtime: bool,
+}
+
 pub fn spawn_service(
     name: &str,
     session: Session,
     keys: Keys,
     model: Arc<RobotModel>,
     config: BraceConfig,
-    scenario: &msg::Scenario,
+    start: StartFor<'_>,
     shutdown: watch::Receiver<bool>,
 ) -> JoinHandle<Result<()>> {
+    let StartFor { scenario, realtime } = start;
     match name {
         "estimator" => tokio::spawn(brace_estimator::node::run(session, keys, model, shutdown)),
         "stepping" => {
             let schedule = scenario.commands.clone();
             tokio::spawn(brace_stepping::node::run(session, keys, model, schedule, shutdown))
+        }
+        "mpc" => {
+            // In lockstep the solver has no time bound: answers must not depend on the machine's load.
+            let lockstep = !realtime;
+            tokio::spawn(brace_mpc::node::run(session, keys, model, config.mpc.clone(), lockstep, shutdown))
         }
         "control" => {
             let controller = scenario.controller.clone();

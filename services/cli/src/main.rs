@@ -1,5 +1,6 @@
 //! `brace`: the command line of the brace stack. See `brace --help`.
 
+mod bench_mpc;
 mod evaluate;
 mod kinematics_cmd;
 mod launcher;
@@ -116,6 +117,9 @@ struct RunArgs {
     /// Write the ground-truth trajectory as CSV (one row per control tick).
     #[arg(long)]
     truth_csv: Option<PathBuf>,
+    /// Record every tick's estimate and step plan (length-delimited RecordedTick messages).
+    #[arg(long)]
+    record: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -126,6 +130,26 @@ enum BenchCmd {
         json: bool,
         #[arg(long, default_value_t = 20.0)]
         duration: f64,
+    },
+    /// SRB-MPC build + solve time in double support, single support and with a hand on a wall, on the
+    /// states of a pushed walk (recorded first unless --states names a `brace run --record` file).
+    Mpc {
+        #[arg(long)]
+        json: bool,
+        /// A recording to use instead of recording a pushed walk.
+        #[arg(long)]
+        states: Option<PathBuf>,
+        /// sparse, condensed or both.
+        #[arg(long, default_value = "both")]
+        formulation: String,
+        /// Solve every Nth recorded tick.
+        #[arg(long, default_value_t = 2)]
+        every: usize,
+        /// Write the QPs of this many ticks as JSON into DIR (for cross-checks with other solvers).
+        #[arg(long)]
+        dump_qp: Option<PathBuf>,
+        #[arg(long, default_value_t = 5)]
+        dump_count: usize,
     },
 }
 
@@ -189,12 +213,38 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 scenario,
                 quiet_sim: !args.verbose,
                 truth_csv: args.truth_csv,
+                record: args.record,
             })
             .await?;
             if args.json {
                 println!("{}", serde_json::to_string(&summary)?);
             } else {
                 println!("{}", serde_json::to_string_pretty(&summary)?);
+            }
+        }
+        Cmd::Bench { which: BenchCmd::Mpc { json, states, formulation, every, dump_qp, dump_count } } => {
+            use brace_mpc::Formulation;
+            let formulations = match formulation.as_str() {
+                "sparse" => vec![Formulation::Sparse],
+                "condensed" => vec![Formulation::Condensed],
+                "both" => vec![Formulation::Sparse, Formulation::Condensed],
+                other => anyhow::bail!("--formulation {other:?}: one of sparse, condensed, both"),
+            };
+            let out = bench_mpc::run(bench_mpc::BenchOptions {
+                root,
+                config,
+                config_path,
+                states,
+                formulations,
+                every,
+                dump_qp,
+                dump_count,
+            })
+            .await?;
+            if json {
+                println!("{}", serde_json::to_string(&out)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&out)?);
             }
         }
         Cmd::Bench { which: BenchCmd::Loop { json, duration } } => {
@@ -207,6 +257,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 scenario,
                 quiet_sim: true,
                 truth_csv: None,
+                record: None,
             })
             .await?;
             let out = json!({
@@ -235,7 +286,15 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
             let session = open_session(&config.zenoh, Role::Member).await?;
             let (tx, rx) = tokio::sync::watch::channel(false);
             let scenario = brace_core::msg::Scenario { controller, ..Default::default() };
-            let task = launcher::spawn_service(&name, session.clone(), keys, model, config, &scenario, rx);
+            let task = launcher::spawn_service(
+                &name,
+                session.clone(),
+                keys,
+                model,
+                config,
+                launcher::StartFor { scenario: &scenario, realtime: true },
+                rx,
+            );
             tokio::select! {
                 r = task => r.context("service task")??,
                 _ = tokio::signal::ctrl_c() => { let _ = tx.send(true); }

@@ -58,11 +58,52 @@ pub struct RunOptions {
     pub quiet_sim: bool,
     /// Write every truth sample as CSV here (t, CoM, CoM velocity, roll, pitch, yaw, push force).
     pub truth_csv: Option<PathBuf>,
+    /// Write every tick's estimate and step plan here (length-delimited `RecordedTick` messages).
+    pub record: Option<PathBuf>,
+}
+
+/// Reads a file written by `brace run --record`.
+pub fn read_recording(path: &std::path::Path) -> Result<Vec<msg::RecordedTick>> {
+    use prost::Message;
+    let bytes = std::fs::read(path).with_context(|| format!("read {}", path.display()))?;
+    let mut buf = bytes.as_slice();
+    let mut ticks = Vec::new();
+    while !buf.is_empty() {
+        ticks.push(
+            msg::RecordedTick::decode_length_delimited(&mut buf)
+                .with_context(|| format!("decode {}", path.display()))?,
+        );
+    }
+    Ok(ticks)
+}
+
+/// Estimates and plans of a run, paired by tick when written.
+#[derive(Default)]
+struct Recorder {
+    states: Vec<BaseState>,
+    plans: std::collections::HashMap<u64, msg::StepPlan>,
+}
+
+impl Recorder {
+    fn write(self, path: &std::path::Path) -> Result<()> {
+        use prost::Message;
+        let mut out = Vec::new();
+        let mut seen = std::collections::HashSet::new();
+        for state in self.states {
+            let tick = state.header.map(|h| h.tick).unwrap_or(0);
+            if !seen.insert(tick) {
+                continue; // a re-sent tick
+            }
+            let plan = self.plans.get(&tick).cloned();
+            msg::RecordedTick { state: Some(state), plan }.encode_length_delimited(&mut out)?;
+        }
+        std::fs::write(path, out).with_context(|| format!("write {}", path.display()))
+    }
 }
 
 /// Runs one scenario in lockstep and evaluates it.
 pub async fn run(opts: RunOptions) -> Result<RunSummary> {
-    let RunOptions { root, mut config, config_path, scenario, quiet_sim, truth_csv } = opts;
+    let RunOptions { root, mut config, config_path, scenario, quiet_sim, truth_csv, record } = opts;
     let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
     let port = launcher::free_port()?;
     config.zenoh.endpoint = format!("tcp/127.0.0.1:{port}");
@@ -85,14 +126,29 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         .with(zenoh::handlers::FifoChannel::new(1024))
         .await
         .map_err(|e| anyhow::anyhow!("subscribe status: {e}"))?;
-    let mut services = Services::start(&session, &keys, model, &config, &scenario);
+    let plan_sub = match &record {
+        Some(_) => Some(
+            session
+                .declare_subscriber(keys.step_plan.clone())
+                .with(zenoh::handlers::FifoChannel::new(1 << 16))
+                .await
+                .map_err(|e| anyhow::anyhow!("subscribe step plan: {e}"))?,
+        ),
+        None => None,
+    };
+    let mut recorder = record.as_ref().map(|_| Recorder::default());
+    let mut services = Services::start(&session, &keys, model, &config, &scenario, false);
     let sim = SimProcess::spawn(&root, config_path.as_deref(), &robot_id, &config.zenoh.endpoint, quiet_sim)?;
     let mut csv = match &truth_csv {
         Some(p) => Some(TruthCsv::create(p)?),
         None => None,
     };
-    let feeds = Feeds { truth: &truth_sub, status: &status_sub, estimate: &estimate_sub };
-    let result = drive(&session, &keys, &config, scenario, feeds, &mut services, csv.as_mut()).await;
+    let feeds = Feeds { truth: &truth_sub, status: &status_sub, estimate: &estimate_sub, plan: plan_sub.as_ref() };
+    let outputs = Outputs { csv: csv.as_mut(), recorder: recorder.as_mut() };
+    let result = drive(&session, &keys, &config, scenario, feeds, &mut services, outputs).await;
+    if let (Some(r), Some(path)) = (recorder, &record) {
+        r.write(path)?;
+    }
     if let Some(c) = csv {
         c.finish()?;
     }
@@ -104,6 +160,12 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     Ok(summary)
 }
 
+/// What a run writes besides its summary.
+struct Outputs<'a> {
+    csv: Option<&'a mut TruthCsv>,
+    recorder: Option<&'a mut Recorder>,
+}
+
 type SampleSubscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
 
 /// The simulator's outputs the runner listens to.
@@ -111,6 +173,8 @@ struct Feeds<'a> {
     truth: &'a SampleSubscriber,
     status: &'a SampleSubscriber,
     estimate: &'a SampleSubscriber,
+    /// Only while recording.
+    plan: Option<&'a SampleSubscriber>,
 }
 
 async fn drive(
@@ -120,8 +184,9 @@ async fn drive(
     scenario: msg::Scenario,
     feeds: Feeds<'_>,
     services: &mut Services,
-    mut csv: Option<&mut TruthCsv>,
+    outputs: Outputs<'_>,
 ) -> Result<RunSummary> {
+    let Outputs { mut csv, mut recorder } = outputs;
     wait_alive(session, keys, &launcher::stack_members(&scenario.controller), Duration::from_secs(60))
         .await
         .context("starting the stack")?;
@@ -148,6 +213,15 @@ async fn drive(
                 estimate_errors.estimate(tick, [v.x, v.y, v.z, rpy.x, rpy.y]);
                 if let Some(c) = csv.as_deref_mut() {
                     c.estimate(&est);
+                }
+                if let Some(r) = recorder.as_deref_mut() {
+                    r.states.push(est);
+                }
+            }
+            s = async { feeds.plan.expect("guarded").recv_async().await }, if feeds.plan.is_some() => {
+                let plan: msg::StepPlan = decode(&s.map_err(|e| anyhow::anyhow!("step plan: {e}"))?)?;
+                if let Some(r) = recorder.as_deref_mut() {
+                    r.plans.insert(plan.header.map(|h| h.tick).unwrap_or(0), plan);
                 }
             }
             s = feeds.truth.recv_async() => {

@@ -310,6 +310,7 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
             scenario,
             quiet_sim: true,
             truth_csv: None,
+            record: None,
         };
         set.spawn(async move {
             let t0 = Instant::now();

@@ -31,7 +31,7 @@ pub async fn up(
     let session = open_session(&config.zenoh, Role::Hub)
         .await
         .with_context(|| format!("is another `brace up` already listening on {}?", config.zenoh.endpoint))?;
-    let mut services = Services::start(&session, &keys, model, &config, &scenario);
+    let mut services = Services::start(&session, &keys, model, &config, &scenario, true);
     let mut sim =
         Some(SimProcess::spawn(&root, config_path.as_deref(), &keys.robot_id, &config.zenoh.endpoint, false)?);
     let status_sub = session

@@ -11,7 +11,7 @@ use brace_core::{Kinematics, RobotModel};
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 
 use crate::ik::{Leg, solve_leg};
-use crate::{ControlError, gravity_feedforward};
+use crate::{ControlError, contact_feedforward, gravity_feedforward};
 
 #[derive(Debug, Clone)]
 pub struct HlipParams {
@@ -53,6 +53,18 @@ impl HlipController {
 
     /// Joint command for `state` following `plan` (the plan of the same tick).
     pub fn step(&mut self, state: &BaseState, plan: &StepPlan, out: &mut JointCommand) -> Result<(), ControlError> {
+        self.step_with_wrench(state, plan, None, out)
+    }
+
+    /// The same, with the stance foot's feed-forward from a contact wrench (F, M) on the robot, world
+    /// frame (the MPC's first input) instead of the HLIP stance law's static weight.
+    pub fn step_with_wrench(
+        &mut self,
+        state: &BaseState,
+        plan: &StepPlan,
+        stance_wrench: Option<(Vector3<f64>, Vector3<f64>)>,
+        out: &mut JointCommand,
+    ) -> Result<(), ControlError> {
         let model = self.model.clone();
         let model = &*model;
         let n = model.joints.len();
@@ -99,17 +111,27 @@ impl HlipController {
         q_stance[3..7].copy_from_slice(&[level.w, level.i, level.j, level.k]);
         solve_leg(model, &mut q_stance, &self.legs[stance], &feet[stance], &foot_axis, 4);
 
-        crate::start_command(out, state, "hlip", &self.nominal_q, &self.kp, &self.kd);
+        let name = if stance_wrench.is_some() { "srb-mpc-hlip" } else { "hlip" };
+        crate::start_command(out, state, name, &self.nominal_q, &self.kp, &self.kd);
         for &j in &self.legs[swing].joints {
             out.q_des_rad[j] = q_swing[model.joints[j].qpos_index];
         }
         for &j in &self.legs[stance].joints {
             out.q_des_rad[j] = q_stance[model.joints[j].qpos_index];
         }
-        let mut loads = [0.0; 2];
-        loads[stance] = 1.0;
         let legs = [&self.legs[0], &self.legs[1]];
-        gravity_feedforward(model, &kin_measured, legs, loads, &mut out.tau_ff_nm);
+        match stance_wrench {
+            Some(w) => {
+                let mut wrenches = [None, None];
+                wrenches[stance] = Some(w);
+                contact_feedforward(model, &kin_measured, legs, wrenches, &mut out.tau_ff_nm);
+            }
+            None => {
+                let mut loads = [0.0; 2];
+                loads[stance] = 1.0;
+                gravity_feedforward(model, &kin_measured, legs, loads, &mut out.tau_ff_nm);
+            }
+        }
         if let Some(w) = state.angular_velocity_world_rad_s {
             let w_heading = heading.inverse() * w.to_vector();
             let stance_joints = &self.legs[stance].joints;

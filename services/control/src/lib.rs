@@ -3,8 +3,9 @@
 //! kinematics: τ_ff = −Σ_b J_bᵀ m_b g − Σ_feet J_fᵀ F_f, where F_f is the share of the body weight
 //! that foot f carries (split by where the CoM lies between the feet, only over feet in contact).
 //!
-//! Controllers: `stand` ([`StandController`]) and `hlip` ([`hlip::HlipController`], the paper's
-//! pure-HLIP walking baseline). Both read the estimator's [`BaseState`] (which carries the tick's joint
+//! Controllers: `stand` ([`StandController`]), `hlip` ([`hlip::HlipController`], the paper's
+//! pure-HLIP walking baseline) and `srb-mpc-hlip` (the same stepping and swing leg, the stance leg
+//! driven by the MPC's contact wrench, eqs. 20-21). Both read the estimator's [`BaseState`] (which carries the tick's joint
 //! state); [`node::run`] is the Zenoh wiring.
 
 pub mod hlip;
@@ -19,9 +20,11 @@ use brace_core::{Kinematics, RobotModel};
 use nalgebra::{DVector, Vector3};
 
 /// Names of the controllers this crate provides.
-pub const CONTROLLERS: &[&str] = &["stand", "hlip"];
+pub const CONTROLLERS: &[&str] = &["stand", "hlip", "srb-mpc-hlip"];
 /// The controllers that follow the stepping service's plan.
-pub const STEPPING_CONTROLLERS: &[&str] = &["hlip"];
+pub const STEPPING_CONTROLLERS: &[&str] = &["hlip", "srb-mpc-hlip"];
+/// The controllers that apply the MPC service's contact wrenches.
+pub const MPC_CONTROLLERS: &[&str] = &["srb-mpc-hlip"];
 
 /// A foot carries load only above this measured normal force, N.
 const FOOT_CONTACT_THRESHOLD_N: f64 = 5.0;
@@ -159,20 +162,31 @@ pub fn gravity_feedforward(
     shares: [f64; 2],
     tau_ff: &mut [f64],
 ) {
+    let weight = -model.gravity_m_s2 * model.total_mass_kg();
+    let wrenches = shares.map(|share| (share != 0.0).then(|| (weight * share, Vector3::zeros())));
+    contact_feedforward(model, kin, legs, wrenches, tau_ff);
+}
+
+/// Feed-forward for given foot wrenches into `tau_ff`, clipped to the torque limits: the links' own
+/// weight, τ = −Σ_b J_bᵀ m_b g, plus for each foot with a wrench (F, M) on the robot (world frame)
+/// the leg torques that make the ground push it, τ_leg = −J_pᵀ F − J_oᵀ M (eqs. 20-21).
+pub fn contact_feedforward(
+    model: &RobotModel,
+    kin: &Kinematics,
+    legs: [&ik::Leg; 2],
+    wrenches: [Option<(Vector3<f64>, Vector3<f64>)>; 2],
+    tau_ff: &mut [f64],
+) {
     let gravity = model.gravity_m_s2;
     let mut tau = DVector::<f64>::zeros(model.nv());
     for (b, body) in model.bodies.iter().enumerate().skip(1) {
         let jac = kin.point_jacobian(model, b, &kin.body_com_world_m[b]);
         tau -= jac.jacp.transpose() * (gravity * body.mass_kg);
     }
-    let weight = -gravity * model.total_mass_kg();
-    for (leg, share) in legs.into_iter().zip(shares) {
-        if share == 0.0 {
-            continue;
-        }
-        let force: Vector3<f64> = weight * share;
+    for (leg, wrench) in legs.into_iter().zip(wrenches) {
+        let Some((force, moment)) = wrench else { continue };
         let jac = kin.site_jacobian(model, leg.site);
-        let t = jac.jacp.transpose() * force;
+        let t = jac.jacp.transpose() * force + jac.jacr.transpose() * moment;
         for &j in &leg.joints {
             let dof = model.joints[j].dof_index;
             tau[dof] -= t[dof];

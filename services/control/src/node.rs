@@ -5,7 +5,8 @@
 //! seen again (the simulator re-sends while waiting) gets the same answer again; an older tick is
 //! ignored; a bad state or plan gets no answer (in lockstep the simulator then reports the silence).
 //! In real time a plan lagging behind the newest state is waited for the same way: the answer goes
-//! out when the plan of that tick arrives.
+//! out when the plan of that tick arrives. Under `srb-mpc-hlip` an MPC tick (every
+//! `mpc.every_ticks`) also waits for mpc/solution of that tick; the ticks between use the newest.
 
 use std::sync::{Arc, Mutex};
 
@@ -13,8 +14,8 @@ use anyhow::Result;
 use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
-use brace_core::msg::{BaseState, JointCommand, StepPlan};
-use brace_core::node::{TickAction, TickReplay, decode, stay_alive_until_shutdown, tick_publisher};
+use brace_core::msg::{self, BaseState, JointCommand, StepPlan};
+use brace_core::node::{TickAction, TickReplay, TickSlot, decode, stay_alive_until_shutdown, tick_publisher};
 use prost::Message;
 use tokio::sync::watch;
 use zenoh::{Session, Wait};
@@ -25,12 +26,35 @@ use crate::hlip::{HlipController, HlipParams};
 enum Controller {
     Stand(StandController),
     Hlip(Box<HlipController>),
+    /// HLIP stepping and swing, the stance foot's feed-forward from the MPC (every `every_ticks`).
+    SrbMpcHlip {
+        hlip: Box<HlipController>,
+        every_ticks: u64,
+    },
 }
 
 impl Controller {
     fn needs_plan(&self) -> bool {
-        matches!(self, Controller::Hlip(_))
+        !matches!(self, Controller::Stand(_))
     }
+}
+
+/// The stance foot's wrench from an MPC answer, if it is usable: solved, and the MPC had this foot
+/// in stance (a stance switch between two MPC ticks leaves the HLIP stance law for those ticks).
+fn stance_wrench(
+    solution: &msg::MpcSolution,
+    plan: &StepPlan,
+) -> Option<(nalgebra::Vector3<f64>, nalgebra::Vector3<f64>)> {
+    if !solution.ok {
+        return None;
+    }
+    let (f, m) = if plan.stance_foot == msg::Foot::Left as i32 {
+        (solution.left_foot_force_world_n, solution.left_foot_moment_world_nm)
+    } else {
+        (solution.right_foot_force_world_n, solution.right_foot_moment_world_nm)
+    };
+    let (f, m) = (f?.to_vector(), m?.to_vector());
+    (f.z > 1.0 && f.iter().chain(m.iter()).all(|v| v.is_finite())).then_some((f, m))
 }
 
 fn tick_of(header: Option<brace_core::msg::Header>) -> u64 {
@@ -42,6 +66,7 @@ struct TickState {
     controller: Controller,
     state: Option<BaseState>,
     plan: Option<StepPlan>,
+    mpc: TickSlot<msg::MpcSolution>,
     out: JointCommand,
     replay: TickReplay,
     rejected: u64,
@@ -64,6 +89,12 @@ impl TickState {
         self.answer(tick)
     }
 
+    fn on_mpc(&mut self, solution: msg::MpcSolution) -> Option<Vec<u8>> {
+        let tick = tick_of(solution.header);
+        self.mpc.offer(tick, solution);
+        self.answer(tick)
+    }
+
     /// The answer for `tick` once every input of that tick is here.
     fn answer(&mut self, tick: u64) -> Option<Vec<u8>> {
         let state = self.state.as_ref().filter(|s| tick_of(s.header) == tick)?;
@@ -71,6 +102,18 @@ impl TickState {
         if self.controller.needs_plan() && plan.is_none() {
             return None;
         }
+        // On an MPC tick wait for its answer; between, use the newest one (at most every − 1 old).
+        let mpc = match &self.controller {
+            Controller::SrbMpcHlip { every_ticks, .. } => {
+                let every = *every_ticks;
+                if tick.is_multiple_of(every) {
+                    Some(self.mpc.at(tick)?)
+                } else {
+                    self.mpc.latest_up_to(tick).filter(|(t, _)| tick - t < every).map(|(_, m)| m)
+                }
+            }
+            _ => None,
+        };
         match self.replay.check(tick) {
             TickAction::Replay(bytes) => return Some(bytes),
             TickAction::Ignore => return None,
@@ -79,6 +122,11 @@ impl TickState {
         let result = match &mut self.controller {
             Controller::Stand(c) => c.step(state, &mut self.out),
             Controller::Hlip(c) => c.step(state, plan.expect("checked above"), &mut self.out),
+            Controller::SrbMpcHlip { hlip, .. } => {
+                let plan = plan.expect("checked above");
+                let wrench = mpc.and_then(|m| stance_wrench(m, plan));
+                hlip.step_with_wrench(state, plan, wrench, &mut self.out)
+            }
         };
         if let Err(e) = result {
             self.rejected += 1;
@@ -107,6 +155,11 @@ pub async fn run(
             let (kp, kd) = stand.gains();
             Controller::Hlip(Box::new(HlipController::new(model, kp, kd, HlipParams::default())?))
         }
+        "srb-mpc-hlip" => {
+            let (kp, kd) = stand.gains();
+            let hlip = Box::new(HlipController::new(model, kp, kd, HlipParams::default())?);
+            Controller::SrbMpcHlip { hlip, every_ticks: u64::from(config.mpc.every_ticks) }
+        }
         other => anyhow::bail!("unknown controller {other:?}; known controllers: {}", crate::CONTROLLERS.join(", ")),
     };
     let publisher = Arc::new(tick_publisher(&session, &keys.joint_cmd).await?);
@@ -114,6 +167,7 @@ pub async fn run(
         controller,
         state: None,
         plan: None,
+        mpc: TickSlot::default(),
         out: JointCommand::default(),
         replay: TickReplay::default(),
         rejected: 0,
@@ -136,6 +190,24 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.estimator_state))?;
+    let (mpc_key, mpc_join, mpc_pub) = (keys.mpc_solution.clone(), join.clone(), publisher.clone());
+    let mpc_sub = session
+        .declare_subscriber(keys.mpc_solution.clone())
+        .callback(move |sample| {
+            let solution: msg::MpcSolution = match decode(&sample) {
+                Ok(m) => m,
+                Err(e) => {
+                    tracing::warn!(key = %mpc_key, "rejected MPC solution: {e:#}");
+                    return;
+                }
+            };
+            let Some(bytes) = mpc_join.lock().ok().and_then(|mut j| j.on_mpc(solution)) else { return };
+            if let Err(e) = mpc_pub.put(bytes).wait() {
+                tracing::error!("publish joint command: {e}");
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.mpc_solution))?;
     let plan_key = keys.step_plan.clone();
     let plan_sub = session
         .declare_subscriber(keys.step_plan.clone())
@@ -155,6 +227,7 @@ pub async fn run(
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.step_plan))?;
     stay_alive_until_shutdown(&session, &keys, "control", shutdown).await?;
+    let _ = mpc_sub.undeclare().await;
     let _ = plan_sub.undeclare().await;
     let _ = state_sub.undeclare().await;
     Ok(())

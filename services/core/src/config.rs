@@ -13,6 +13,7 @@ pub struct BraceConfig {
     /// The simulator's section, validated by the simulator itself (sim/brace_sim/config.py).
     pub sim: toml::Table,
     pub control: ControlConfig,
+    pub mpc: MpcConfig,
     pub run: RunConfig,
 }
 
@@ -23,6 +24,7 @@ impl Default for BraceConfig {
             zenoh: ZenohConfig::default(),
             sim: toml::Table::new(),
             control: ControlConfig::default(),
+            mpc: MpcConfig::default(),
             run: RunConfig::default(),
         }
     }
@@ -83,6 +85,100 @@ impl Default for StandConfig {
     }
 }
 
+/// The MPC's tunables; every one is in config/brace.toml under [mpc].
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MpcConfig {
+    /// Horizon length, steps.
+    pub horizon: usize,
+    /// Step of the horizon, s.
+    pub dt_s: f64,
+    /// State weights: θ (roll, pitch, yaw), p_c (x, y, z), ω (x, y, z), ṗ_c (x, y, z).
+    pub q: [f64; 12],
+    /// Input weight on forces (N⁻²) and on moments ((N m)⁻²).
+    pub r_force: f64,
+    pub r_moment: f64,
+    /// Friction coefficients used by the MPC (below the simulator's 1.0: a margin).
+    pub mu_foot: f64,
+    pub mu_hand: f64,
+    /// Largest normal force of a stance foot, N.
+    pub foot_force_max_n: f64,
+    /// Centre of pressure limits ahead of and behind the sole point, m (toe and heel spheres are
+    /// 0.054 m from it; a margin keeps the foot from rolling).
+    pub cop_toe_m: f64,
+    pub cop_heel_m: f64,
+    /// Yaw moment of a foot at most this times its normal force, m.
+    pub yaw_moment_per_normal_force_m: f64,
+    /// Hand normal force bounds while in contact, N.
+    pub hand_force_min_n: f64,
+    pub hand_force_max_n: f64,
+    /// Hand roll moment at most this times its normal force, m.
+    pub hand_moment_per_normal_force_m: f64,
+    /// Solver bounds: iterations and wall time per solve (the time bound applies in real time only:
+    /// a lockstep run must not depend on how busy the machine is).
+    pub max_iterations: u32,
+    pub time_limit_s: f64,
+    /// Solve every this many control ticks (2 at 500 Hz control: 250 Hz, the paper's rate).
+    pub every_ticks: u32,
+}
+
+impl Default for MpcConfig {
+    fn default() -> Self {
+        MpcConfig {
+            horizon: 10,
+            dt_s: 0.04,
+            q: [100.0, 100.0, 0.0, 200.0, 200.0, 300.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+            r_force: 1e-4,
+            r_moment: 1e-2,
+            mu_foot: 0.5,
+            mu_hand: 0.5,
+            foot_force_max_n: 500.0,
+            cop_toe_m: 0.04,
+            cop_heel_m: 0.04,
+            yaw_moment_per_normal_force_m: 0.02,
+            hand_force_min_n: 5.0,
+            hand_force_max_n: 150.0,
+            hand_moment_per_normal_force_m: 0.02,
+            max_iterations: 50,
+            time_limit_s: 0.004,
+            every_ticks: 2,
+        }
+    }
+}
+
+impl MpcConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("dt_s", self.dt_s),
+            ("r_force", self.r_force),
+            ("r_moment", self.r_moment),
+            ("mu_foot", self.mu_foot),
+            ("mu_hand", self.mu_hand),
+            ("foot_force_max_n", self.foot_force_max_n),
+            ("hand_force_max_n", self.hand_force_max_n),
+            ("time_limit_s", self.time_limit_s),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("mpc.{name} = {v} must be finite and > 0"));
+            }
+        }
+        if self.every_ticks == 0 {
+            return Err("mpc.every_ticks must be >= 1".into());
+        }
+        if self.horizon == 0 || self.horizon > 50 {
+            return Err(format!("mpc.horizon = {} must be 1..50", self.horizon));
+        }
+        if self.q.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
+            return Err("mpc.q: every weight must be finite and >= 0".into());
+        }
+        if !(0.0..=self.hand_force_max_n).contains(&self.hand_force_min_n) {
+            return Err("mpc.hand_force_min_n must be in [0, hand_force_max_n]".into());
+        }
+        Ok(())
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
@@ -112,6 +208,7 @@ impl BraceConfig {
             .map_err(|e| anyhow::anyhow!("cannot read config {}: {e}", path.display()))?;
         let config: BraceConfig =
             toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {}", path.display(), e.message()))?;
+        config.mpc.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         Ok((config, Some(path)))
     }
 }
@@ -130,6 +227,7 @@ mod tests {
         assert_eq!(c.zenoh.endpoint, d.zenoh.endpoint);
         assert_eq!(c.control.stand.kp_leg, d.control.stand.kp_leg);
         assert_eq!(c.run.max_abs_tilt_rad, d.run.max_abs_tilt_rad);
+        assert_eq!(c.mpc, d.mpc, "config/brace.toml's [mpc] matches the built-in defaults");
     }
 
     #[test]

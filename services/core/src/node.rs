@@ -125,6 +125,36 @@ impl TickReplay {
     }
 }
 
+/// The newest message of one input of a per-tick join: a node that answers tick k from several
+/// inputs keeps one slot per input and answers once every slot holds tick k. Older ticks are dropped;
+/// tick 0 (a new run) always replaces.
+#[derive(Debug)]
+pub struct TickSlot<T> {
+    latest: Option<(u64, T)>,
+}
+
+impl<T> Default for TickSlot<T> {
+    fn default() -> Self {
+        TickSlot { latest: None }
+    }
+}
+
+impl<T> TickSlot<T> {
+    pub fn offer(&mut self, tick: u64, item: T) {
+        if self.latest.as_ref().is_none_or(|(t, _)| *t <= tick) || tick == 0 {
+            self.latest = Some((tick, item));
+        }
+    }
+    /// The item of `tick`, if that is the newest held.
+    pub fn at(&self, tick: u64) -> Option<&T> {
+        self.latest.as_ref().filter(|(t, _)| *t == tick).map(|(_, v)| v)
+    }
+    /// The newest item at or before `tick`, with its tick.
+    pub fn latest_up_to(&self, tick: u64) -> Option<(u64, &T)> {
+        self.latest.as_ref().filter(|(t, _)| *t <= tick).map(|(t, v)| (*t, v))
+    }
+}
+
 /// Holds the service's liveliness token (`alive/<service>`) until `shutdown` turns true (or its
 /// sender is gone), then withdraws it. A service's `run` ends with this after declaring its entities.
 pub async fn stay_alive_until_shutdown(

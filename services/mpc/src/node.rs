@@ -1,0 +1,182 @@
+//! The MPC service's Zenoh node: estimator/state and stepping/plan in, mpc/solution out. It answers
+//! every `every_ticks`-th tick k once it holds tick k's state and plan (inside the callback of
+//! whichever arrives second), so a lockstep run stays deterministic; a re-sent tick gets the same
+//! answer. A failed solve is published too (ok = false, with the error), counted, and logged: the
+//! controller falls back to its HLIP stance law, never to garbage.
+
+use std::sync::{Arc, Mutex};
+
+use anyhow::Result;
+use brace_core::RobotModel;
+use brace_core::config::MpcConfig;
+use brace_core::keys::Keys;
+use brace_core::msg::{self, BaseState, StepPlan, Vec3};
+use brace_core::node::{TickAction, TickReplay, TickSlot, decode, stay_alive_until_shutdown, tick_publisher};
+use nalgebra::Vector3;
+use prost::Message;
+use tokio::sync::watch;
+use zenoh::{Session, Wait};
+
+use crate::{Formulation, Mpc, ProblemBuilder};
+
+/// The service's pure core: one answer per MPC tick.
+pub struct MpcService {
+    builder: ProblemBuilder,
+    mpc: Mpc,
+    every_ticks: u64,
+    solves: u64,
+    failed: u64,
+}
+
+fn v3(v: &Vector3<f64>) -> Vec3 {
+    Vec3 { x: v.x, y: v.y, z: v.z }
+}
+
+impl MpcService {
+    /// `lockstep`: no solver time bound (answers must not depend on the machine's load).
+    pub fn new(model: Arc<RobotModel>, config: MpcConfig, lockstep: bool) -> Result<Self> {
+        let mut mpc = Mpc::new(config.clone(), Formulation::Sparse, 0).map_err(anyhow::Error::msg)?;
+        mpc.deterministic = lockstep;
+        let every_ticks = u64::from(config.every_ticks);
+        Ok(MpcService { builder: ProblemBuilder::new(model, config)?, mpc, every_ticks, solves: 0, failed: 0 })
+    }
+
+    pub fn is_mpc_tick(&self, tick: u64) -> bool {
+        tick.is_multiple_of(self.every_ticks)
+    }
+
+    /// The answer for `state` and `plan` (the same tick).
+    pub fn solve(&mut self, state: &BaseState, plan: &StepPlan) -> msg::MpcSolution {
+        self.solves += 1;
+        let mut out =
+            msg::MpcSolution { header: state.header, horizon_dt_s: self.mpc.config.dt_s, ..Default::default() };
+        let result = self
+            .builder
+            .build(state, plan, &[])
+            .map_err(anyhow::Error::from)
+            .and_then(|p| self.mpc.solve(&p).map(|s| (p, s)).map_err(anyhow::Error::from));
+        match result {
+            Ok((problem, sol)) => {
+                out.ok = true;
+                out.left_foot_force_world_n = Some(v3(&sol.foot_force_world_n[0]));
+                out.left_foot_moment_world_nm = Some(v3(&sol.foot_moment_world_nm[0]));
+                out.right_foot_force_world_n = Some(v3(&sol.foot_force_world_n[1]));
+                out.right_foot_moment_world_nm = Some(v3(&sol.foot_moment_world_nm[1]));
+                let (mut dv, mut dw) = (0.0f64, 0.0f64);
+                for (x, r) in sol.predicted.iter().zip(&problem.reference) {
+                    let v = Vector3::new(x[9], x[10], x[11]);
+                    let w = Vector3::new(x[6], x[7], x[8]);
+                    dv = dv.max((v - Vector3::new(r[9], r[10], r[11])).norm());
+                    dw = dw.max((w - Vector3::new(r[6], r[7], r[8])).norm());
+                    out.predicted_com_velocity_world_m_s.push(v3(&v));
+                    out.predicted_angular_velocity_world_rad_s.push(v3(&w));
+                }
+                out.max_velocity_deviation_m_s = dv;
+                out.max_angular_velocity_deviation_rad_s = dw;
+                out.solve_us = sol.solve_us;
+                out.iterations = sol.iterations;
+            }
+            Err(e) => {
+                self.failed += 1;
+                out.ok = false;
+                out.error = format!("{e:#}");
+                tracing::warn!(tick = state.header.map(|h| h.tick), failed = self.failed, "MPC solve failed: {e:#}");
+            }
+        }
+        out.solves = self.solves;
+        out.failed_solves = self.failed;
+        out
+    }
+}
+
+struct Join {
+    core: MpcService,
+    state: TickSlot<BaseState>,
+    plan: TickSlot<StepPlan>,
+    replay: TickReplay,
+}
+
+impl Join {
+    fn answer(&mut self, tick: u64) -> Option<Vec<u8>> {
+        if !self.core.is_mpc_tick(tick) {
+            return None;
+        }
+        let (state, plan) = (self.state.at(tick)?, self.plan.at(tick)?);
+        match self.replay.check(tick) {
+            TickAction::Replay(bytes) => Some(bytes),
+            TickAction::Ignore => None,
+            TickAction::Compute => {
+                let bytes = self.core.solve(state, plan).encode_to_vec();
+                self.replay.store(tick, &bytes);
+                Some(bytes)
+            }
+        }
+    }
+}
+
+fn tick_of(h: Option<msg::Header>) -> u64 {
+    h.map(|h| h.tick).unwrap_or(0)
+}
+
+/// Runs the MPC service until `shutdown` turns true.
+pub async fn run(
+    session: Session,
+    keys: Keys,
+    model: Arc<RobotModel>,
+    config: MpcConfig,
+    lockstep: bool,
+    shutdown: watch::Receiver<bool>,
+) -> Result<()> {
+    let core = MpcService::new(model, config, lockstep)?;
+    let join = Arc::new(Mutex::new(Join {
+        core,
+        state: TickSlot::default(),
+        plan: TickSlot::default(),
+        replay: TickReplay::default(),
+    }));
+    let publisher = Arc::new(tick_publisher(&session, &keys.mpc_solution).await?);
+    let (j1, p1, k1) = (join.clone(), publisher.clone(), keys.estimator_state.clone());
+    let state_sub = session
+        .declare_subscriber(keys.estimator_state.clone())
+        .callback(move |sample| {
+            let Ok(state) = decode::<BaseState>(&sample).inspect_err(|e| tracing::warn!(key = %k1, "{e:#}")) else {
+                return;
+            };
+            let tick = tick_of(state.header);
+            let bytes = j1.lock().ok().and_then(|mut j| {
+                j.state.offer(tick, state);
+                j.answer(tick)
+            });
+            if let Some(b) = bytes
+                && let Err(e) = p1.put(b).wait()
+            {
+                tracing::error!("publish MPC solution: {e}");
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.estimator_state))?;
+    let k2 = keys.step_plan.clone();
+    let plan_sub = session
+        .declare_subscriber(keys.step_plan.clone())
+        .callback(move |sample| {
+            let Ok(plan) = decode::<StepPlan>(&sample).inspect_err(|e| tracing::warn!(key = %k2, "{e:#}")) else {
+                return;
+            };
+            let tick = tick_of(plan.header);
+            let bytes = join.lock().ok().and_then(|mut j| {
+                j.plan.offer(tick, plan);
+                j.answer(tick)
+            });
+            if let Some(b) = bytes
+                && let Err(e) = publisher.put(b).wait()
+            {
+                tracing::error!("publish MPC solution: {e}");
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.step_plan))?;
+    stay_alive_until_shutdown(&session, &keys, "mpc", shutdown).await?;
+    let _ = plan_sub.undeclare().await;
+    let _ = state_sub.undeclare().await;
+    Ok(())
+}

@@ -1,0 +1,165 @@
+//! From the estimator's state and the stepping service's plan to one MPC problem: x₀ from the estimate,
+//! I_G from the MJCF at the measured joints, the reference from the plan's command and heading, and
+//! the contact of every horizon step from the plan's schedule (the current stance foot where it
+//! stands, the swing foot at its planned foothold, later steps extrapolated at the command).
+
+use std::sync::Arc;
+
+use brace_core::msg::{BaseState, StepPlan};
+use brace_core::{Kinematics, RobotModel};
+use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+
+use crate::qp::{MpcConfig, MpcProblem, StepContacts};
+use crate::srb::{Body, Contact, StateVec};
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ProblemError {
+    #[error("{0} is missing")]
+    Missing(&'static str),
+    #[error("{0} is not finite")]
+    NotFinite(&'static str),
+}
+
+/// A hand touching a wall: where, and the wall's normal (unit, from the wall to the robot).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HandContact {
+    pub point_world_m: Vector3<f64>,
+    pub normal_world: Vector3<f64>,
+}
+
+pub struct ProblemBuilder {
+    model: Arc<RobotModel>,
+    pub config: MpcConfig,
+    /// Nominal CoM height above the soles, m.
+    com_height_m: f64,
+    qpos: Vec<f64>,
+}
+
+fn vec3(v: Option<brace_core::msg::Vec3>, name: &'static str) -> Result<Vector3<f64>, ProblemError> {
+    let v = v.ok_or(ProblemError::Missing(name))?.to_vector();
+    if v.iter().all(|x| x.is_finite()) { Ok(v) } else { Err(ProblemError::NotFinite(name)) }
+}
+
+impl ProblemBuilder {
+    pub fn new(model: Arc<RobotModel>, config: MpcConfig) -> anyhow::Result<Self> {
+        let key = model.keyframe("nominal")?;
+        let mut q0 = key.qpos.clone();
+        q0[0..3].fill(0.0);
+        let kin = Kinematics::new(&model, &q0);
+        let sole = ["left_foot", "right_foot"]
+            .iter()
+            .map(|s| model.site_index(s).map(|i| kin.site_pos_world_m(&model, i).z))
+            .collect::<Result<Vec<_>, _>>()?
+            .into_iter()
+            .fold(f64::INFINITY, f64::min);
+        let com_height_m = kin.com_world_m(&model).z - sole;
+        let qpos = key.qpos.clone();
+        Ok(ProblemBuilder { model, config, com_height_m, qpos })
+    }
+
+    /// The MPC problem of `state` under `plan`, with `hands` (one entry per hand slot of the solver).
+    pub fn build(
+        &mut self,
+        state: &BaseState,
+        plan: &StepPlan,
+        hands: &[Option<HandContact>],
+    ) -> Result<MpcProblem, ProblemError> {
+        let model = &*self.model;
+        let rpy = vec3(state.rpy_rad, "rpy_rad")?;
+        let com = vec3(state.com_position_world_m, "com_position_world_m")?;
+        let omega = vec3(state.angular_velocity_world_rad_s, "angular_velocity_world_rad_s")?;
+        let com_v = vec3(state.com_velocity_world_m_s, "com_velocity_world_m_s")?;
+        let feet = [
+            vec3(state.left_foot_world_m, "left_foot_world_m")?,
+            vec3(state.right_foot_world_m, "right_foot_world_m")?,
+        ];
+        let q = state.orientation_world_wxyz.ok_or(ProblemError::Missing("orientation_world_wxyz"))?;
+        let joints = state.joints.as_ref().ok_or(ProblemError::Missing("joints"))?;
+        if joints.position_rad.len() != model.joints.len() || !joints.position_rad.iter().all(|v| v.is_finite()) {
+            return Err(ProblemError::NotFinite("joints.position_rad"));
+        }
+        let orientation = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+        self.qpos[0..3].copy_from_slice(com.as_slice());
+        self.qpos[3..7].copy_from_slice(&[orientation.w, orientation.i, orientation.j, orientation.k]);
+        for (j, joint) in model.joints.iter().enumerate() {
+            self.qpos[joint.qpos_index] = joints.position_rad[j];
+        }
+        let kin = Kinematics::new(model, &self.qpos);
+        let body =
+            Body { mass_kg: model.total_mass_kg(), inertia_world_kg_m2: kin.composite_inertia_world_kg_m2(model) };
+
+        let mut x0 = StateVec::zeros();
+        x0.fixed_rows_mut::<3>(0).copy_from(&rpy);
+        x0.fixed_rows_mut::<3>(3).copy_from(&com);
+        x0.fixed_rows_mut::<3>(6).copy_from(&omega);
+        x0.fixed_rows_mut::<3>(9).copy_from(&com_v);
+
+        // Reference: the plan's command at the plan's heading, level torso, nominal height.
+        let command = plan.command.unwrap_or_default();
+        let heading = if plan.header.is_some() { plan.heading_rad } else { rpy.z };
+        let rot = Rotation3::from_axis_angle(&Vector3::z_axis(), heading);
+        let v_world = rot * Vector3::new(command.vx_m_s, command.vy_m_s, 0.0);
+        let wz = command.wz_rad_s;
+        // Flat ground under the lower foot (the stance foot while walking).
+        let ground_z = feet[0].z.min(feet[1].z);
+        let n = self.config.horizon;
+        let dt = self.config.dt_s;
+        let reference = (1..=n)
+            .map(|k| {
+                let t = k as f64 * dt;
+                let mut x = StateVec::zeros();
+                x[2] = heading + wz * t;
+                x[3] = com.x + v_world.x * t;
+                x[4] = com.y + v_world.y * t;
+                x[5] = ground_z + self.com_height_m;
+                x[8] = wz;
+                x[9] = v_world.x;
+                x[10] = v_world.y;
+                x
+            })
+            .collect();
+
+        // Contacts of each horizon step from the plan's schedule (at the step's midpoint).
+        let t_now = state.header.map(|h| h.sim_time_s).unwrap_or(0.0);
+        let stance_left = plan.stance_foot == brace_core::msg::Foot::Left as i32;
+        let stance_now = if stance_left { feet[0] } else { feet[1] };
+        let foothold =
+            plan.foothold_world_m.map(|f| f.to_vector()).unwrap_or(if stance_left { feet[1] } else { feet[0] });
+        let two_steps = v_world * (2.0 * plan.step_period_s.max(0.0));
+        let hand_contacts: Vec<Option<Contact>> =
+            hands.iter().map(|h| h.map(|h| Contact::hand_on_wall(h.point_world_m, h.normal_world))).collect();
+        let steps = (0..n)
+            .map(|k| {
+                let t_mid = t_now + (k as f64 + 0.5) * dt;
+                let window = plan.schedule.iter().position(|w| t_mid < w.t_end_s);
+                let mut step = StepContacts { feet: [None, None], hands: hand_contacts.clone() };
+                match window {
+                    Some(i) if !plan.schedule.is_empty() => {
+                        let w = &plan.schedule[i];
+                        // Window i's stance foot: the current one (0), the foothold (1), then each
+                        // two steps later at the command.
+                        let point = match i {
+                            0 => stance_now,
+                            _ if i % 2 == 1 => foothold + two_steps * ((i / 2) as f64),
+                            _ => stance_now + two_steps * ((i / 2) as f64),
+                        };
+                        let foot = Contact::line_foot(point, heading + wz * (t_mid - t_now));
+                        if w.left_foot {
+                            step.feet[0] = Some(foot.clone());
+                        }
+                        if w.right_foot {
+                            step.feet[1] = Some(foot);
+                        }
+                    }
+                    _ => {
+                        // No plan (standing) or past its end: both feet where they are.
+                        step.feet =
+                            [Some(Contact::line_foot(feet[0], heading)), Some(Contact::line_foot(feet[1], heading))];
+                    }
+                }
+                step
+            })
+            .collect();
+        Ok(MpcProblem { x0, yaw_rad: rpy.z, reference, body, gravity_m_s2: model.gravity_m_s2, steps })
+    }
+}
