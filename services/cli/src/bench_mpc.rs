@@ -26,6 +26,7 @@ pub struct BenchOptions {
     pub every: usize,
     pub dump_qp: Option<PathBuf>,
     pub dump_count: usize,
+    pub no_time_limit: bool,
 }
 
 /// The pushed walk the benchmark records.
@@ -107,6 +108,7 @@ pub async fn run(opts: BenchOptions) -> Result<Value> {
         for case in [Case::DoubleSupport, Case::SingleSupport, Case::HandContact] {
             let hands = usize::from(case == Case::HandContact);
             let mut mpc = Mpc::new(mpc_config.clone(), formulation, hands).map_err(anyhow::Error::msg)?;
+            mpc.deterministic = opts.no_time_limit;
             let mut builder = ProblemBuilder::new(model.clone(), mpc_config.clone())?;
             let (mut times, mut iters, mut failed) = (Vec::new(), Vec::new(), 0u64);
             let mut solver_times = Vec::new();

@@ -150,6 +150,9 @@ enum BenchCmd {
         dump_qp: Option<PathBuf>,
         #[arg(long, default_value_t = 5)]
         dump_count: usize,
+        /// Solve without the real-time bound `mpc.time_limit_s` (as in lockstep runs).
+        #[arg(long)]
+        no_time_limit: bool,
     },
 }
 
@@ -222,7 +225,9 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 println!("{}", serde_json::to_string_pretty(&summary)?);
             }
         }
-        Cmd::Bench { which: BenchCmd::Mpc { json, states, formulation, every, dump_qp, dump_count } } => {
+        Cmd::Bench {
+            which: BenchCmd::Mpc { json, states, formulation, every, dump_qp, dump_count, no_time_limit },
+        } => {
             use brace_mpc::Formulation;
             let formulations = match formulation.as_str() {
                 "sparse" => vec![Formulation::Sparse],
@@ -239,6 +244,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 every,
                 dump_qp,
                 dump_count,
+                no_time_limit,
             })
             .await?;
             if json {

@@ -44,6 +44,12 @@ pub struct RunSummary {
     pub estimator_com_velocity_rmse_m_s: Option<f64>,
     pub estimator_roll_pitch_rmse_rad: Option<f64>,
     pub rejected_commands: u64,
+    /// MPC answers of the run (controllers that use the MPC; null otherwise): solves, failed solves
+    /// (answered with the HLIP stance law), and build + solve time percentiles.
+    pub mpc_solves: Option<u64>,
+    pub mpc_failed_solves: Option<u64>,
+    pub mpc_solve_p50_us: Option<f64>,
+    pub mpc_solve_p99_us: Option<f64>,
     pub rtt_p50_us: f64,
     pub rtt_p99_us: f64,
     pub rtt_max_us: f64,
@@ -137,13 +143,29 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         None => None,
     };
     let mut recorder = record.as_ref().map(|_| Recorder::default());
+    let mpc_sub = match brace_control::MPC_CONTROLLERS.contains(&scenario.controller.as_str()) {
+        true => Some(
+            session
+                .declare_subscriber(keys.mpc_solution.clone())
+                .with(zenoh::handlers::FifoChannel::new(1 << 16))
+                .await
+                .map_err(|e| anyhow::anyhow!("subscribe MPC solution: {e}"))?,
+        ),
+        false => None,
+    };
     let mut services = Services::start(&session, &keys, model, &config, &scenario, false);
     let sim = SimProcess::spawn(&root, config_path.as_deref(), &robot_id, &config.zenoh.endpoint, quiet_sim)?;
     let mut csv = match &truth_csv {
         Some(p) => Some(TruthCsv::create(p)?),
         None => None,
     };
-    let feeds = Feeds { truth: &truth_sub, status: &status_sub, estimate: &estimate_sub, plan: plan_sub.as_ref() };
+    let feeds = Feeds {
+        truth: &truth_sub,
+        status: &status_sub,
+        estimate: &estimate_sub,
+        plan: plan_sub.as_ref(),
+        mpc: mpc_sub.as_ref(),
+    };
     let outputs = Outputs { csv: csv.as_mut(), recorder: recorder.as_mut() };
     let result = drive(&session, &keys, &config, scenario, feeds, &mut services, outputs).await;
     if let (Some(r), Some(path)) = (recorder, &record) {
@@ -158,6 +180,14 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     let summary = result?;
     stopped?;
     Ok(summary)
+}
+
+fn percentile(values: &mut [f64], p: f64) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_by(f64::total_cmp);
+    Some(values[((values.len() - 1) as f64 * p).round() as usize])
 }
 
 /// What a run writes besides its summary.
@@ -175,6 +205,8 @@ struct Feeds<'a> {
     estimate: &'a SampleSubscriber,
     /// Only while recording.
     plan: Option<&'a SampleSubscriber>,
+    /// Only under an MPC controller.
+    mpc: Option<&'a SampleSubscriber>,
 }
 
 async fn drive(
@@ -203,6 +235,7 @@ async fn drive(
     let mut final_status: Option<SimStatus> = None;
     let mut stop_sent = false;
     let mut estimate_errors = EstimateErrors::default();
+    let (mut mpc_last_tick, mut mpc_counts, mut mpc_times) = (None::<u64>, None::<(u64, u64)>, Vec::new());
     loop {
         tokio::select! {
             s = feeds.estimate.recv_async() => {
@@ -216,6 +249,17 @@ async fn drive(
                 }
                 if let Some(r) = recorder.as_deref_mut() {
                     r.states.push(est);
+                }
+            }
+            s = async { feeds.mpc.expect("guarded").recv_async().await }, if feeds.mpc.is_some() => {
+                let m: msg::MpcSolution = decode(&s.map_err(|e| anyhow::anyhow!("MPC solution: {e}"))?)?;
+                let tick = m.header.map(|h| h.tick).unwrap_or(0);
+                if mpc_last_tick.is_none_or(|t| tick > t) {
+                    mpc_last_tick = Some(tick);
+                    mpc_counts = Some((m.solves, m.failed_solves));
+                    if m.ok {
+                        mpc_times.push(m.solve_us);
+                    }
                 }
             }
             s = async { feeds.plan.expect("guarded").recv_async().await }, if feeds.plan.is_some() => {
@@ -299,6 +343,10 @@ async fn drive(
         estimator_com_velocity_rmse_m_s: estimate_errors.rmse().map(|e| e.0),
         estimator_roll_pitch_rmse_rad: estimate_errors.rmse().map(|e| e.1),
         rejected_commands: status.rejected_commands,
+        mpc_solves: mpc_counts.map(|c| c.0),
+        mpc_failed_solves: mpc_counts.map(|c| c.1),
+        mpc_solve_p50_us: percentile(&mut mpc_times, 0.5),
+        mpc_solve_p99_us: percentile(&mut mpc_times, 0.99),
         rtt_p50_us: rtt.p50_us,
         rtt_p99_us: rtt.p99_us,
         rtt_max_us: rtt.max_us,

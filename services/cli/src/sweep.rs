@@ -236,6 +236,9 @@ pub struct SweepSummary {
     pub jobs: usize,
     /// In-place grid: the largest F such that every trial with force <= F survived, N.
     pub worst_case_all_direction_n: Option<f64>,
+    /// MPC controllers: solves and failed solves over the trials of this invocation.
+    pub mpc_solves: Option<u64>,
+    pub mpc_failed_solves: Option<u64>,
 }
 
 pub fn worst_case_all_direction(outcomes: &[Outcome]) -> f64 {
@@ -296,6 +299,7 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
         jobs
     );
     let started = Instant::now();
+    let mut mpc_totals: Option<(u64, u64)> = None;
     let semaphore = Arc::new(Semaphore::new(jobs));
     let mut set = tokio::task::JoinSet::new();
     for trial in todo.iter().cloned() {
@@ -320,11 +324,11 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
         });
         // Collect whatever finished while we were starting this one.
         while let Some(done) = set.try_join_next() {
-            record(done?, &mut csv, &mut outcomes, trials.len(), started)?;
+            record(done?, &mut csv, &mut outcomes, &mut mpc_totals, trials.len(), started)?;
         }
     }
     while let Some(done) = set.join_next().await {
-        record(done?, &mut csv, &mut outcomes, trials.len(), started)?;
+        record(done?, &mut csv, &mut outcomes, &mut mpc_totals, trials.len(), started)?;
     }
     eprintln!();
     let survived = outcomes.iter().filter(|o| o.survived).count();
@@ -338,6 +342,8 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
         wall_s: started.elapsed().as_secs_f64(),
         jobs,
         worst_case_all_direction_n: (opts.grid == "in-place").then(|| worst_case_all_direction(&outcomes)),
+        mpc_solves: mpc_totals.map(|t| t.0),
+        mpc_failed_solves: mpc_totals.map(|t| t.1),
     };
     std::fs::write(opts.out.join("summary.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
     Ok(summary)
@@ -349,10 +355,18 @@ fn record(
     done: Finished,
     csv: &mut std::fs::File,
     outcomes: &mut Vec<Outcome>,
+    mpc_totals: &mut Option<(u64, u64)>,
     total: usize,
     started: Instant,
 ) -> Result<()> {
     let (t, file, result, wall) = done;
+    if let Ok(s) = &result
+        && let (Some(solves), Some(failed)) = (s.mpc_solves, s.mpc_failed_solves)
+    {
+        let acc = mpc_totals.get_or_insert((0, 0));
+        acc.0 += solves;
+        acc.1 += failed;
+    }
     let (survived, failure, t_fail, roll, pitch, drop, hand, rtf, error) = match &result {
         Ok(s) => (
             !s.fell,

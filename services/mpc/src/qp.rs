@@ -241,10 +241,8 @@ impl Mpc {
             .input_sparse_dropzeros(false)
             .max_iter(self.config.max_iterations)
             .time_limit(if self.deterministic { f64::INFINITY } else { self.config.time_limit_s })
-            // 1e-6 instead of 1e-8: forces to a micro-newton are plenty, and it saves iterations.
-            .tol_gap_abs(1e-6)
-            .tol_gap_rel(1e-6)
-            .tol_feas(1e-6)
+            // Clarabel's default tolerances (1e-8): at 1e-6 a force resting on a bound (the hand's
+            // minimum push) came out 2 % off the optimum, more than the cross-check allows.
             .max_threads(1)
             .iterative_refinement_reltol(1e-10)
             .iterative_refinement_max_iter(3)
