@@ -123,3 +123,49 @@ def test_live_velocity_and_gait_commands_steer_the_walk_and_bad_ones_are_counted
         truth_sub.undeclare()
         session.close()
         assert lowest_com[0] > 0.6, "it kept walking (no fall)"
+
+
+def test_the_controller_switches_at_run_time_and_unknown_names_are_refused(tmp_path):
+    """Walking with hlip in real time, cmd/controller switches to srb-mpc-hlip: the joint commands say
+    so and the MPC starts answering; a name nobody knows changes nothing."""
+    with running_up(tmp_path, "--scenario", "walk", "--controller", "hlip") as (port, _):
+        keys = Keys.for_robot("brace")
+        session = zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}"))
+        names: list[str] = []
+        solutions: list[pb.MpcSolution] = []
+        lowest_com = [10.0]
+        subs = [
+            session.declare_subscriber(
+                keys.joint_cmd, lambda s: names.append(pb.JointCommand.FromString(s.payload.to_bytes()).controller)
+            ),
+            session.declare_subscriber(
+                keys.mpc_solution, lambda s: solutions.append(pb.MpcSolution.FromString(s.payload.to_bytes()))
+            ),
+            session.declare_subscriber(
+                keys.sim_truth,
+                lambda s: lowest_com.__setitem__(
+                    0, min(lowest_com[0], pb.GroundTruth.FromString(s.payload.to_bytes()).com_position_world_m.z)
+                ),
+            ),
+        ]
+
+        def switch(name: str) -> None:
+            session.put(keys.cmd_controller, pb.ControllerCommand(name=name).SerializeToString())
+
+        time.sleep(1.0)
+        assert names and set(names[-50:]) == {"hlip"}
+        assert not solutions, "no MPC answers while nobody reads them"
+        switch("srb-mpc-hlip")
+        time.sleep(1.5)
+        assert set(names[-50:]) == {"srb-mpc-hlip"}
+        assert len(solutions) > 100 and all(s.ok for s in solutions[-50:])
+        switch("no-such-controller")
+        time.sleep(0.5)
+        assert set(names[-50:]) == {"srb-mpc-hlip"}, "an unknown name changes nothing"
+        switch("hlip")
+        time.sleep(1.0)
+        assert set(names[-50:]) == {"hlip"}
+        for s in subs:
+            s.undeclare()
+        session.close()
+        assert lowest_com[0] > 0.6, "it kept walking through the switches"

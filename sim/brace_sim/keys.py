@@ -24,6 +24,7 @@ class Keys:
     cmd_push: str
     cmd_velocity: str
     cmd_gait: str
+    cmd_controller: str
     alive_prefix: str
 
     @staticmethod
@@ -48,6 +49,7 @@ class Keys:
             cmd_push=full["cmd_push"],
             cmd_velocity=full["cmd_velocity"],
             cmd_gait=full["cmd_gait"],
+            cmd_controller=full["cmd_controller"],
             alive_prefix=full["alive"],
         )
 

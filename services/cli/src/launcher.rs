@@ -28,6 +28,11 @@ pub fn services_for(controller: &str) -> Vec<&'static str> {
     SERVICES.iter().copied().filter(|s| (*s != "stepping" || steps) && (*s != "mpc" || mpc)).collect()
 }
 
+/// Everything a real-time stack runs: the simulator and every service.
+pub fn stack_members_all() -> Vec<&'static str> {
+    std::iter::once("sim").chain(SERVICES.iter().copied()).collect()
+}
+
 /// Everything a stack runs for `controller`: the simulator and its services (liveliness token names).
 pub fn stack_members(controller: &str) -> Vec<&'static str> {
     std::iter::once("sim").chain(services_for(controller)).collect()
@@ -135,7 +140,9 @@ impl Services {
     ) -> Self {
         let (tx, rx) = watch::channel(false);
         let mut tasks = Vec::new();
-        for name in services_for(&scenario.controller) {
+        // A real-time stack runs every service: the controller can be switched at run time.
+        let names = if realtime { SERVICES.to_vec() } else { services_for(&scenario.controller) };
+        for name in names {
             let handle = spawn_service(
                 name,
                 session.clone(),
@@ -200,7 +207,8 @@ pub fn spawn_service(
         "mpc" => {
             // In lockstep the solver has no time bound: answers must not depend on the machine's load.
             let lockstep = !realtime;
-            tokio::spawn(brace_mpc::node::run(session, keys, model, config.mpc.clone(), lockstep, shutdown))
+            let enabled = brace_control::MPC_CONTROLLERS.contains(&scenario.controller.as_str());
+            tokio::spawn(brace_mpc::node::run(session, keys, model, config.mpc.clone(), lockstep, enabled, shutdown))
         }
         "control" => {
             let controller = scenario.controller.clone();
@@ -210,5 +218,14 @@ pub fn spawn_service(
             let other = other.to_string();
             tokio::spawn(async move { anyhow::bail!("unknown service {other:?}") })
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_mpc_service_knows_the_controllers_control_has() {
+        assert_eq!(brace_mpc::CONTROLLERS_KNOWN, brace_control::CONTROLLERS);
+        assert_eq!(brace_mpc::MPC_CONTROLLERS, brace_control::MPC_CONTROLLERS);
     }
 }

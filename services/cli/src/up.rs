@@ -40,7 +40,7 @@ pub async fn up(
         .map_err(|e| anyhow::anyhow!("subscribe status: {e}"))?;
 
     let result: Result<()> = async {
-        wait_alive(&session, &keys, &launcher::stack_members(&scenario.controller), Duration::from_secs(60)).await?;
+        wait_alive(&session, &keys, &launcher::stack_members_all(), Duration::from_secs(60)).await?;
         let req = msg::ResetRequest { scenario: Some(scenario.clone()), mode: msg::TimingMode::RealTime as i32 };
         launcher::reset(&session, &keys, &req).await?;
         eprintln!("brace up: robot {:?} running scenario {:?} in real time with controller {:?}",

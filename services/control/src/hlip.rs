@@ -53,16 +53,28 @@ impl HlipController {
 
     /// Joint command for `state` following `plan` (the plan of the same tick).
     pub fn step(&mut self, state: &BaseState, plan: &StepPlan, out: &mut JointCommand) -> Result<(), ControlError> {
-        self.step_with_wrench(state, plan, None, out)
+        self.command(state, plan, None, "hlip", out)
     }
 
-    /// The same, with the stance foot's feed-forward from a contact wrench (F, M) on the robot, world
-    /// frame (the MPC's first input) instead of the HLIP stance law's static weight.
+    /// The same under `srb-mpc-hlip`: the stance foot's feed-forward from a contact wrench (F, M) on
+    /// the robot, world frame (the MPC's first input) instead of the HLIP stance law's static weight;
+    /// without one (a failed solve, a stance switch between MPC ticks) the HLIP stance law.
     pub fn step_with_wrench(
         &mut self,
         state: &BaseState,
         plan: &StepPlan,
         stance_wrench: Option<(Vector3<f64>, Vector3<f64>)>,
+        out: &mut JointCommand,
+    ) -> Result<(), ControlError> {
+        self.command(state, plan, stance_wrench, "srb-mpc-hlip", out)
+    }
+
+    fn command(
+        &mut self,
+        state: &BaseState,
+        plan: &StepPlan,
+        stance_wrench: Option<(Vector3<f64>, Vector3<f64>)>,
+        name: &str,
         out: &mut JointCommand,
     ) -> Result<(), ControlError> {
         let model = self.model.clone();
@@ -111,7 +123,6 @@ impl HlipController {
         q_stance[3..7].copy_from_slice(&[level.w, level.i, level.j, level.k]);
         solve_leg(model, &mut q_stance, &self.legs[stance], &feet[stance], &foot_axis, 4);
 
-        let name = if stance_wrench.is_some() { "srb-mpc-hlip" } else { "hlip" };
         crate::start_command(out, state, name, &self.nominal_q, &self.kp, &self.kd);
         for &j in &self.legs[swing].joints {
             out.q_des_rad[j] = q_swing[model.joints[j].qpos_index];

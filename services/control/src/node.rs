@@ -7,6 +7,10 @@
 //! In real time a plan lagging behind the newest state is waited for the same way: the answer goes
 //! out when the plan of that tick arrives. Under `srb-mpc-hlip` an MPC tick (every
 //! `mpc.every_ticks`) also waits for mpc/solution of that tick; the ticks between use the newest.
+//!
+//! cmd/controller switches the controller at run time (the gateway drives it); an unknown name is
+//! refused and logged. The switch needs the services the new controller reads (`brace up` runs them
+//! all).
 
 use std::sync::{Arc, Mutex};
 
@@ -23,20 +27,34 @@ use zenoh::{Session, Wait};
 use crate::StandController;
 use crate::hlip::{HlipController, HlipParams};
 
-enum Controller {
-    Stand(StandController),
-    Hlip(Box<HlipController>),
+/// The controller in force; every one is built at start so a switch (cmd/controller) is instant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Active {
+    Stand,
+    Hlip,
     /// HLIP stepping and swing, the stance foot's feed-forward from the MPC (every `every_ticks`).
-    SrbMpcHlip {
-        hlip: Box<HlipController>,
-        every_ticks: u64,
-    },
+    SrbMpcHlip,
 }
 
-impl Controller {
-    fn needs_plan(&self) -> bool {
-        !matches!(self, Controller::Stand(_))
+impl Active {
+    fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "stand" => Some(Active::Stand),
+            "hlip" => Some(Active::Hlip),
+            "srb-mpc-hlip" => Some(Active::SrbMpcHlip),
+            _ => None,
+        }
     }
+    fn needs_plan(self) -> bool {
+        self != Active::Stand
+    }
+}
+
+struct Controllers {
+    active: Active,
+    stand: StandController,
+    hlip: Box<HlipController>,
+    every_ticks: u64,
 }
 
 /// The stance foot's wrench from an MPC answer, if it is usable: solved, and the MPC had this foot
@@ -63,7 +81,7 @@ fn tick_of(header: Option<brace_core::msg::Header>) -> u64 {
 
 /// The join of the two inputs and the answer of each tick.
 struct TickState {
-    controller: Controller,
+    controller: Controllers,
     state: Option<BaseState>,
     plan: Option<StepPlan>,
     mpc: TickSlot<msg::MpcSolution>,
@@ -99,13 +117,14 @@ impl TickState {
     fn answer(&mut self, tick: u64) -> Option<Vec<u8>> {
         let state = self.state.as_ref().filter(|s| tick_of(s.header) == tick)?;
         let plan = self.plan.as_ref().filter(|p| tick_of(p.header) == tick);
-        if self.controller.needs_plan() && plan.is_none() {
+        let active = self.controller.active;
+        if active.needs_plan() && plan.is_none() {
             return None;
         }
         // On an MPC tick wait for its answer; between, use the newest one (at most every − 1 old).
-        let mpc = match &self.controller {
-            Controller::SrbMpcHlip { every_ticks, .. } => {
-                let every = *every_ticks;
+        let mpc = match active {
+            Active::SrbMpcHlip => {
+                let every = self.controller.every_ticks;
                 if tick.is_multiple_of(every) {
                     Some(self.mpc.at(tick)?)
                 } else {
@@ -119,13 +138,14 @@ impl TickState {
             TickAction::Ignore => return None,
             TickAction::Compute => {}
         }
-        let result = match &mut self.controller {
-            Controller::Stand(c) => c.step(state, &mut self.out),
-            Controller::Hlip(c) => c.step(state, plan.expect("checked above"), &mut self.out),
-            Controller::SrbMpcHlip { hlip, .. } => {
+        let c = &mut self.controller;
+        let result = match active {
+            Active::Stand => c.stand.step(state, &mut self.out),
+            Active::Hlip => c.hlip.step(state, plan.expect("checked above"), &mut self.out),
+            Active::SrbMpcHlip => {
                 let plan = plan.expect("checked above");
                 let wrench = mpc.and_then(|m| stance_wrench(m, plan));
-                hlip.step_with_wrench(state, plan, wrench, &mut self.out)
+                c.hlip.step_with_wrench(state, plan, wrench, &mut self.out)
             }
         };
         if let Err(e) = result {
@@ -148,20 +168,13 @@ pub async fn run(
     controller: String,
     shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
+    let active = Active::from_name(&controller).ok_or_else(|| {
+        anyhow::anyhow!("unknown controller {controller:?}; known controllers: {}", crate::CONTROLLERS.join(", "))
+    })?;
     let stand = StandController::new(model.clone(), &config.control.stand)?;
-    let controller = match controller.as_str() {
-        "stand" => Controller::Stand(stand),
-        "hlip" => {
-            let (kp, kd) = stand.gains();
-            Controller::Hlip(Box::new(HlipController::new(model, kp, kd, HlipParams::default())?))
-        }
-        "srb-mpc-hlip" => {
-            let (kp, kd) = stand.gains();
-            let hlip = Box::new(HlipController::new(model, kp, kd, HlipParams::default())?);
-            Controller::SrbMpcHlip { hlip, every_ticks: u64::from(config.mpc.every_ticks) }
-        }
-        other => anyhow::bail!("unknown controller {other:?}; known controllers: {}", crate::CONTROLLERS.join(", ")),
-    };
+    let (kp, kd) = stand.gains();
+    let hlip = Box::new(HlipController::new(model, kp, kd, HlipParams::default())?);
+    let controller = Controllers { active, stand, hlip, every_ticks: u64::from(config.mpc.every_ticks) };
     let publisher = Arc::new(tick_publisher(&session, &keys.joint_cmd).await?);
     let join = Arc::new(Mutex::new(TickState {
         controller,
@@ -208,6 +221,24 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.mpc_solution))?;
+    let (switch_key, switch_join) = (keys.cmd_controller.clone(), join.clone());
+    let switch_sub = session
+        .declare_subscriber(keys.cmd_controller.clone())
+        .callback(move |sample| {
+            let result = decode::<msg::ControllerCommand>(&sample).map_err(|e| format!("{e:#}")).and_then(|c| {
+                let active = Active::from_name(&c.name).ok_or_else(|| {
+                    format!("unknown controller {:?}; known: {}", c.name, crate::CONTROLLERS.join(", "))
+                })?;
+                switch_join.lock().map_err(|e| e.to_string())?.controller.active = active;
+                Ok(c.name)
+            });
+            match result {
+                Ok(name) => tracing::info!(key = %switch_key, "controller switched to {name}"),
+                Err(e) => tracing::warn!(key = %switch_key, "rejected controller command: {e}"),
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.cmd_controller))?;
     let plan_key = keys.step_plan.clone();
     let plan_sub = session
         .declare_subscriber(keys.step_plan.clone())
@@ -227,6 +258,7 @@ pub async fn run(
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.step_plan))?;
     stay_alive_until_shutdown(&session, &keys, "control", shutdown).await?;
+    let _ = switch_sub.undeclare().await;
     let _ = mpc_sub.undeclare().await;
     let _ = plan_sub.undeclare().await;
     let _ = state_sub.undeclare().await;

@@ -27,6 +27,7 @@ struct Catalogue {
     cmd_push: Entry,
     cmd_velocity: Entry,
     cmd_gait: Entry,
+    cmd_controller: Entry,
     alive: Entry,
 }
 
@@ -47,6 +48,7 @@ pub struct Keys {
     pub cmd_push: String,
     pub cmd_velocity: String,
     pub cmd_gait: String,
+    pub cmd_controller: String,
     alive_prefix: String,
 }
 
@@ -73,6 +75,7 @@ impl Keys {
             cmd_push: full(c.cmd_push),
             cmd_velocity: full(c.cmd_velocity),
             cmd_gait: full(c.cmd_gait),
+            cmd_controller: full(c.cmd_controller),
             alive_prefix: full(c.alive),
         })
     }

@@ -2,7 +2,8 @@
 //! every `every_ticks`-th tick k once it holds tick k's state and plan (inside the callback of
 //! whichever arrives second), so a lockstep run stays deterministic; a re-sent tick gets the same
 //! answer. A failed solve is published too (ok = false, with the error), counted, and logged: the
-//! controller falls back to its HLIP stance law, never to garbage.
+//! controller falls back to its HLIP stance law, never to garbage. It solves only while a controller
+//! that reads its answers is in force (the start controller, then cmd/controller).
 
 use std::sync::{Arc, Mutex};
 
@@ -91,6 +92,8 @@ impl MpcService {
 
 struct Join {
     core: MpcService,
+    /// Solve only while a controller that reads the answers is in force (cmd/controller).
+    enabled: bool,
     state: TickSlot<BaseState>,
     plan: TickSlot<StepPlan>,
     replay: TickReplay,
@@ -98,7 +101,7 @@ struct Join {
 
 impl Join {
     fn answer(&mut self, tick: u64) -> Option<Vec<u8>> {
-        if !self.core.is_mpc_tick(tick) {
+        if !self.enabled || !self.core.is_mpc_tick(tick) {
             return None;
         }
         let (state, plan) = (self.state.at(tick)?, self.plan.at(tick)?);
@@ -125,11 +128,13 @@ pub async fn run(
     model: Arc<RobotModel>,
     config: MpcConfig,
     lockstep: bool,
+    enabled: bool,
     shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
     let core = MpcService::new(model, config, lockstep)?;
     let join = Arc::new(Mutex::new(Join {
         core,
+        enabled,
         state: TickSlot::default(),
         plan: TickSlot::default(),
         replay: TickReplay::default(),
@@ -155,7 +160,7 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.estimator_state))?;
-    let k2 = keys.step_plan.clone();
+    let (k2, switch_join) = (keys.step_plan.clone(), join.clone());
     let plan_sub = session
         .declare_subscriber(keys.step_plan.clone())
         .callback(move |sample| {
@@ -175,7 +180,22 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.step_plan))?;
+    let switch_key = keys.cmd_controller.clone();
+    let switch_sub = session
+        .declare_subscriber(keys.cmd_controller.clone())
+        .callback(move |sample| {
+            if let Ok(c) = decode::<msg::ControllerCommand>(&sample)
+                && let Ok(mut j) = switch_join.lock()
+                && crate::CONTROLLERS_KNOWN.contains(&c.name.as_str())
+            {
+                j.enabled = crate::MPC_CONTROLLERS.contains(&c.name.as_str());
+                tracing::info!(key = %switch_key, enabled = j.enabled, "controller {}", c.name);
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.cmd_controller))?;
     stay_alive_until_shutdown(&session, &keys, "mpc", shutdown).await?;
+    let _ = switch_sub.undeclare().await;
     let _ = plan_sub.undeclare().await;
     let _ = state_sub.undeclare().await;
     Ok(())
