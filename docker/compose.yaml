@@ -11,8 +11,23 @@ services:
     command: ["--endpoint", "tcp/router:7447"]
     environment: { BRACE_ZENOH_MODE: client }
     depends_on: [router]
+  estimator:
+    build: { context: .., dockerfile: docker/Dockerfile.services }
+    command: ["service", "estimator"]
+    environment: { BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: "tcp/router:7447" }
+    depends_on: [router]
+  stepping:
+    build: { context: .., dockerfile: docker/Dockerfile.services }
+    command: ["service", "stepping"]
+    environment: { BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: "tcp/router:7447" }
+    depends_on: [router]
+  mpc:
+    build: { context: .., dockerfile: docker/Dockerfile.services }
+    command: ["service", "mpc", "--controller", "srb-mpc-hlip"]
+    environment: { BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: "tcp/router:7447" }
+    depends_on: [router]
   control:
     build: { context: .., dockerfile: docker/Dockerfile.services }
-    command: ["service", "control"]
+    command: ["service", "control", "--controller", "srb-mpc-hlip"]
     environment: { BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: "tcp/router:7447" }
     depends_on: [router]

@@ -103,6 +103,7 @@ pub async fn run(opts: BenchOptions) -> Result<Value> {
         let fname = match formulation {
             Formulation::Sparse => "sparse",
             Formulation::Condensed => "condensed",
+            Formulation::Auto => "auto",
         };
         let mut per_case = serde_json::Map::new();
         for case in [Case::DoubleSupport, Case::SingleSupport, Case::HandContact] {

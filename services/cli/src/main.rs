@@ -70,7 +70,7 @@ enum Cmd {
     },
     /// Run one service as its own process, connected to the configured endpoint.
     Service {
-        /// One of: control.
+        /// One of: estimator, stepping, mpc, control.
         name: String,
         #[arg(long, default_value = "stand")]
         controller: String,
@@ -139,8 +139,8 @@ enum BenchCmd {
         /// A recording to use instead of recording a pushed walk.
         #[arg(long)]
         states: Option<PathBuf>,
-        /// sparse, condensed or both.
-        #[arg(long, default_value = "both")]
+        /// sparse, condensed, auto (the service's), both (sparse and condensed) or all.
+        #[arg(long, default_value = "all")]
         formulation: String,
         /// Solve every Nth recorded tick.
         #[arg(long, default_value_t = 2)]
@@ -232,8 +232,10 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
             let formulations = match formulation.as_str() {
                 "sparse" => vec![Formulation::Sparse],
                 "condensed" => vec![Formulation::Condensed],
+                "auto" => vec![Formulation::Auto],
                 "both" => vec![Formulation::Sparse, Formulation::Condensed],
-                other => anyhow::bail!("--formulation {other:?}: one of sparse, condensed, both"),
+                "all" => vec![Formulation::Sparse, Formulation::Condensed, Formulation::Auto],
+                other => anyhow::bail!("--formulation {other:?}: one of sparse, condensed, auto, both, all"),
             };
             let out = bench_mpc::run(bench_mpc::BenchOptions {
                 root,

@@ -36,7 +36,7 @@ fn v3(v: &Vector3<f64>) -> Vec3 {
 impl MpcService {
     /// `lockstep`: no solver time bound (answers must not depend on the machine's load).
     pub fn new(model: Arc<RobotModel>, config: MpcConfig, lockstep: bool) -> Result<Self> {
-        let mut mpc = Mpc::new(config.clone(), Formulation::Sparse, 0).map_err(anyhow::Error::msg)?;
+        let mut mpc = Mpc::new(config.clone(), Formulation::Auto, 0).map_err(anyhow::Error::msg)?;
         mpc.deterministic = lockstep;
         let every_ticks = u64::from(config.every_ticks);
         Ok(MpcService { builder: ProblemBuilder::new(model, config)?, mpc, every_ticks, solves: 0, failed: 0 })
@@ -199,4 +199,22 @@ pub async fn run(
     let _ = plan_sub.undeclare().await;
     let _ = state_sub.undeclare().await;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_bad_estimate_is_answered_with_ok_false_and_counted() {
+        let model = Arc::new(
+            RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap(),
+        );
+        let mut service = MpcService::new(model, MpcConfig::default(), true).unwrap();
+        assert!(service.is_mpc_tick(0) && !service.is_mpc_tick(1) && service.is_mpc_tick(2));
+        let answer = service.solve(&BaseState::default(), &StepPlan::default());
+        assert!(!answer.ok && answer.error.contains("missing"), "{answer:?}");
+        assert_eq!((answer.solves, answer.failed_solves), (1, 1));
+        assert!(answer.left_foot_force_world_n.is_none(), "no wrench to apply");
+    }
 }

@@ -163,3 +163,80 @@ impl ProblemBuilder {
         Ok(MpcProblem { x0, yaw_rad: rpy.z, reference, body, gravity_m_s2: model.gravity_m_s2, steps })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use brace_core::msg::{ContactWindow, Foot, Header, JointState, Quat, Vec3, VelocityCommand};
+
+    fn model() -> Arc<RobotModel> {
+        Arc::new(RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap())
+    }
+
+    fn state(model: &RobotModel) -> BaseState {
+        let key = model.keyframe("nominal").unwrap();
+        let v = |x: f64, y: f64, z: f64| Some(Vec3 { x, y, z });
+        BaseState {
+            header: Some(Header { tick: 100, sim_time_s: 0.2 }),
+            orientation_world_wxyz: Some(Quat { w: 1.0, x: 0.0, y: 0.0, z: 0.0 }),
+            rpy_rad: v(0.0, 0.0, 0.0),
+            angular_velocity_world_rad_s: v(0.0, 0.0, 0.0),
+            com_position_world_m: v(0.03, 0.0, 0.69),
+            com_velocity_world_m_s: v(0.3, 0.0, 0.0),
+            left_foot_world_m: v(0.0, 0.1, 0.04),
+            right_foot_world_m: v(0.03, -0.1, 0.0),
+            joints: Some(JointState {
+                position_rad: model.joints.iter().map(|j| key.qpos[j.qpos_index]).collect(),
+                ..Default::default()
+            }),
+            ..Default::default()
+        }
+    }
+
+    /// Right stance until 0.3 s, then the left foot at its foothold, then the right foot again.
+    fn plan() -> StepPlan {
+        let w =
+            |a: f64, b: f64, left: bool| ContactWindow { t_start_s: a, t_end_s: b, left_foot: left, right_foot: !left };
+        StepPlan {
+            header: Some(Header { tick: 100, sim_time_s: 0.2 }),
+            stance_foot: Foot::Right as i32,
+            step_period_s: 1.0 / 3.0,
+            foothold_world_m: Some(Vec3 { x: 0.2, y: 0.1, z: 0.0 }),
+            schedule: vec![w(0.2, 0.3, false), w(0.3, 0.633, true), w(0.633, 0.967, false)],
+            command: Some(VelocityCommand { vx_m_s: 0.3, ..Default::default() }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn the_horizon_follows_the_plans_contact_schedule_and_footholds() {
+        let model = model();
+        let mut b = ProblemBuilder::new(model.clone(), MpcConfig::default()).unwrap();
+        let p = b.build(&state(&model), &plan(), &[]).unwrap();
+        // dt 0.04: steps 0 and 1 (midpoints 0.22, 0.26 s) in right stance, 2.. (0.30 s on) on the left.
+        let stance: Vec<[bool; 2]> = p.steps.iter().map(|s| [s.feet[0].is_some(), s.feet[1].is_some()]).collect();
+        assert_eq!(&stance[..3], &[[false, true], [false, true], [true, false]]);
+        assert_eq!(stance[9], [true, false], "0.58 s is still the left step");
+        let left = p.steps[2].feet[0].as_ref().unwrap();
+        assert_eq!(left.point_world_m, Vector3::new(0.2, 0.1, 0.0), "the swing foot lands at the foothold");
+        let right = p.steps[0].feet[1].as_ref().unwrap();
+        assert_eq!(right.point_world_m, Vector3::new(0.03, -0.1, 0.0), "the stance foot where it stands");
+        // The reference moves at the command from the current CoM, at the nominal height above the ground.
+        assert!((p.reference[9][3] - (0.03 + 0.3 * 0.4)).abs() < 1e-12);
+        assert!((p.reference[0][5] - 0.697).abs() < 0.01);
+        assert!((p.body.mass_kg - 20.0).abs() < 0.5);
+    }
+
+    #[test]
+    fn without_a_schedule_both_feet_stand_and_bad_estimates_are_errors() {
+        let model = model();
+        let mut b = ProblemBuilder::new(model.clone(), MpcConfig::default()).unwrap();
+        let p = b.build(&state(&model), &StepPlan::default(), &[]).unwrap();
+        assert!(p.steps.iter().all(|s| s.feet[0].is_some() && s.feet[1].is_some()));
+        let mut s = state(&model);
+        s.com_velocity_world_m_s = Some(Vec3 { x: f64::NAN, y: 0.0, z: 0.0 });
+        assert_eq!(b.build(&s, &plan(), &[]).unwrap_err(), ProblemError::NotFinite("com_velocity_world_m_s"));
+        s.com_velocity_world_m_s = None;
+        assert_eq!(b.build(&s, &plan(), &[]).unwrap_err(), ProblemError::Missing("com_velocity_world_m_s"));
+    }
+}

@@ -5,6 +5,8 @@
 //!   LDLᵀ wants.
 //! - [`Formulation::Condensed`]: the paper's (eq. 18-19): states eliminated, inputs only, a dense
 //!   Hessian H = B_qpᵀ Q B_qp + R.
+//! - [`Formulation::Auto`] (the service's): condensed for small patterns, sparse for large ones, as
+//!   `brace bench mpc` measured.
 //!
 //! A contact out of contact has no inputs at that horizon step (a swing foot is removed from the
 //! problem, not forced to zero): single support solves half the foot inputs of double support. The
@@ -88,7 +90,14 @@ pub enum MpcError {
 pub enum Formulation {
     Sparse,
     Condensed,
+    /// Per contact pattern, whichever `brace bench mpc` measured faster: condensed up to
+    /// [`CONDENSED_MAX_INPUTS`] inputs over the horizon (single support), sparse above (double
+    /// support, a hand on a wall), where the dense Hessian's factorisation costs more than the states.
+    Auto,
 }
+
+/// Above this many inputs over the horizon [`Formulation::Auto`] takes the sparse formulation.
+pub const CONDENSED_MAX_INPUTS: usize = 60;
 
 /// A sparse matrix under construction: its pattern is fixed by the first build, later builds only
 /// rewrite values (the same entries in the same order).
@@ -184,6 +193,8 @@ const MAX_PATTERNS: usize = 96;
 pub struct Mpc {
     pub config: MpcConfig,
     pub formulation: Formulation,
+    /// The formulation of the last solve (Auto resolved).
+    used: Formulation,
     /// No time bound (lockstep: answers must not depend on the machine's load).
     pub deterministic: bool,
     hands: usize,
@@ -211,6 +222,7 @@ impl Mpc {
         Ok(Mpc {
             config,
             formulation,
+            used: formulation,
             deterministic: false,
             hands,
             solvers: Default::default(),
@@ -517,9 +529,14 @@ impl Mpc {
         if !d.bd.iter().all(|b| b.iter().all(|v| v.is_finite())) {
             return Err(MpcError::NotFinite("contacts or inertia"));
         }
-        match self.formulation {
-            Formulation::Sparse => self.build_sparse(problem, &d),
+        self.used = match self.formulation {
+            Formulation::Auto if self.nu.iter().sum::<usize>() <= CONDENSED_MAX_INPUTS => Formulation::Condensed,
+            Formulation::Auto => Formulation::Sparse,
+            f => f,
+        };
+        match self.used {
             Formulation::Condensed => self.build_condensed(problem, &d),
+            _ => self.build_sparse(problem, &d),
         }
         self.uses += 1;
         let (m, nv) = (self.n_rows, self.n_vars);
@@ -578,8 +595,8 @@ impl Mpc {
                 out.hand_moment_world_nm[s.slot - 2] = mo;
             }
         }
-        out.predicted = match self.formulation {
-            Formulation::Sparse => {
+        out.predicted = match self.used {
+            Formulation::Sparse | Formulation::Auto => {
                 let (_, x_at) = self.sparse_columns();
                 x_at.iter().map(|&c| StateVec::from_column_slice(&z[c..c + NX])).collect()
             }
@@ -605,11 +622,16 @@ impl Mpc {
         self.solvers.get(&self.pattern).map(|s| &s.solver)
     }
 
+    /// The formulation the last solve used.
+    pub fn used_formulation(&self) -> Formulation {
+        self.used
+    }
+
     /// The stacked inputs u₀ … u_{N−1} of the last solve (active contacts only), for cross-checks.
     pub fn last_inputs(&self) -> Option<Vec<f64>> {
         let x = &self.last_solver()?.solution.x;
-        Some(match self.formulation {
-            Formulation::Sparse => {
+        Some(match self.used {
+            Formulation::Sparse | Formulation::Auto => {
                 let (u_at, _) = self.sparse_columns();
                 u_at.iter().zip(&self.nu).flat_map(|(&c, &nu)| x[c..c + nu].to_vec()).collect()
             }
@@ -746,6 +768,18 @@ mod tests {
                 assert!(-h.y >= c.hand_force_min_n - 1e-6 && -h.y <= c.hand_force_max_n + 1e-6, "{h}");
             }
         }
+    }
+
+    #[test]
+    fn auto_takes_condensed_for_single_support_and_sparse_for_double_support() {
+        let mut mpc = Mpc::new(config(), Formulation::Auto, 0).unwrap();
+        let single = mpc.solve(&pushed(10, false)).unwrap();
+        assert_eq!(mpc.used_formulation(), Formulation::Condensed);
+        mpc.solve(&at_rest(10, [true, true], false)).unwrap();
+        assert_eq!(mpc.used_formulation(), Formulation::Sparse);
+        let (_, sparse) = solve(Formulation::Sparse, &pushed(10, false), 0);
+        assert!((single.foot_force_world_n[1] - sparse.foot_force_world_n[1]).norm() < 1e-3);
+        assert!((single.predicted[9] - sparse.predicted[9]).norm() < 1e-6);
     }
 
     #[test]
