@@ -353,13 +353,7 @@ fn check_controller(name: &str) -> Result<()> {
 fn model_json(model: &RobotModel) -> Result<serde_json::Value> {
     let key = model.keyframe("nominal")?;
     let kin = Kinematics::new(model, &key.qpos);
-    let sole_z = ["left_foot", "right_foot"]
-        .iter()
-        .map(|s| model.site_index(s).map(|i| kin.site_pos_world_m(model, i).z))
-        .collect::<Result<Vec<_>, _>>()?
-        .into_iter()
-        .fold(f64::INFINITY, f64::min);
-    let com = kin.com_world_m(model);
+    let com_height_m = brace_core::kinematics::NominalStance::of(model)?.com_above_soles_m;
     let inertia = kin.composite_inertia_world_kg_m2(model);
     let joints: Vec<_> = model
         .joints
@@ -376,7 +370,7 @@ fn model_json(model: &RobotModel) -> Result<serde_json::Value> {
     Ok(json!({
         "name": model.name,
         "total_mass_kg": model.total_mass_kg(),
-        "com_height_m": com.z - sole_z,
+        "com_height_m": com_height_m,
         "composite_inertia_nominal_kg_m2": [
             [inertia[(0, 0)], inertia[(0, 1)], inertia[(0, 2)]],
             [inertia[(1, 0)], inertia[(1, 1)], inertia[(1, 2)]],

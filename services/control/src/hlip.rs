@@ -42,11 +42,7 @@ impl HlipController {
         let key = model.keyframe("nominal")?;
         let nominal_q: Vec<f64> = model.joints.iter().map(|j| key.qpos[j.qpos_index]).collect();
         let legs = [Leg::new(&model, "left_foot")?, Leg::new(&model, "right_foot")?];
-        let mut q0 = key.qpos.clone();
-        q0[0..3].fill(0.0);
-        let kin = Kinematics::new(&model, &q0);
-        let sole = legs.iter().map(|l| kin.site_pos_world_m(&model, l.site).z).fold(f64::INFINITY, f64::min);
-        let base_height_m = -sole;
+        let base_height_m = -brace_core::kinematics::NominalStance::of(&model)?.sole_z_m;
         let qpos = key.qpos.clone();
         Ok(HlipController { model, params, legs, nominal_q, kp, kd, base_height_m, qpos })
     }

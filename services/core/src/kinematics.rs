@@ -148,6 +148,30 @@ impl Kinematics {
     }
 }
 
+/// The nominal stance (MJCF keyframe `nominal`) with the base at the world origin: where the soles
+/// are and how high the CoM stands above them, the heights every stepping and balance law starts
+/// from.
+#[derive(Debug, Clone, Copy)]
+pub struct NominalStance {
+    /// Height of the lower sole site (left_foot, right_foot) relative to the base, m (negative).
+    pub sole_z_m: f64,
+    /// Whole-body CoM above that sole, m (0.697 for the shipped model).
+    pub com_above_soles_m: f64,
+}
+
+impl NominalStance {
+    pub fn of(model: &RobotModel) -> Result<Self, crate::model::ModelError> {
+        let mut q0 = model.keyframe("nominal")?.qpos.clone();
+        q0[0..3].fill(0.0);
+        let kin = Kinematics::new(model, &q0);
+        let mut sole_z_m = f64::INFINITY;
+        for site in ["left_foot", "right_foot"] {
+            sole_z_m = sole_z_m.min(kin.site_pos_world_m(model, model.site_index(site)?).z);
+        }
+        Ok(NominalStance { sole_z_m, com_above_soles_m: kin.com_world_m(model).z - sole_z_m })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -42,18 +42,8 @@ fn vec3(v: Option<brace_core::msg::Vec3>, name: &'static str) -> Result<Vector3<
 
 impl ProblemBuilder {
     pub fn new(model: Arc<RobotModel>, config: MpcConfig) -> anyhow::Result<Self> {
-        let key = model.keyframe("nominal")?;
-        let mut q0 = key.qpos.clone();
-        q0[0..3].fill(0.0);
-        let kin = Kinematics::new(&model, &q0);
-        let sole = ["left_foot", "right_foot"]
-            .iter()
-            .map(|s| model.site_index(s).map(|i| kin.site_pos_world_m(&model, i).z))
-            .collect::<Result<Vec<_>, _>>()?
-            .into_iter()
-            .fold(f64::INFINITY, f64::min);
-        let com_height_m = kin.com_world_m(&model).z - sole;
-        let qpos = key.qpos.clone();
+        let com_height_m = brace_core::kinematics::NominalStance::of(&model)?.com_above_soles_m;
+        let qpos = model.keyframe("nominal")?.qpos.clone();
         Ok(ProblemBuilder { model, config, com_height_m, qpos })
     }
 

@@ -359,6 +359,17 @@ impl Mpc {
         }
     }
 
+    /// The inequality rows of every step's inputs (step k's first input at column `u_at[k]`), from `row`.
+    fn all_input_rows(&mut self, u_at: &[usize], row: &mut usize) {
+        let mut a = std::mem::take(&mut self.a_trip);
+        let mut b = std::mem::take(&mut self.b_vec);
+        for (k, &u0) in u_at.iter().enumerate() {
+            self.input_rows(k, u0, row, &mut a, &mut b);
+        }
+        self.a_trip = a;
+        self.b_vec = b;
+    }
+
     /// Input weights of step `k` and ū_k: the weight shared by the stance feet (F_z only).
     fn input_cost(&self, problem: &MpcProblem, k: usize) -> (Vec<f64>, Vec<f64>) {
         let (rf, rm) = (self.config.r_force, self.config.r_moment);
@@ -427,13 +438,7 @@ impl Mpc {
             row += NX;
         }
         let n_eq = row;
-        let mut a = std::mem::take(&mut self.a_trip);
-        let mut b = std::mem::take(&mut self.b_vec);
-        for (k, &u0) in u_at.iter().enumerate() {
-            self.input_rows(k, u0, &mut row, &mut a, &mut b);
-        }
-        self.a_trip = a;
-        self.b_vec = b;
+        self.all_input_rows(&u_at, &mut row);
         self.n_vars = x_at[n - 1] + NX;
         self.n_rows = row;
         self.cones = vec![SupportedConeT::ZeroConeT(n_eq), SupportedConeT::NonnegativeConeT(row - n_eq)];
@@ -499,13 +504,7 @@ impl Mpc {
         self.a_trip.clear_values();
         self.b_vec.clear();
         let mut row = 0;
-        let mut a = std::mem::take(&mut self.a_trip);
-        let mut b = std::mem::take(&mut self.b_vec);
-        for (k, &u0) in u_at.iter().enumerate() {
-            self.input_rows(k, u0, &mut row, &mut a, &mut b);
-        }
-        self.a_trip = a;
-        self.b_vec = b;
+        self.all_input_rows(&u_at, &mut row);
         self.n_vars = n_u;
         self.n_rows = row;
         self.cones = vec![SupportedConeT::NonnegativeConeT(row)];

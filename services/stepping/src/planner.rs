@@ -9,8 +9,8 @@
 
 use std::sync::Arc;
 
+use brace_core::RobotModel;
 use brace_core::msg::{BaseState, ContactWindow, Foot, StepPlan, Vec3, VelocityCommand};
-use brace_core::{Kinematics, RobotModel};
 use nalgebra::{Quaternion, Rotation3, UnitQuaternion, Vector2, Vector3};
 
 use crate::bezier;
@@ -81,17 +81,7 @@ pub struct StepPlanner {
 
 impl StepPlanner {
     pub fn new(model: Arc<RobotModel>, params: StepParams) -> anyhow::Result<Self> {
-        let key = model.keyframe("nominal")?;
-        let mut q0 = key.qpos.clone();
-        q0[0..3].fill(0.0);
-        let kin = Kinematics::new(&model, &q0);
-        let sole = ["left_foot", "right_foot"]
-            .iter()
-            .map(|s| model.site_index(s).map(|i| kin.site_pos_world_m(&model, i).z))
-            .collect::<Result<Vec<_>, _>>()?
-            .into_iter()
-            .fold(f64::INFINITY, f64::min);
-        let z0_m = kin.com_world_m(&model).z - sole;
+        let z0_m = brace_core::kinematics::NominalStance::of(&model)?.com_above_soles_m;
         let step_period_s = params.t_ssp_s;
         Ok(StepPlanner {
             model,
@@ -233,6 +223,7 @@ impl StepPlanner {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use brace_core::Kinematics;
     use brace_core::msg::{Header, Quat};
 
     fn nominal_state(model: &RobotModel, t: f64) -> BaseState {
