@@ -212,7 +212,7 @@ pub fn spawn_service(
         }
         "control" => {
             let controller = scenario.controller.clone();
-            tokio::spawn(brace_control::node::run(session, keys, model, config, controller, shutdown))
+            tokio::spawn(brace_control::node::run(session, keys, model, config, controller, !realtime, shutdown))
         }
         other => {
             let other = other.to_string();

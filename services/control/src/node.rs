@@ -5,8 +5,10 @@
 //! seen again (the simulator re-sends while waiting) gets the same answer again; an older tick is
 //! ignored; a bad state or plan gets no answer (in lockstep the simulator then reports the silence).
 //! In real time a plan lagging behind the newest state is waited for the same way: the answer goes
-//! out when the plan of that tick arrives. Under `srb-mpc-hlip` an MPC tick (every
-//! `mpc.every_ticks`) also waits for mpc/solution of that tick; the ticks between use the newest.
+//! out when the plan of that tick arrives. Under `srb-mpc-hlip` a lockstep MPC tick (every
+//! `mpc.every_ticks`) also waits for mpc/solution of that tick, and the ticks between use the newest;
+//! in real time control never waits for the MPC: it applies the newest answer if it is recent enough
+//! and the HLIP stance law otherwise.
 //!
 //! cmd/controller switches the controller at run time (the gateway drives it); an unknown name is
 //! refused and logged. The switch needs the services the new controller reads (`brace up` runs them
@@ -55,7 +57,12 @@ struct Controllers {
     stand: StandController,
     hlip: Box<HlipController>,
     every_ticks: u64,
+    /// Lockstep: wait for each MPC tick's answer (determinism); real time: use the newest.
+    lockstep: bool,
 }
+
+/// Real time: an MPC answer this many ticks past its successor's due tick is too old to apply.
+const REALTIME_MPC_MAX_AGE_TICKS: u64 = 4;
 
 /// The stance foot's wrench from an MPC answer, if it is usable: solved, and the MPC had this foot
 /// in stance (a stance switch between two MPC ticks leaves the HLIP stance law for those ticks).
@@ -121,14 +128,17 @@ impl TickState {
         if active.needs_plan() && plan.is_none() {
             return None;
         }
-        // On an MPC tick wait for its answer; between, use the newest one (at most every − 1 old).
+        // Lockstep: on an MPC tick wait for its answer; between, use the newest one (at most every − 1
+        // old). Real time: never wait; the newest answer up to REALTIME_MPC_MAX_AGE_TICKS old, else the
+        // HLIP stance law (a slow solve must not delay the joint command).
         let mpc = match active {
             Active::SrbMpcHlip => {
                 let every = self.controller.every_ticks;
-                if tick.is_multiple_of(every) {
+                if self.controller.lockstep && tick.is_multiple_of(every) {
                     Some(self.mpc.at(tick)?)
                 } else {
-                    self.mpc.latest_up_to(tick).filter(|(t, _)| tick - t < every).map(|(_, m)| m)
+                    let max_age = if self.controller.lockstep { every } else { every + REALTIME_MPC_MAX_AGE_TICKS };
+                    self.mpc.latest_up_to(tick).filter(|(t, _)| tick - t < max_age).map(|(_, m)| m)
                 }
             }
             _ => None,
@@ -166,6 +176,7 @@ pub async fn run(
     model: Arc<RobotModel>,
     config: BraceConfig,
     controller: String,
+    lockstep: bool,
     shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
     let active = Active::from_name(&controller).ok_or_else(|| {
@@ -174,7 +185,8 @@ pub async fn run(
     let stand = StandController::new(model.clone(), &config.control.stand)?;
     let (kp, kd) = stand.gains();
     let hlip = Box::new(HlipController::new(model, kp, kd, HlipParams::default())?);
-    let controller = Controllers { active, stand, hlip, every_ticks: u64::from(config.mpc.every_ticks) };
+    let every_ticks = u64::from(config.mpc.every_ticks);
+    let controller = Controllers { active, stand, hlip, every_ticks, lockstep };
     let publisher = Arc::new(tick_publisher(&session, &keys.joint_cmd).await?);
     let join = Arc::new(Mutex::new(TickState {
         controller,
