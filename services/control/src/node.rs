@@ -89,8 +89,8 @@ fn tick_of(header: Option<brace_core::msg::Header>) -> u64 {
 /// The join of the two inputs and the answer of each tick.
 struct TickState {
     controller: Controllers,
-    state: Option<BaseState>,
-    plan: Option<StepPlan>,
+    state: TickSlot<BaseState>,
+    plan: TickSlot<StepPlan>,
     mpc: TickSlot<msg::MpcSolution>,
     out: JointCommand,
     replay: TickReplay,
@@ -100,17 +100,13 @@ struct TickState {
 impl TickState {
     fn on_state(&mut self, state: BaseState) -> Option<Vec<u8>> {
         let tick = tick_of(state.header);
-        if self.state.as_ref().is_none_or(|s| tick_of(s.header) <= tick) || tick == 0 {
-            self.state = Some(state);
-        }
+        self.state.offer(tick, state);
         self.answer(tick)
     }
 
     fn on_plan(&mut self, plan: StepPlan) -> Option<Vec<u8>> {
         let tick = tick_of(plan.header);
-        if self.plan.as_ref().is_none_or(|p| tick_of(p.header) <= tick) || tick == 0 {
-            self.plan = Some(plan);
-        }
+        self.plan.offer(tick, plan);
         self.answer(tick)
     }
 
@@ -122,8 +118,8 @@ impl TickState {
 
     /// The answer for `tick` once every input of that tick is here.
     fn answer(&mut self, tick: u64) -> Option<Vec<u8>> {
-        let state = self.state.as_ref().filter(|s| tick_of(s.header) == tick)?;
-        let plan = self.plan.as_ref().filter(|p| tick_of(p.header) == tick);
+        let state = self.state.at(tick)?;
+        let plan = self.plan.at(tick);
         let active = self.controller.active;
         if active.needs_plan() && plan.is_none() {
             return None;
@@ -190,8 +186,8 @@ pub async fn run(
     let publisher = Arc::new(tick_publisher(&session, &keys.joint_cmd).await?);
     let join = Arc::new(Mutex::new(TickState {
         controller,
-        state: None,
-        plan: None,
+        state: TickSlot::default(),
+        plan: TickSlot::default(),
         mpc: TickSlot::default(),
         out: JointCommand::default(),
         replay: TickReplay::default(),

@@ -117,6 +117,24 @@ impl Join {
     }
 }
 
+/// Takes one input of `tick` into the join and publishes the answer if that completed the tick.
+fn offer_and_answer(
+    join: &Mutex<Join>,
+    publisher: &zenoh::pubsub::Publisher<'static>,
+    tick: u64,
+    offer: impl FnOnce(&mut Join),
+) {
+    let bytes = join.lock().ok().and_then(|mut j| {
+        offer(&mut j);
+        j.answer(tick)
+    });
+    if let Some(b) = bytes
+        && let Err(e) = publisher.put(b).wait()
+    {
+        tracing::error!("publish MPC solution: {e}");
+    }
+}
+
 fn tick_of(h: Option<msg::Header>) -> u64 {
     h.map(|h| h.tick).unwrap_or(0)
 }
@@ -148,15 +166,7 @@ pub async fn run(
                 return;
             };
             let tick = tick_of(state.header);
-            let bytes = j1.lock().ok().and_then(|mut j| {
-                j.state.offer(tick, state);
-                j.answer(tick)
-            });
-            if let Some(b) = bytes
-                && let Err(e) = p1.put(b).wait()
-            {
-                tracing::error!("publish MPC solution: {e}");
-            }
+            offer_and_answer(&j1, &p1, tick, |j| j.state.offer(tick, state));
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.estimator_state))?;
@@ -168,15 +178,7 @@ pub async fn run(
                 return;
             };
             let tick = tick_of(plan.header);
-            let bytes = join.lock().ok().and_then(|mut j| {
-                j.plan.offer(tick, plan);
-                j.answer(tick)
-            });
-            if let Some(b) = bytes
-                && let Err(e) = publisher.put(b).wait()
-            {
-                tracing::error!("publish MPC solution: {e}");
-            }
+            offer_and_answer(&join, &publisher, tick, |j| j.plan.offer(tick, plan));
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.step_plan))?;
