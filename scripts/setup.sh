@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sets up everything brace needs on a fresh machine: the Python environment (from the
-# hash-pinned lock), the Python protobuf modules generated from proto/, and the release
-# build of the Rust workspace. Safe to rerun: each step is skipped when it is up to date.
+# hash-pinned lock), the Python protobuf modules generated from proto/, the dashboard's npm
+# packages (from its lock file), and the release build of the Rust workspace. Safe to rerun: each step is skipped when it is up to date.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -23,6 +23,13 @@ out=sim/brace_sim/proto
 if [ ! -f "$out/brace_pb2.py" ] || [ -n "$(find proto -name '*.proto' -newer "$out/brace_pb2.py")" ]; then
   log "generating Python protobuf modules from proto/"
   .venv/bin/python -m grpc_tools.protoc -Iproto --python_out="$out" --pyi_out="$out" proto/*.proto
+fi
+
+# The dashboard's pinned front-end packages (uPlot; playwright-core for its browser test), from
+# dashboard/package-lock.json.
+if [ ! -f dashboard/node_modules/.package-lock.json ] || [ dashboard/package-lock.json -nt dashboard/node_modules/.package-lock.json ]; then
+  log "installing the dashboard's npm packages from dashboard/package-lock.json"
+  npm ci --prefix dashboard --no-audit --no-fund --loglevel=error >&2
 fi
 
 if [ "${BRACE_SKIP_CARGO:-0}" != 1 ]; then

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Runs every test of brace on a fresh machine: sets up what is missing (scripts/setup.sh), then
 # formatting and lint checks, the Rust unit tests, and the Python tests (simulator core, the
-# simulator's Zenoh node, kinematics against MuJoCo, closed-loop runs through the CLI).
+# simulator's Zenoh node, kinematics against MuJoCo, closed-loop runs through the CLI, the gateway's
+# REST / WebSocket / fuzz tests and the dashboard in headless Chromium).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -9,6 +10,18 @@ step() { printf '\n== %s\n' "$*"; }
 
 step "setup"
 ./scripts/setup.sh
+
+# The dashboard's browser test drives Debian's Chromium (headless). CI runs as root on a fresh
+# machine: install it there; elsewhere say what is missing (the test then fails, naming it).
+if [ ! -x "${BRACE_CHROMIUM:-/usr/bin/chromium}" ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    step "installing Debian's chromium for the browser test"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium >/dev/null
+  else
+    echo "warning: no Chromium at ${BRACE_CHROMIUM:-/usr/bin/chromium}: install Debian's chromium (or set BRACE_CHROMIUM)" >&2
+  fi
+fi
 
 step "cargo fmt --check"
 cargo fmt --all -- --check

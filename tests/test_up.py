@@ -1,7 +1,9 @@
 """`brace up`: the real-time stack starts, takes a push over Zenoh, and Ctrl-C stops every process."""
 
 import contextlib
+import dataclasses
 import os
+import pathlib
 import signal
 import socket
 import subprocess
@@ -28,15 +30,30 @@ def children_of(pid: int) -> list[int]:
     return [int(p) for p in out.stdout.split()]
 
 
+@dataclasses.dataclass
+class Up:
+    zenoh_port: int
+    http_port: int
+    # Child processes of `brace up` (the simulator, and the 3D view when asked for).
+    pids: list[int]
+    log_path: pathlib.Path
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.http_port}"
+
+
 @contextlib.contextmanager
-def running_up(tmp_path, *args: str) -> Iterator[tuple[int, list[int]]]:
-    """`brace up ARGS` on a private port until the block ends, then SIGINT; yields (port, sim pids)."""
-    port = free_port()
+def running_stack(tmp_path, *args: str, viewer: bool = False) -> Iterator[Up]:
+    """`brace up ARGS` on private ports (Zenoh and the gateway) until the block ends, then SIGINT,
+    which must stop every process with exit code 0. Without `viewer` the 3D view is not started."""
+    port, http_port = free_port(), free_port()
     e = env()
     e["BRACE_ZENOH_ENDPOINT"] = f"tcp/127.0.0.1:{port}"
     log_path = tmp_path / "up.log"
     log = log_path.open("w+")
-    proc = subprocess.Popen([str(BRACE), "up", *args], env=e, stdout=log, stderr=subprocess.STDOUT)
+    extra = ["--port", str(http_port)] + ([] if viewer else ["--no-viewer"])
+    proc = subprocess.Popen([str(BRACE), "up", *extra, *args], env=e, stdout=log, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 60
         while "running scenario" not in log_path.read_text():
@@ -45,7 +62,7 @@ def running_up(tmp_path, *args: str) -> Iterator[tuple[int, list[int]]]:
             time.sleep(0.2)
         sims = children_of(proc.pid)
         assert sims, "the simulator runs as a child process"
-        yield port, sims
+        yield Up(port, http_port, sims, log_path)
     finally:
         proc.send_signal(signal.SIGINT)
         try:
@@ -54,6 +71,13 @@ def running_up(tmp_path, *args: str) -> Iterator[tuple[int, list[int]]]:
             proc.kill()
             raise
     assert code == 0, log_path.read_text()
+
+
+@contextlib.contextmanager
+def running_up(tmp_path, *args: str) -> Iterator[tuple[int, list[int]]]:
+    """`running_stack`, yielding (Zenoh port, child pids)."""
+    with running_stack(tmp_path, *args) as up:
+        yield up.zenoh_port, up.pids
 
 
 def test_up_runs_in_real_time_takes_a_push_and_stops_cleanly_on_sigint(tmp_path):

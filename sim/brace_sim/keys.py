@@ -16,6 +16,9 @@ class Keys:
     sim_truth: str
     sim_status: str
     sim_reset: str
+    sim_push: str
+    sim_scene: str
+    viewer_info: str
     sim_control: str
     estimator_state: str
     step_plan: str
@@ -41,6 +44,9 @@ class Keys:
             sim_truth=full["sim_truth"],
             sim_status=full["sim_status"],
             sim_reset=full["sim_reset"],
+            sim_push=full["sim_push"],
+            sim_scene=full["sim_scene"],
+            viewer_info=full["viewer_info"],
             sim_control=full["sim_control"],
             estimator_state=full["estimator_state"],
             step_plan=full["step_plan"],

@@ -72,7 +72,11 @@ class SimNode:
         self._closed = threading.Event()
         self._watchdog = threading.Thread(target=self._wake_lockstep_wait, name="lockstep-watchdog", daemon=True)
         self._watchdog.start()
-        self.sub_push = session.declare_subscriber(keys.cmd_push, lambda s: self.push_inbox.put(s.payload.to_bytes()))
+        self.sub_push = session.declare_subscriber(
+            keys.cmd_push, lambda s: self.push_inbox.put((s.payload.to_bytes(), None))
+        )
+        self.q_push = session.declare_queryable(keys.sim_push, self._on_push)
+        self.q_scene = session.declare_queryable(keys.sim_scene, self._on_scene)
         self.q_reset = session.declare_queryable(keys.sim_reset, self._on_reset)
         self.q_control = session.declare_queryable(keys.sim_control, self._on_control)
         self.token = session.liveliness().declare_token(keys.alive("sim"))
@@ -102,6 +106,22 @@ class SimNode:
         except Exception as e:  # decoding errors are the caller's: answer, never crash
             reply = pb.ResetReply(ok=False, error=f"bad reset request: {e}")
         query.reply(self.keys.sim_reset, reply.SerializeToString())
+
+    def _on_push(self, query: zenoh.Query) -> None:
+        """A push whose answer names the tick it starts at: the main thread takes it at its next tick."""
+        if self.state != pb.SIM_STATE_RUNNING:
+            reply = pb.PushReply(ok=False, error="the simulator is not running a scenario")
+        else:
+            box: dict = {}
+            done = threading.Event()
+            self.push_inbox.put((query.payload.to_bytes() if query.payload else b"", (box, done)))
+            # One control tick in real time; a lockstep run may wait on its controllers for longer.
+            done.wait(2.0)
+            reply = box.get("reply") or pb.PushReply(ok=False, error="the simulator did not take the push in time")
+        query.reply(self.keys.sim_push, reply.SerializeToString())
+
+    def _on_scene(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.sim_scene, self.sim.scenario.SerializeToString())
 
     def _on_control(self, query: zenoh.Query) -> None:
         try:
@@ -176,8 +196,14 @@ class SimNode:
         # While running: the round trips since the previous status (bounded work at 1 Hz however long
         # the run); the final status covers the whole run.
         final = state != pb.SIM_STATE_RUNNING
-        percentile_stats(self.rtt_s if final else self.rtt_s[self._rtt_reported :], st.command_round_trip)
+        recent = self.rtt_s[self._rtt_reported :]
+        percentile_stats(self.rtt_s if final else recent, st.command_round_trip)
         self._rtt_reported = len(self.rtt_s)
+        if self.mode == pb.TIMING_MODE_REAL_TIME:
+            # A real-time run may last for days: keep only what the next status reports.
+            st.command_round_trip_samples_us.extend(x * 1e6 for x in recent)
+            del self.rtt_s[: self._rtt_reported]
+            self._rtt_reported = 0
         self.pub_status.put(st.SerializeToString())
 
     def _reject(self, why: str) -> None:
@@ -188,12 +214,14 @@ class SimNode:
     def _drain_pushes(self) -> None:
         while True:
             try:
-                raw = self.push_inbox.get_nowait()
+                raw, answer = self.push_inbox.get_nowait()
             except queue.Empty:
                 return
+            reply = pb.PushReply()
             try:
                 push = pb.PushCommand.FromString(raw)
                 tick = self.sim.add_push(push)
+                reply = pb.PushReply(ok=True, id=push.id, start_tick=tick, start_time_s=tick * self.sim.control_dt)
                 log.info(
                     "push %s %s N for %.3f s starts at tick %d",
                     push.id,
@@ -202,7 +230,12 @@ class SimNode:
                     tick,
                 )
             except Exception as e:
-                log.warning("rejected push on %s: %s", self.keys.cmd_push, e)
+                reply = pb.PushReply(ok=False, error=str(e))
+                log.warning("rejected push: %s", e)
+            if answer is not None:
+                box, done = answer
+                box["reply"] = reply
+                done.set()
 
     def _run(self) -> None:
         self.rtt_s: list[float] = []
@@ -237,6 +270,7 @@ class SimNode:
         """Truth and (when due) LiDAR for the current tick."""
         sim = self.sim
         sim.truth(truth)
+        truth.publish_unix_time_s = time.time()
         self.pub_truth.put(truth.SerializeToString())
         if sim.lidar_due():
             sim.lidar(lidar)
@@ -338,6 +372,27 @@ class SimNode:
         )
 
     def _run_realtime(self) -> None:
+        # The round trip of each tick is stamped where the command arrives (a zenoh thread), not where
+        # the loop next looks (up to a tick later). The stamp subscriber lives for this run only.
+        sent_at: dict[int, float] = {}
+
+        def stamp(sample: zenoh.Sample) -> None:
+            now = time.perf_counter()
+            try:
+                tick = pb.JointCommand.FromString(sample.payload.to_bytes()).header.tick
+            except Exception:
+                return
+            t0 = sent_at.pop(tick, None)
+            if t0 is not None:
+                self.rtt_s.append(now - t0)
+
+        stamps = self.session.declare_subscriber(self.keys.joint_cmd, stamp)
+        try:
+            self._run_realtime_loop(sent_at)
+        finally:
+            stamps.undeclare()
+
+    def _run_realtime_loop(self, sent_at: dict[int, float]) -> None:
         sim, cfg = self.sim, self.cfg
         sensors, truth, lidar = pb.SensorFrame(), pb.GroundTruth(), pb.LidarScan()
         status_every = max(1, round(cfg.status_period_s / sim.control_dt))
@@ -349,6 +404,8 @@ class SimNode:
             self._check_events()
             self._drain_pushes()
             sim.sensor_frame(sensors)
+            sent_at[sim.tick] = time.perf_counter()
+            sent_at.pop(sim.tick - 500, None)  # ticks never answered (deadline misses) do not pile up
             self.pub_sensors.put(sensors.SerializeToString())
             self._publish_observers(truth, lidar)
             while True:

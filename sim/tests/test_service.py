@@ -167,3 +167,55 @@ def test_a_reset_during_a_run_ends_it_and_starts_the_new_one(stack):
         ticks.append(stack.sensors.get().header.tick)
     assert ticks, "the new run is running"
     assert max(ticks) < ended.header.tick, "its ticks started again from 0"
+
+
+def test_a_push_query_names_its_start_tick_and_the_scene_query_returns_the_scenario(stack):
+    def push(fy: float, duration_s: float = 0.2) -> pb.PushReply:
+        p = pb.PushCommand(id="q", duration_s=duration_s)
+        p.force_world_n.y = fy
+        for reply in stack.session.get(stack.keys.sim_push, payload=p.SerializeToString(), timeout=5.0):
+            return pb.PushReply.FromString(reply.ok.payload.to_bytes())
+        raise AssertionError("no reply to the push")
+
+    refused = push(10.0)
+    assert not refused.ok and "not running" in refused.error
+    assert stack.reset(pb.TIMING_MODE_REAL_TIME).ok
+    truth_ticks: list[int] = []
+    sub = stack.session.declare_subscriber(
+        stack.keys.sim_truth,
+        lambda s: (
+            (t := pb.GroundTruth.FromString(s.payload.to_bytes())).push_force_world_n.y > 0
+            and truth_ticks.append(t.header.tick)
+        ),
+    )
+    time.sleep(0.3)
+    ack = push(10.0)
+    assert ack.ok and ack.id == "q" and ack.start_tick > 0, ack
+    assert math.isclose(ack.start_time_s, ack.start_tick * 0.002)
+    assert not push(10.0, duration_s=9.0).ok, "out-of-limit pushes are refused with a reason"
+    time.sleep(0.5)
+    sub.undeclare()
+    assert truth_ticks and min(truth_ticks) == ack.start_tick + 1, (truth_ticks[:3], ack.start_tick)
+    for reply in stack.session.get(stack.keys.sim_scene, timeout=5.0):
+        assert pb.Scenario.FromString(reply.ok.payload.to_bytes()).name == "t"
+
+
+def test_real_time_statuses_carry_every_round_trip_since_the_previous_one(stack):
+    assert stack.reset(pb.TIMING_MODE_REAL_TIME).ok
+    answered = 0
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:
+        try:
+            frame = stack.sensors.get(timeout=0.5)
+        except queue.Empty:
+            continue
+        stack.command(frame.header.tick)
+        answered += 1
+    time.sleep(0.3)
+    samples = []
+    while not stack.statuses.empty():
+        samples.extend(stack.statuses.get().command_round_trip_samples_us)
+    assert answered > 100
+    # Every answered tick is timed once (a few may still be in flight or beyond the last status).
+    assert 0.8 * answered <= len(samples) <= answered, (len(samples), answered)
+    assert all(0 < s < 200_000 for s in samples)

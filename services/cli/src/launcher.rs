@@ -85,6 +85,23 @@ impl SimProcess {
     }
 }
 
+/// The 3D view (`python -m brace_sim.viewer`), a display-only companion of the simulator.
+pub fn spawn_viewer(root: &Path, robot_id: &str, endpoint: &str, port: u16) -> Result<Child> {
+    let py = python(root);
+    Command::new(&py)
+        .args(["-m", "brace_sim.viewer", "--robot-id", robot_id, "--endpoint", endpoint, "--port"])
+        .arg(port.to_string())
+        .arg("--log-level")
+        .arg("WARNING")
+        .env("PYTHONPATH", root.join("sim"))
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .kill_on_drop(true)
+        .spawn()
+        .with_context(|| format!("cannot start the 3D view with {}", py.display()))
+}
+
 pub async fn sim_control(session: &Session, keys: &Keys, action: msg::sim_control_request::Action) -> Result<()> {
     let req = msg::SimControlRequest { action: action as i32 };
     let replies = session

@@ -33,14 +33,17 @@ struct Cli {
 enum Cmd {
     /// Simulator in real time, every service, on loopback; Ctrl-C stops everything.
     Up {
-        /// Port of the gateway and dashboard (127.0.0.1:PORT).
-        #[arg(long, default_value_t = 8080)]
-        port: u16,
+        /// Port of the gateway and dashboard (default gateway.port, 8080; 0 picks a free one).
+        #[arg(long)]
+        port: Option<u16>,
         /// Scenario to start in (name in scenarios/ or a file).
         #[arg(long, default_value = "stand")]
         scenario: String,
         #[arg(long)]
         controller: Option<String>,
+        /// Do not start the 3D view (viser).
+        #[arg(long)]
+        no_viewer: bool,
     },
     /// One lockstep run of a scenario, evaluated from ground truth.
     Run(RunArgs),
@@ -70,7 +73,7 @@ enum Cmd {
     },
     /// Run one service as its own process, connected to the configured endpoint.
     Service {
-        /// One of: estimator, stepping, mpc, control.
+        /// One of: estimator, stepping, mpc, control, gateway.
         name: String,
         #[arg(long, default_value = "stand")]
         controller: String,
@@ -284,6 +287,20 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 println!("{}", serde_json::to_string_pretty(&out)?);
             }
         }
+        Cmd::Service { name, .. } if name == "gateway" => {
+            let keys = Keys::new(&config.robot_id)?;
+            let session = open_session(&config.zenoh, Role::Member).await?;
+            let (tx, rx) = tokio::sync::watch::channel(false);
+            let mut expected: Vec<String> = launcher::stack_members_all().iter().map(|s| s.to_string()).collect();
+            expected.push("viewer".into());
+            let opts = brace_gateway::Options { root: root.clone(), config, port: None, expected_services: expected };
+            let gateway = brace_gateway::Gateway::start(&session, &keys, opts, rx).await?;
+            eprintln!("brace gateway: dashboard and REST API on {}", gateway.url);
+            let _ = tokio::signal::ctrl_c().await;
+            let _ = tx.send(true);
+            gateway.join().await?;
+            let _ = session.close().await;
+        }
         Cmd::Service { name, controller } => {
             if !launcher::SERVICES.contains(&name.as_str()) {
                 anyhow::bail!("unknown service {name:?}; services: {}", launcher::SERVICES.join(", "));
@@ -335,8 +352,8 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
             }
             println!("{}", serde_json::to_string(&summary)?);
         }
-        Cmd::Up { port, scenario, controller } => {
-            up::up(root, config, config_path, port, &scenario, controller).await?;
+        Cmd::Up { port, scenario, controller, no_viewer } => {
+            up::up(root, config, config_path, up::UpOptions { port, scenario, controller, no_viewer }).await?;
         }
         Cmd::Kinematics { input } => kinematics_cmd::run(&model_path, &input)?,
     }

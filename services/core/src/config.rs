@@ -15,6 +15,7 @@ pub struct BraceConfig {
     pub control: ControlConfig,
     pub mpc: MpcConfig,
     pub run: RunConfig,
+    pub gateway: GatewayConfig,
 }
 
 impl Default for BraceConfig {
@@ -26,6 +27,7 @@ impl Default for BraceConfig {
             control: ControlConfig::default(),
             mpc: MpcConfig::default(),
             run: RunConfig::default(),
+            gateway: GatewayConfig::default(),
         }
     }
 }
@@ -194,6 +196,73 @@ impl Default for RunConfig {
     }
 }
 
+/// The gateway (services/gateway): REST, WebSocket telemetry and the dashboard.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct GatewayConfig {
+    /// Address to bind. Anything but loopback needs a bearer token (`token` or BRACE_GATEWAY_TOKEN).
+    pub bind: String,
+    /// Port; `brace up --port` overrides it. 0 picks a free one.
+    pub port: u16,
+    /// Bearer token the mutating endpoints require when set (BRACE_GATEWAY_TOKEN overrides).
+    pub token: String,
+    /// Largest push the REST API forwards: |F|, N, and duration, s.
+    pub max_push_force_n: f64,
+    pub max_push_duration_s: f64,
+    /// Push rate limit: a bucket of `push_burst` pushes refilled at `push_rate_per_s`.
+    pub push_rate_per_s: f64,
+    pub push_burst: u32,
+    /// WebSocket telemetry frames per second (decimated from the 500 Hz ticks).
+    pub telemetry_rate_hz: f64,
+    /// Largest request body, bytes.
+    pub max_body_bytes: usize,
+    /// The 3D view (viser) asks for this port first and takes the next free one if it is taken.
+    pub viewer_port: u16,
+}
+
+impl Default for GatewayConfig {
+    fn default() -> Self {
+        GatewayConfig {
+            bind: "127.0.0.1".into(),
+            port: 8080,
+            token: String::new(),
+            max_push_force_n: 300.0,
+            max_push_duration_s: 1.0,
+            push_rate_per_s: 2.0,
+            push_burst: 5,
+            telemetry_rate_hz: 50.0,
+            max_body_bytes: 16 * 1024,
+            viewer_port: 8081,
+        }
+    }
+}
+
+impl GatewayConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("max_push_force_n", self.max_push_force_n),
+            ("max_push_duration_s", self.max_push_duration_s),
+            ("push_rate_per_s", self.push_rate_per_s),
+            ("telemetry_rate_hz", self.telemetry_rate_hz),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("gateway.{name} = {v} must be finite and > 0"));
+            }
+        }
+        if self.push_burst == 0 {
+            return Err("gateway.push_burst must be >= 1".into());
+        }
+        if !(1.0..=500.0).contains(&self.telemetry_rate_hz) {
+            return Err(format!("gateway.telemetry_rate_hz = {} must be 1..500", self.telemetry_rate_hz));
+        }
+        if self.max_body_bytes < 256 {
+            return Err("gateway.max_body_bytes must be >= 256".into());
+        }
+        Ok(())
+    }
+}
+
 impl BraceConfig {
     /// Reads `path`, or `BRACE_CONFIG`, or `<root>/config/brace.toml`, or the built-in defaults.
     pub fn load(path: Option<&Path>, root: &Path) -> anyhow::Result<(Self, Option<PathBuf>)> {
@@ -209,6 +278,7 @@ impl BraceConfig {
         let config: BraceConfig =
             toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {}", path.display(), e.message()))?;
         config.mpc.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
+        config.gateway.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         Ok((config, Some(path)))
     }
 }
@@ -228,6 +298,7 @@ mod tests {
         assert_eq!(c.control.stand.kp_leg, d.control.stand.kp_leg);
         assert_eq!(c.run.max_abs_tilt_rad, d.run.max_abs_tilt_rad);
         assert_eq!(c.mpc, d.mpc, "config/brace.toml's [mpc] matches the built-in defaults");
+        assert_eq!(c.gateway, d.gateway, "config/brace.toml's [gateway] matches the built-in defaults");
     }
 
     #[test]

@@ -1,0 +1,165 @@
+//! brace's gateway: the REST API (`/api/v1/...`, described by `/api/v1/openapi.json`), WebSocket
+//! telemetry and the browser dashboard, on the same Zenoh network as the services.
+//!
+//! - `api`: request bodies, their validation and the push rate limit (pure).
+//! - `live`: the newest message of each key folded into state and telemetry JSON (pure).
+//! - `openapi`: the API's document.
+//! - `http`: the axum routes; validated requests leave through a bus channel.
+//! - `node`: Zenoh subscriptions, the telemetry ticker, and the bus's network side.
+
+pub mod api;
+pub mod http;
+pub mod live;
+pub mod node;
+pub mod openapi;
+
+use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
+use std::sync::atomic::AtomicU64;
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use brace_core::config::{BraceConfig, GatewayConfig};
+use brace_core::keys::Keys;
+use tokio::sync::{mpsc, watch};
+use tokio::task::JoinHandle;
+use zenoh::Session;
+
+use crate::api::TokenBucket;
+use crate::http::AppState;
+use crate::live::Live;
+
+/// The bearer token in force: BRACE_GATEWAY_TOKEN, else `gateway.token`; empty means none.
+pub fn token_from(cfg: &GatewayConfig) -> Option<String> {
+    let t = std::env::var("BRACE_GATEWAY_TOKEN").unwrap_or_else(|_| cfg.token.clone());
+    Some(t).filter(|t| !t.is_empty())
+}
+
+/// The address to bind; anything but loopback is refused without a token.
+pub fn bind_address(cfg: &GatewayConfig, port: u16, token: Option<&str>) -> Result<SocketAddr> {
+    let ip: IpAddr = if cfg.bind == "localhost" {
+        IpAddr::from([127, 0, 0, 1])
+    } else {
+        cfg.bind.parse().with_context(|| format!("gateway.bind = {:?} is not an IP address", cfg.bind))?
+    };
+    if !ip.is_loopback() && token.is_none() {
+        anyhow::bail!(
+            "refusing to serve the gateway on {ip} without a bearer token: set BRACE_GATEWAY_TOKEN (or \
+             gateway.token), or bind 127.0.0.1"
+        );
+    }
+    Ok(SocketAddr::new(ip, port))
+}
+
+pub struct Options {
+    /// Repository root: scenarios/ and dashboard/ are read from it.
+    pub root: PathBuf,
+    pub config: BraceConfig,
+    /// Overrides gateway.port.
+    pub port: Option<u16>,
+    /// Services the health endpoint reports, alive or not.
+    pub expected_services: Vec<String>,
+}
+
+pub struct Gateway {
+    pub addr: SocketAddr,
+    pub url: String,
+    tasks: Vec<JoinHandle<()>>,
+    server: JoinHandle<Result<()>>,
+}
+
+impl Gateway {
+    /// Binds, subscribes and serves until `shutdown` turns true.
+    pub async fn start(session: &Session, keys: &Keys, opts: Options, shutdown: watch::Receiver<bool>) -> Result<Self> {
+        let cfg = opts.config.gateway.clone();
+        cfg.validate().map_err(anyhow::Error::msg)?;
+        let token = token_from(&cfg);
+        let addr = bind_address(&cfg, opts.port.unwrap_or(cfg.port), token.as_deref())?;
+        let listener =
+            tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot bind the gateway to {addr}"))?;
+        let addr = listener.local_addr()?;
+        let url = format!("http://{addr}/");
+        let started = Instant::now();
+        let live = Arc::new(Mutex::new(Live::default()));
+        let guards = node::subscribe(session, keys, live.clone(), &opts.config, started).await?;
+        let (bus_tx, bus_rx) = mpsc::channel(64);
+        let (frames_tx, frames_rx) = watch::channel(Arc::<str>::from("{}"));
+        let scenarios = brace_core::scenario::known_names(&opts.root);
+        let state = Arc::new(AppState {
+            openapi: openapi::document(&cfg, &scenarios),
+            bucket: Mutex::new(TokenBucket::new(cfg.push_burst, cfg.push_rate_per_s)),
+            cfg: cfg.clone(),
+            token,
+            live: live.clone(),
+            bus: bus_tx,
+            started,
+            scenarios,
+            telemetry: frames_rx,
+            dashboard_dir: opts.root.join("dashboard"),
+            expected_services: opts.expected_services,
+            dashboard_url: url.clone(),
+            next_push_id: AtomicU64::new(0),
+        });
+        let token_guard = session
+            .liveliness()
+            .declare_token(keys.alive("gateway"))
+            .await
+            .map_err(|e| anyhow::anyhow!("liveliness token for gateway: {e}"))?;
+        let tasks = vec![
+            tokio::spawn(node::telemetry_ticker(live.clone(), cfg.telemetry_rate_hz, frames_tx, shutdown.clone())),
+            tokio::spawn(node::refresh_loop(session.clone(), keys.clone(), live.clone(), shutdown.clone())),
+            tokio::spawn(node::bus_loop(session.clone(), keys.clone(), opts.root.clone(), live, bus_rx)),
+        ];
+        let mut stop = shutdown;
+        let app = http::router(state);
+        let server = tokio::spawn(async move {
+            let _keep = (guards, token_guard);
+            axum::serve(listener, app)
+                .with_graceful_shutdown(async move {
+                    while !*stop.borrow() {
+                        if stop.changed().await.is_err() {
+                            break;
+                        }
+                    }
+                })
+                .await
+                .context("gateway server")
+        });
+        Ok(Gateway { addr, url, tasks, server })
+    }
+
+    pub fn is_finished(&self) -> bool {
+        self.server.is_finished()
+    }
+
+    /// Waits for the server to end (after shutdown) and stops the helper tasks.
+    pub async fn join(self) -> Result<()> {
+        let result = match tokio::time::timeout(std::time::Duration::from_secs(5), self.server).await {
+            Ok(Ok(r)) => r,
+            Ok(Err(e)) => Err(anyhow::anyhow!("gateway server task: {e}")),
+            Err(_) => Ok(()), // open WebSockets keep a graceful shutdown waiting; the process is ending
+        };
+        for t in self.tasks {
+            t.abort();
+        }
+        result
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn binding_beyond_loopback_needs_a_token() {
+        let mut cfg = GatewayConfig::default();
+        assert!(bind_address(&cfg, 8080, None).unwrap().ip().is_loopback());
+        cfg.bind = "0.0.0.0".into();
+        let e = bind_address(&cfg, 8080, None).unwrap_err().to_string();
+        assert!(e.contains("without a bearer token"), "{e}");
+        assert!(bind_address(&cfg, 8080, Some("s3cret")).is_ok());
+        cfg.bind = "not-an-ip".into();
+        assert!(bind_address(&cfg, 8080, Some("s3cret")).is_err());
+    }
+}

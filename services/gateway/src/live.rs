@@ -1,0 +1,440 @@
+//! The gateway's view of the robot: the newest message of each key, folded into the JSON of
+//! `GET /api/v1/state` and of the telemetry frames. Pure: the node feeds it decoded messages and the
+//! wall clock's readings.
+
+use std::collections::BTreeSet;
+
+use brace_core::config::RunConfig;
+use brace_core::msg::{
+    self, BaseState, GroundTruth, JointCommand, LidarScan, MpcSolution, Scenario, SimStatus, StepPlan, Vec3,
+};
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use serde_json::{Value, json};
+
+/// A contact sensor reading above this counts as contact in the dashboard's view, N.
+pub const CONTACT_THRESHOLD_N: f64 = 5.0;
+
+/// Why the run counts as fallen (the evaluation's criteria, from ground truth: display only).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fall {
+    pub t_s: f64,
+    pub reason: &'static str,
+}
+
+#[derive(Debug, Default)]
+pub struct Live {
+    pub estimate: Option<BaseState>,
+    pub truth: Option<GroundTruth>,
+    pub plan: Option<StepPlan>,
+    pub mpc: Option<MpcSolution>,
+    pub status: Option<SimStatus>,
+    pub lidar: Option<LidarScan>,
+    /// The controller named in the newest joint command (the one in force).
+    pub controller: Option<String>,
+    pub scene: Option<Scenario>,
+    /// The scene may have changed (a new run started): the node asks the simulator for it.
+    pub scene_stale: bool,
+    pub fallen: Option<Fall>,
+    first_com_z_m: Option<f64>,
+    last_truth_tick: Option<u64>,
+    /// LiDAR tick already sent in a telemetry frame.
+    lidar_sent_tick: Option<u64>,
+    /// Services with a liveliness token now.
+    pub alive: BTreeSet<String>,
+    /// Accepted pushes so far.
+    pub pushes_sent: u64,
+    pub viewer_url: Option<String>,
+    /// When the newest truth arrived, s on the node's monotonic clock.
+    pub last_truth_wall_s: Option<f64>,
+}
+
+fn arr(v: &Option<Vec3>) -> [f64; 3] {
+    v.map(|v| [v.x, v.y, v.z]).unwrap_or([0.0; 3])
+}
+
+fn rot(q: &Option<msg::Quat>) -> UnitQuaternion<f64> {
+    match q {
+        Some(q) if (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z) > 1e-12 => {
+            UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z))
+        }
+        _ => UnitQuaternion::identity(),
+    }
+}
+
+/// `v` (world) in the frame turned by `yaw` about z.
+fn to_heading(v: [f64; 3], yaw: f64) -> [f64; 3] {
+    let (s, c) = yaw.sin_cos();
+    [c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2]]
+}
+
+fn round(x: f64, digits: i32) -> f64 {
+    let p = 10f64.powi(digits);
+    (x * p).round() / p
+}
+
+fn r3(v: [f64; 3]) -> [f64; 3] {
+    [round(v[0], 5), round(v[1], 5), round(v[2], 5)]
+}
+
+/// The face line of a wall at floor level in world x-y (scenarios/README.md geometry): from the
+/// wall's start (x = -1 m) to its end.
+pub fn wall_segment(w: &msg::Wall) -> [[f64; 2]; 2] {
+    let sign = if w.side == msg::WallSide::Left as i32 { 1.0 } else { -1.0 };
+    let yaw = -sign * w.yaw_deg.to_radians();
+    let (s, c) = yaw.sin_cos();
+    let pivot = [0.0, sign * w.distance_m];
+    let at = |x: f64| [pivot[0] + c * x, pivot[1] + s * x];
+    [at(-1.0), at(w.length_m - 1.0)]
+}
+
+fn walls_json(scene: &Option<Scenario>) -> Value {
+    let walls = scene.as_ref().map(|s| s.walls.as_slice()).unwrap_or(&[]);
+    Value::Array(
+        walls
+            .iter()
+            .map(|w| {
+                let side = if w.side == msg::WallSide::Left as i32 { "left" } else { "right" };
+                json!({
+                    "side": side, "distance_m": w.distance_m, "yaw_deg": w.yaw_deg, "tilt_deg": w.tilt_deg,
+                    "length_m": w.length_m, "height_m": w.height_m, "segment_world_xy_m": wall_segment(w),
+                })
+            })
+            .collect(),
+    )
+}
+
+impl Live {
+    pub fn on_truth(&mut self, t: GroundTruth, run: &RunConfig) {
+        let h = t.header.unwrap_or_default();
+        if self.last_truth_tick.is_some_and(|last| h.tick < last) || self.last_truth_tick.is_none() {
+            // A new run (the simulator restarted at tick 0), or the first one we see.
+            self.fallen = None;
+            self.first_com_z_m = None;
+            self.scene_stale = true;
+            self.lidar = None;
+            self.lidar_sent_tick = None;
+        }
+        self.last_truth_tick = Some(h.tick);
+        let com_z = t.com_position_world_m.map(|p| p.z).unwrap_or(0.0);
+        let first = *self.first_com_z_m.get_or_insert(com_z);
+        if self.fallen.is_none() {
+            let (roll, pitch, _) = rot(&t.base_orientation_world_wxyz).euler_angles();
+            let c = t.contacts.unwrap_or_default();
+            let reason = if c.torso_ground || c.torso_wall {
+                Some("torso_contact")
+            } else if roll.abs() > run.max_abs_tilt_rad {
+                Some("roll")
+            } else if pitch.abs() > run.max_abs_tilt_rad {
+                Some("pitch")
+            } else if first - com_z > run.max_com_drop_m {
+                Some("com_drop")
+            } else {
+                None
+            };
+            if let Some(reason) = reason {
+                self.fallen = Some(Fall { t_s: h.sim_time_s, reason });
+            }
+        }
+        self.truth = Some(t);
+    }
+
+    pub fn on_joint_command(&mut self, c: &JointCommand) {
+        if self.controller.as_deref() != Some(c.controller.as_str()) {
+            self.controller = Some(c.controller.clone());
+        }
+    }
+
+    /// Newest tick seen on sim/truth.
+    pub fn tick(&self) -> Option<u64> {
+        self.last_truth_tick
+    }
+
+    /// standing | walking | fallen | idle (no run) | finished | stopped | error.
+    pub fn mode(&self) -> &'static str {
+        let state = self.status.as_ref().map(|s| s.state).unwrap_or(msg::SimState::Unspecified as i32);
+        if self.fallen.is_some() {
+            return "fallen";
+        }
+        match msg::SimState::try_from(state).unwrap_or(msg::SimState::Unspecified) {
+            msg::SimState::Finished => "finished",
+            msg::SimState::Stopped => "stopped",
+            msg::SimState::Error => "error",
+            msg::SimState::Idle => "idle",
+            _ if self.truth.is_none() => "idle",
+            _ => match self.controller.as_deref() {
+                Some(c) if brace_control::STEPPING_CONTROLLERS.contains(&c) => "walking",
+                _ => "standing",
+            },
+        }
+    }
+
+    fn heading(&self) -> f64 {
+        match (&self.plan, &self.estimate) {
+            (Some(p), _) => p.heading_rad,
+            (None, Some(e)) => e.rpy_rad.map(|r| r.z).unwrap_or(0.0),
+            _ => 0.0,
+        }
+    }
+
+    fn command(&self) -> [f64; 3] {
+        self.plan.as_ref().and_then(|p| p.command).map(|c| [c.vx_m_s, c.vy_m_s, c.wz_rad_s]).unwrap_or([0.0; 3])
+    }
+
+    fn forces(&self) -> Value {
+        let c = self.estimate.as_ref().and_then(|e| e.contacts).unwrap_or_default();
+        json!({
+            "left_foot_n": round(c.left_foot_normal_force_n, 2),
+            "right_foot_n": round(c.right_foot_normal_force_n, 2),
+            "left_hand_n": round(c.left_hand_normal_force_n, 2),
+            "right_hand_n": round(c.right_hand_normal_force_n, 2),
+        })
+    }
+
+    fn estimate_json(&self) -> Value {
+        let Some(e) = &self.estimate else { return Value::Null };
+        let yaw = self.heading();
+        json!({
+            "tick": e.header.map(|h| h.tick),
+            "rpy_rad": r3(arr(&e.rpy_rad)),
+            "angular_velocity_world_rad_s": r3(arr(&e.angular_velocity_world_rad_s)),
+            "com_world_m": r3(arr(&e.com_position_world_m)),
+            "com_velocity_world_m_s": r3(arr(&e.com_velocity_world_m_s)),
+            "com_velocity_heading_m_s": r3(to_heading(arr(&e.com_velocity_world_m_s), yaw)),
+            "base_world_m": r3(arr(&e.base_position_world_m)),
+            "left_foot_world_m": r3(arr(&e.left_foot_world_m)),
+            "right_foot_world_m": r3(arr(&e.right_foot_world_m)),
+            "left_foot_contact": e.left_foot_contact,
+            "right_foot_contact": e.right_foot_contact,
+        })
+    }
+
+    fn truth_json(&self) -> Value {
+        let Some(t) = &self.truth else { return Value::Null };
+        let (roll, pitch, yaw) = rot(&t.base_orientation_world_wxyz).euler_angles();
+        let w = arr(&t.base_angular_velocity_world_rad_s);
+        let c = t.contacts.unwrap_or_default();
+        json!({
+            "note": "simulator ground truth: for display and evaluation only, never fed to a controller",
+            "rpy_rad": r3([roll, pitch, yaw]),
+            "angular_velocity_heading_rad_s": r3(to_heading(w, yaw)),
+            "com_world_m": r3(arr(&t.com_position_world_m)),
+            "com_velocity_heading_m_s": r3(to_heading(arr(&t.com_velocity_world_m_s), self.heading())),
+            "push_force_world_n": r3(arr(&t.push_force_world_n)),
+            "contacts": {
+                "torso_ground": c.torso_ground, "torso_wall": c.torso_wall,
+                "left_shoulder_wall": c.left_shoulder_wall, "right_shoulder_wall": c.right_shoulder_wall,
+                "left_hand_wall": c.left_hand_wall, "right_hand_wall": c.right_hand_wall,
+                "left_foot_ground": c.left_foot_ground, "right_foot_ground": c.right_foot_ground,
+            },
+        })
+    }
+
+    fn mpc_json(&self) -> Value {
+        let Some(m) = &self.mpc else { return Value::Null };
+        json!({
+            "tick": m.header.map(|h| h.tick), "ok": m.ok, "error": m.error, "solve_us": round(m.solve_us, 1),
+            "iterations": m.iterations, "solves": m.solves, "failed_solves": m.failed_solves,
+            "max_velocity_deviation_m_s": round(m.max_velocity_deviation_m_s, 4),
+            "max_angular_velocity_deviation_rad_s": round(m.max_angular_velocity_deviation_rad_s, 4),
+        })
+    }
+
+    fn sim_json(&self) -> Value {
+        let Some(s) = &self.status else { return Value::Null };
+        let state = msg::SimState::try_from(s.state).unwrap_or(msg::SimState::Unspecified);
+        let rtt = s.command_round_trip.unwrap_or_default();
+        json!({
+            "state": format!("{state:?}").to_lowercase(),
+            "error": s.error,
+            "deadline_misses": s.deadline_misses,
+            "rejected_commands": s.rejected_commands,
+            "pushes_applied": s.pushes_applied,
+            "command_round_trip_p50_us": round(rtt.p50_us, 1),
+            "command_round_trip_p99_us": round(rtt.p99_us, 1),
+        })
+    }
+
+    /// The body of `GET /api/v1/state`.
+    pub fn state_json(&self) -> Value {
+        let h = self.truth.as_ref().and_then(|t| t.header).unwrap_or_default();
+        let plan = self.plan.as_ref().map(|p| {
+            json!({
+                "stance_foot": match msg::Foot::try_from(p.stance_foot) {
+                    Ok(msg::Foot::Left) => "left", Ok(msg::Foot::Right) => "right", _ => "none" },
+                "step_period_s": p.step_period_s, "phase": round(p.phase, 4), "fast_steps": p.fast_steps,
+                "heading_rad": round(p.heading_rad, 5), "foothold_world_m": r3(arr(&p.foothold_world_m)),
+                "rejected_velocity_commands": p.rejected_velocity_commands,
+            })
+        });
+        let c = self.estimate.as_ref().and_then(|e| e.contacts).unwrap_or_default();
+        json!({
+            "tick": self.last_truth_tick,
+            "t_s": h.sim_time_s,
+            "mode": self.mode(),
+            "controller": self.controller,
+            "scenario": self.scene.as_ref().map(|s| s.name.clone()),
+            "fallen": self.fallen.as_ref().map(|f| json!({"t_s": f.t_s, "reason": f.reason})),
+            "command": {"vx": self.command()[0], "vy": self.command()[1], "wz": self.command()[2]},
+            "estimate": self.estimate_json(),
+            "truth": self.truth_json(),
+            "contacts": {
+                "left_foot": c.left_foot_normal_force_n > CONTACT_THRESHOLD_N,
+                "right_foot": c.right_foot_normal_force_n > CONTACT_THRESHOLD_N,
+                "left_hand": c.left_hand_normal_force_n > CONTACT_THRESHOLD_N,
+                "right_hand": c.right_hand_normal_force_n > CONTACT_THRESHOLD_N,
+                "forces_n": self.forces(),
+            },
+            "walls": walls_json(&self.scene),
+            "detected_walls": [],
+            "plan": plan,
+            "mpc": self.mpc_json(),
+            "sim": self.sim_json(),
+        })
+    }
+
+    /// LiDAR hits in world x-y, from the scan and the estimator's pose (the robot's own view).
+    fn lidar_points(&self, scan: &LidarScan) -> Vec<[f64; 2]> {
+        let Some(e) = &self.estimate else { return vec![] };
+        let r = rot(&e.orientation_world_wxyz);
+        let base = Vector3::from(arr(&e.base_position_world_m));
+        let sensor = Vector3::from(arr(&scan.sensor_position_body_m));
+        scan.ranges_m
+            .iter()
+            .enumerate()
+            .filter(|(_, d)| d.is_finite())
+            .map(|(i, d)| {
+                let a = scan.angle_min_rad + i as f64 * scan.angle_increment_rad;
+                let p = base + r * (sensor + Vector3::new(d * a.cos(), d * a.sin(), 0.0));
+                [round(p.x, 3), round(p.y, 3)]
+            })
+            .collect()
+    }
+
+    /// One telemetry frame (the WebSocket's unit): decimated state, forces, mode, and the LiDAR points
+    /// when a scan arrived since the previous frame.
+    pub fn telemetry_frame(&mut self) -> Value {
+        let h = self.truth.as_ref().and_then(|t| t.header).unwrap_or_default();
+        let mut frame = json!({
+            "tick": self.last_truth_tick,
+            "t_s": h.sim_time_s,
+            "publish_unix_time_s": self.truth.as_ref().map(|t| t.publish_unix_time_s),
+            "mode": self.mode(),
+            "controller": self.controller,
+            "fallen": self.fallen.is_some(),
+            "fallen_reason": self.fallen.as_ref().map(|f| f.reason),
+            "scenario": self.scene.as_ref().map(|s| s.name.clone()),
+            "command": self.command(),
+            "estimate": self.estimate_json(),
+            "truth": self.truth_json(),
+            "forces": self.forces(),
+            "mpc": self.mpc_json(),
+            "walls": walls_json(&self.scene),
+            "detected_walls": [],
+            "hand_target_world_m": null,
+        });
+        if let Some(scan) = &self.lidar {
+            let tick = scan.header.map(|h| h.tick);
+            if tick != self.lidar_sent_tick {
+                self.lidar_sent_tick = tick;
+                frame["lidar_points_world_xy_m"] = json!(self.lidar_points(scan));
+            }
+        }
+        frame
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use brace_core::msg::{Header, Quat};
+
+    fn truth(tick: u64, com_z: f64, roll: f64) -> GroundTruth {
+        let q = UnitQuaternion::from_euler_angles(roll, 0.0, 0.0);
+        GroundTruth {
+            header: Some(Header { tick, sim_time_s: tick as f64 * 0.002 }),
+            base_orientation_world_wxyz: Some(Quat { w: q.w, x: q.i, y: q.j, z: q.k }),
+            com_position_world_m: Some(Vec3 { x: 0.0, y: 0.0, z: com_z }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_fall_latches_until_a_new_run_starts() {
+        let run = RunConfig::default();
+        let mut live = Live::default();
+        live.on_truth(truth(0, 0.7, 0.0), &run);
+        assert!(live.scene_stale, "the first run asks for its scene");
+        live.scene_stale = false;
+        live.on_truth(truth(1, 0.7, 0.1), &run);
+        assert!(live.fallen.is_none());
+        live.on_truth(truth(2, 0.7, 0.35), &run);
+        assert_eq!(live.fallen.as_ref().unwrap().reason, "roll");
+        live.on_truth(truth(3, 0.7, 0.0), &run);
+        assert_eq!(live.mode(), "fallen");
+        live.on_truth(truth(4, 0.55, 0.0), &run);
+        assert_eq!(live.fallen.as_ref().unwrap().reason, "roll", "the first cause stays");
+        live.on_truth(truth(0, 0.7, 0.0), &run);
+        assert!(live.fallen.is_none() && live.scene_stale, "tick 0 again: a new run");
+        live.on_truth(truth(1, 0.58, 0.0), &run);
+        assert_eq!(live.fallen.as_ref().unwrap().reason, "com_drop");
+    }
+
+    #[test]
+    fn walls_become_floor_segments_and_lidar_points_land_on_them() {
+        let wall = msg::Wall {
+            side: msg::WallSide::Left as i32,
+            distance_m: 0.5,
+            length_m: 20.0,
+            height_m: 1.2,
+            ..Default::default()
+        };
+        let seg = wall_segment(&wall);
+        assert_eq!(seg, [[-1.0, 0.5], [19.0, 0.5]]);
+        let turned = msg::Wall { yaw_deg: 90.0, ..wall };
+        let [_, end] = wall_segment(&turned);
+        assert!((end[0]).abs() < 1e-9 && (end[1] - (0.5 - 19.0)).abs() < 1e-9, "far end turned toward the robot");
+
+        let mut live = Live {
+            estimate: Some(BaseState {
+                orientation_world_wxyz: Some(Quat { w: 1.0, ..Default::default() }),
+                base_position_world_m: Some(Vec3 { x: 1.0, y: 0.0, z: 0.7 }),
+                ..Default::default()
+            }),
+            lidar: Some(LidarScan {
+                header: Some(Header { tick: 10, sim_time_s: 0.02 }),
+                angle_min_rad: std::f64::consts::FRAC_PI_2,
+                angle_increment_rad: 0.1,
+                ranges_m: vec![0.5, f64::INFINITY],
+                sensor_position_body_m: Some(Vec3::default()),
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let f = live.telemetry_frame();
+        let pts = f["lidar_points_world_xy_m"].as_array().unwrap();
+        assert_eq!(pts.len(), 1, "beams without a hit are left out");
+        assert!((pts[0][0].as_f64().unwrap() - 1.0).abs() < 1e-3 && (pts[0][1].as_f64().unwrap() - 0.5).abs() < 1e-3);
+        assert!(live.telemetry_frame().get("lidar_points_world_xy_m").is_none(), "each scan is sent once");
+    }
+
+    #[test]
+    fn state_marks_truth_and_reports_mode_controller_and_contacts() {
+        let mut live = Live::default();
+        assert_eq!(live.mode(), "idle");
+        live.on_truth(truth(5, 0.7, 0.0), &RunConfig::default());
+        live.status = Some(SimStatus { state: msg::SimState::Running as i32, ..Default::default() });
+        live.on_joint_command(&JointCommand { controller: "hlip".into(), ..Default::default() });
+        live.estimate = Some(BaseState {
+            contacts: Some(msg::ContactSensors { left_foot_normal_force_n: 150.0, ..Default::default() }),
+            ..Default::default()
+        });
+        let s = live.state_json();
+        assert_eq!(s["mode"], "walking");
+        assert_eq!(s["controller"], "hlip");
+        assert_eq!(s["tick"], 5);
+        assert!(s["truth"]["note"].as_str().unwrap().contains("ground truth"));
+        assert_eq!(s["contacts"]["left_foot"], true);
+        assert_eq!(s["contacts"]["right_foot"], false);
+        assert_eq!(s["sim"]["state"], "running");
+    }
+}
