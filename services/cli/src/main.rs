@@ -1,5 +1,6 @@
 //! `brace`: the command line of the brace stack. See `brace --help`.
 
+mod bench_gateway;
 mod bench_mpc;
 mod evaluate;
 mod kinematics_cmd;
@@ -127,6 +128,34 @@ struct RunArgs {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// The gateway under load on a real-time stack: telemetry latency (simulator tick -> client),
+    /// GET /api/v1/state latency at a fixed request rate, and the control loop's deadline misses and
+    /// tick latency with and without that load, in one run.
+    Gateway {
+        #[arg(long)]
+        json: bool,
+        /// Seconds of each span (without load, then with it).
+        #[arg(long, default_value_t = 10.0)]
+        phase: f64,
+        #[arg(long, default_value_t = 3.0)]
+        warmup: f64,
+        /// Alternate the spans without and with load this many times (pooled figures).
+        #[arg(long, default_value_t = 1)]
+        rounds: usize,
+        /// Requests per second of the load.
+        #[arg(long, default_value_t = 1000.0)]
+        rate: f64,
+        /// Keep-alive connections of the load generator.
+        #[arg(long, default_value_t = 8)]
+        connections: usize,
+        #[arg(long, default_value = "walk")]
+        scenario: String,
+        #[arg(long, default_value = "hlip")]
+        controller: String,
+        /// Also measure the telemetry latency in headless Chromium on the dashboard.
+        #[arg(long)]
+        browser: bool,
+    },
     /// Lockstep loop: real-time factor of `stand` and the sim -> controller -> sim round trip.
     Loop {
         #[arg(long)]
@@ -254,6 +283,33 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
             .await?;
             if json {
                 println!("{}", serde_json::to_string(&out)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            }
+        }
+        Cmd::Bench {
+            which: BenchCmd::Gateway { json, phase, warmup, rounds, rate, connections, scenario, controller, browser },
+        } => {
+            check_controller(&controller)?;
+            if !(phase > 0.0 && rate > 0.0 && rate <= 20_000.0 && connections > 0 && connections <= 256) {
+                anyhow::bail!("--phase > 0, --rate in (0, 20000], --connections in 1..=256");
+            }
+            let out = bench_gateway::run(bench_gateway::GatewayBenchOptions {
+                root: root.clone(),
+                config,
+                config_path,
+                scenario,
+                controller: Some(controller),
+                phase_s: phase,
+                warmup_s: warmup,
+                rounds: rounds.max(1),
+                rate_per_s: rate,
+                connections,
+                browser,
+            })
+            .await?;
+            if json {
+                println!("{out}");
             } else {
                 println!("{}", serde_json::to_string_pretty(&out)?);
             }

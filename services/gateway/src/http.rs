@@ -15,7 +15,7 @@ use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post, put};
-use brace_core::config::GatewayConfig;
+use brace_core::config::{GatewayConfig, RunConfig};
 use brace_core::msg;
 use futures_util::{SinkExt, StreamExt};
 use serde_json::{Value, json};
@@ -23,7 +23,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 use tower_http::services::{ServeDir, ServeFile};
 
 use crate::api::{self, ApiError, ControllerRequest, PushRequest, ResetRequest, TokenBucket, VelocityRequest};
-use crate::live::Live;
+use crate::live::{Inbox, Live};
 
 /// What the gateway asks of the robot's network, after validation.
 #[derive(Debug, Clone, PartialEq)]
@@ -55,6 +55,12 @@ pub struct AppState {
     /// Bearer token the mutating endpoints require (None: open, loopback only).
     pub token: Option<String>,
     pub live: Arc<Mutex<Live>>,
+    /// The newest raw payloads (see [`Inbox`]), absorbed into `live` by readers.
+    pub inbox: Arc<Mutex<Inbox>>,
+    pub run: RunConfig,
+    /// `GET /api/v1/state`'s body for the newest tick: at most one build per control tick however
+    /// many clients ask.
+    pub state_cache: Mutex<Option<(Option<u64>, Bytes)>>,
     pub bus: mpsc::Sender<BusRequest>,
     pub bucket: Mutex<TokenBucket>,
     pub started: Instant,
@@ -233,14 +239,35 @@ async fn reset(State(state): State<Shared>, headers: HeaderMap, body: Body) -> R
     }
 }
 
+/// Brings `live` up to date with the inbox; returns the newest tick.
+fn refresh(state: &AppState, live: &mut Live) -> Option<u64> {
+    if let Ok(mut inbox) = state.inbox.lock() {
+        live.absorb(&mut inbox, &state.run);
+    }
+    live.tick()
+}
+
 async fn state_handler(State(state): State<Shared>) -> Response {
-    let body = state.live.lock().map(|l| l.state_json()).unwrap_or(Value::Null);
-    axum::Json(body).into_response()
+    let body = {
+        let Ok(mut l) = state.live.lock() else { return ApiError::new(503, "unavailable", "lock").into_response() };
+        let tick = refresh(&state, &mut l);
+        let mut cache = state.state_cache.lock().unwrap_or_else(|e| e.into_inner());
+        match cache.as_ref() {
+            Some((t, body)) if *t == tick && tick.is_some() => body.clone(),
+            _ => {
+                let body = Bytes::from(l.state_json().to_string());
+                *cache = Some((tick, body.clone()));
+                body
+            }
+        }
+    };
+    ([(header::CONTENT_TYPE, HeaderValue::from_static("application/json"))], body).into_response()
 }
 
 async fn health(State(state): State<Shared>) -> Response {
     let now_s = state.started.elapsed().as_secs_f64();
-    let Ok(l) = state.live.lock() else { return ApiError::new(503, "unavailable", "lock").into_response() };
+    let Ok(mut l) = state.live.lock() else { return ApiError::new(503, "unavailable", "lock").into_response() };
+    refresh(&state, &mut l);
     let mut services = serde_json::Map::new();
     for name in state.expected_services.iter().chain(l.alive.iter()) {
         services.insert(name.clone(), json!({"alive": l.alive.contains(name)}));

@@ -23,12 +23,11 @@ use anyhow::{Context, Result};
 use brace_core::config::{BraceConfig, GatewayConfig};
 use brace_core::keys::Keys;
 use tokio::sync::{mpsc, watch};
-use tokio::task::JoinHandle;
 use zenoh::Session;
 
 use crate::api::TokenBucket;
 use crate::http::AppState;
-use crate::live::Live;
+use crate::live::{Inbox, Live};
 
 /// The bearer token in force: BRACE_GATEWAY_TOKEN, else `gateway.token`; empty means none.
 pub fn token_from(cfg: &GatewayConfig) -> Option<String> {
@@ -65,85 +64,123 @@ pub struct Options {
 pub struct Gateway {
     pub addr: SocketAddr,
     pub url: String,
-    tasks: Vec<JoinHandle<()>>,
-    server: JoinHandle<Result<()>>,
+    thread: std::thread::JoinHandle<Result<()>>,
+}
+
+/// Nice value of the gateway's thread: above the control loop's (0), so that under load the HTTP
+/// side waits for the CPU, not the control loop.
+pub const GATEWAY_NICE: i32 = 10;
+
+fn lower_this_threads_priority() {
+    // On Linux the nice value is per thread; `who` = this thread's id.
+    #[cfg(target_os = "linux")]
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        if libc::setpriority(libc::PRIO_PROCESS, tid, GATEWAY_NICE) != 0 {
+            tracing::warn!("could not lower the gateway thread's priority");
+        }
+    }
 }
 
 impl Gateway {
-    /// Binds, subscribes and serves until `shutdown` turns true.
+    /// Binds, subscribes and serves until `shutdown` turns true. HTTP, WebSocket and the telemetry
+    /// ticker run on a thread of their own (one-thread runtime) at a lower priority than the control
+    /// loop; the Zenoh callbacks only park payloads (see [`live::Inbox`]).
     pub async fn start(session: &Session, keys: &Keys, opts: Options, shutdown: watch::Receiver<bool>) -> Result<Self> {
         let cfg = opts.config.gateway.clone();
         cfg.validate().map_err(anyhow::Error::msg)?;
         let token = token_from(&cfg);
         let addr = bind_address(&cfg, opts.port.unwrap_or(cfg.port), token.as_deref())?;
         let listener =
-            tokio::net::TcpListener::bind(addr).await.with_context(|| format!("cannot bind the gateway to {addr}"))?;
+            std::net::TcpListener::bind(addr).with_context(|| format!("cannot bind the gateway to {addr}"))?;
+        listener.set_nonblocking(true)?;
         let addr = listener.local_addr()?;
         let url = format!("http://{addr}/");
         let started = Instant::now();
         let live = Arc::new(Mutex::new(Live::default()));
-        let guards = node::subscribe(session, keys, live.clone(), &opts.config, started).await?;
-        let (bus_tx, bus_rx) = mpsc::channel(64);
-        let (frames_tx, frames_rx) = watch::channel(Arc::<str>::from("{}"));
-        let scenarios = brace_core::scenario::known_names(&opts.root);
-        let state = Arc::new(AppState {
-            openapi: openapi::document(&cfg, &scenarios),
-            bucket: Mutex::new(TokenBucket::new(cfg.push_burst, cfg.push_rate_per_s)),
-            cfg: cfg.clone(),
-            token,
-            live: live.clone(),
-            bus: bus_tx,
-            started,
-            scenarios,
-            telemetry: frames_rx,
-            dashboard_dir: opts.root.join("dashboard"),
-            expected_services: opts.expected_services,
-            dashboard_url: url.clone(),
-            next_push_id: AtomicU64::new(0),
-        });
+        let inbox = Arc::new(Mutex::new(Inbox::default()));
+        let guards = node::subscribe(session, keys, live.clone(), inbox.clone(), started).await?;
         let token_guard = session
             .liveliness()
             .declare_token(keys.alive("gateway"))
             .await
             .map_err(|e| anyhow::anyhow!("liveliness token for gateway: {e}"))?;
-        let tasks = vec![
-            tokio::spawn(node::telemetry_ticker(live.clone(), cfg.telemetry_rate_hz, frames_tx, shutdown.clone())),
-            tokio::spawn(node::refresh_loop(session.clone(), keys.clone(), live.clone(), shutdown.clone())),
-            tokio::spawn(node::bus_loop(session.clone(), keys.clone(), opts.root.clone(), live, bus_rx)),
-        ];
-        let mut stop = shutdown;
-        let app = http::router(state);
-        let server = tokio::spawn(async move {
-            let _keep = (guards, token_guard);
-            axum::serve(listener, app)
-                .with_graceful_shutdown(async move {
+        let (session, keys, url_out) = (session.clone(), keys.clone(), url.clone());
+        let thread = std::thread::Builder::new().name("brace-gateway".into()).spawn(move || -> Result<()> {
+            lower_this_threads_priority();
+            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+            rt.block_on(async move {
+                let _keep = (guards, token_guard);
+                let listener = tokio::net::TcpListener::from_std(listener)?;
+                let (bus_tx, bus_rx) = mpsc::channel(64);
+                let (frames_tx, frames_rx) = watch::channel(Arc::<str>::from("{}"));
+                let scenarios = brace_core::scenario::known_names(&opts.root);
+                let state = Arc::new(AppState {
+                    openapi: openapi::document(&cfg, &scenarios),
+                    bucket: Mutex::new(TokenBucket::new(cfg.push_burst, cfg.push_rate_per_s)),
+                    cfg: cfg.clone(),
+                    token,
+                    live: live.clone(),
+                    inbox: inbox.clone(),
+                    run: opts.config.run.clone(),
+                    state_cache: Mutex::new(None),
+                    bus: bus_tx,
+                    started,
+                    scenarios,
+                    telemetry: frames_rx,
+                    dashboard_dir: opts.root.join("dashboard"),
+                    expected_services: opts.expected_services,
+                    dashboard_url: url_out,
+                    next_push_id: AtomicU64::new(0),
+                });
+                tokio::spawn(node::telemetry_ticker(
+                    live.clone(),
+                    inbox,
+                    opts.config.run.clone(),
+                    cfg.telemetry_rate_hz,
+                    frames_tx,
+                    shutdown.clone(),
+                ));
+                tokio::spawn(node::refresh_loop(session.clone(), keys.clone(), live.clone(), shutdown.clone()));
+                tokio::spawn(node::bus_loop(session, keys, opts.root.clone(), live, bus_rx));
+                let mut stop = shutdown.clone();
+                let stopped = async move {
                     while !*stop.borrow() {
                         if stop.changed().await.is_err() {
                             break;
                         }
                     }
-                })
-                .await
-                .context("gateway server")
-        });
-        Ok(Gateway { addr, url, tasks, server })
+                };
+                let mut stop2 = shutdown;
+                let serve = axum::serve(listener, http::router(state)).with_graceful_shutdown(stopped);
+                tokio::select! {
+                    r = serve => r.context("gateway server"),
+                    // Open WebSockets keep a graceful shutdown waiting: give them 3 s, then drop them.
+                    _ = async move {
+                        while !*stop2.borrow() {
+                            if stop2.changed().await.is_err() {
+                                break;
+                            }
+                        }
+                        tokio::time::sleep(std::time::Duration::from_secs(3)).await;
+                    } => Ok(()),
+                }
+            })
+        })?;
+        Ok(Gateway { addr, url, thread })
     }
 
     pub fn is_finished(&self) -> bool {
-        self.server.is_finished()
+        self.thread.is_finished()
     }
 
-    /// Waits for the server to end (after shutdown) and stops the helper tasks.
+    /// Waits for the server to end (after shutdown).
     pub async fn join(self) -> Result<()> {
-        let result = match tokio::time::timeout(std::time::Duration::from_secs(5), self.server).await {
-            Ok(Ok(r)) => r,
-            Ok(Err(e)) => Err(anyhow::anyhow!("gateway server task: {e}")),
-            Err(_) => Ok(()), // open WebSockets keep a graceful shutdown waiting; the process is ending
-        };
-        for t in self.tasks {
-            t.abort();
-        }
-        result
+        let thread = self.thread;
+        tokio::task::spawn_blocking(move || thread.join())
+            .await
+            .map_err(|e| anyhow::anyhow!("gateway join: {e}"))?
+            .map_err(|_| anyhow::anyhow!("the gateway thread panicked"))?
     }
 }
 

@@ -9,6 +9,7 @@ use brace_core::msg::{
     self, BaseState, GroundTruth, JointCommand, LidarScan, MpcSolution, Scenario, SimStatus, StepPlan, Vec3,
 };
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use prost::Message;
 use serde_json::{Value, json};
 
 /// A contact sensor reading above this counts as contact in the dashboard's view, N.
@@ -19,6 +20,20 @@ pub const CONTACT_THRESHOLD_N: f64 = 5.0;
 pub struct Fall {
     pub t_s: f64,
     pub reason: &'static str,
+}
+
+/// The newest raw payload of each key, as the Zenoh callbacks leave them: a callback holds this lock
+/// only to swap a buffer in (it runs on the thread that also delivers the control loop's messages, so
+/// it must never wait on JSON being built). [`Live::absorb`] decodes them when a reader needs them.
+#[derive(Debug, Default)]
+pub struct Inbox {
+    pub truth: Option<(Vec<u8>, f64)>,
+    pub estimate: Option<Vec<u8>>,
+    pub plan: Option<Vec<u8>>,
+    pub mpc: Option<Vec<u8>>,
+    pub status: Option<Vec<u8>>,
+    pub lidar: Option<Vec<u8>>,
+    pub joint_cmd: Option<Vec<u8>>,
 }
 
 #[derive(Debug, Default)]
@@ -103,7 +118,40 @@ fn walls_json(scene: &Option<Scenario>) -> Value {
     )
 }
 
+fn take<M: prost::Message + Default>(slot: &mut Option<Vec<u8>>) -> Option<M> {
+    slot.take().and_then(|b| M::decode(b.as_slice()).ok())
+}
+
 impl Live {
+    /// Decodes what arrived since the last call (the newest of each key; older ones were replaced).
+    /// The fall check runs on the truths it sees: a fall is a lasting state, so sampling finds it.
+    pub fn absorb(&mut self, inbox: &mut Inbox, run: &RunConfig) {
+        if let Some((bytes, arrived_s)) = inbox.truth.take()
+            && let Ok(t) = GroundTruth::decode(bytes.as_slice())
+        {
+            self.on_truth(t, run);
+            self.last_truth_wall_s = Some(arrived_s);
+        }
+        if let Some(m) = take(&mut inbox.estimate) {
+            self.estimate = Some(m);
+        }
+        if let Some(m) = take(&mut inbox.plan) {
+            self.plan = Some(m);
+        }
+        if let Some(m) = take(&mut inbox.mpc) {
+            self.mpc = Some(m);
+        }
+        if let Some(m) = take(&mut inbox.status) {
+            self.status = Some(m);
+        }
+        if let Some(m) = take(&mut inbox.lidar) {
+            self.lidar = Some(m);
+        }
+        if let Some(m) = take::<JointCommand>(&mut inbox.joint_cmd) {
+            self.on_joint_command(&m);
+        }
+    }
+
     pub fn on_truth(&mut self, t: GroundTruth, run: &RunConfig) {
         let h = t.header.unwrap_or_default();
         if self.last_truth_tick.is_some_and(|last| h.tick < last) || self.last_truth_tick.is_none() {
@@ -377,6 +425,26 @@ mod tests {
         assert!(live.fallen.is_none() && live.scene_stale, "tick 0 again: a new run");
         live.on_truth(truth(1, 0.58, 0.0), &run);
         assert_eq!(live.fallen.as_ref().unwrap().reason, "com_drop");
+    }
+
+    #[test]
+    fn absorb_decodes_only_the_newest_payload_of_each_key() {
+        let mut inbox = Inbox {
+            truth: Some((truth(7, 0.7, 0.0).encode_to_vec(), 1.5)),
+            joint_cmd: Some(JointCommand { controller: "stand".into(), ..Default::default() }.encode_to_vec()),
+            status: Some(b"not protobuf \xff".to_vec()),
+            ..Default::default()
+        };
+        let mut live = Live::default();
+        live.absorb(&mut inbox, &RunConfig::default());
+        assert_eq!(
+            (live.tick(), live.last_truth_wall_s, live.controller.as_deref()),
+            (Some(7), Some(1.5), Some("stand"))
+        );
+        assert!(live.status.is_none(), "an undecodable payload is dropped");
+        assert!(inbox.truth.is_none() && inbox.joint_cmd.is_none() && inbox.status.is_none());
+        live.absorb(&mut inbox, &RunConfig::default());
+        assert_eq!(live.tick(), Some(7), "nothing new: nothing changes");
     }
 
     #[test]

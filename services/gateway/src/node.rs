@@ -5,10 +5,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
-use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
 use brace_core::msg;
-use brace_core::node::decode;
 use prost::Message;
 use tokio::sync::{mpsc, watch};
 use zenoh::Session;
@@ -16,25 +14,26 @@ use zenoh::sample::SampleKind;
 
 use crate::api::ResetTarget;
 use crate::http::{BusReply, BusRequest, Outgoing};
-use crate::live::Live;
+use crate::live::{Inbox, Live};
 
-/// Subscribes to everything the dashboard shows; the returned guards keep the subscriptions.
+/// Subscribes to everything the dashboard shows; the returned guards keep the subscriptions. The
+/// callbacks only park the newest payload in `inbox`.
 pub async fn subscribe(
     session: &Session,
     keys: &Keys,
     live: Arc<Mutex<Live>>,
-    config: &BraceConfig,
+    inbox: Arc<Mutex<Inbox>>,
     started: Instant,
 ) -> Result<Vec<Box<dyn std::any::Any + Send>>> {
     let mut guards: Vec<Box<dyn std::any::Any + Send>> = Vec::new();
-    macro_rules! feed {
-        ($key:expr, $ty:ty, |$l:ident, $m:ident| $body:expr) => {{
-            let live = live.clone();
+    macro_rules! park {
+        ($key:expr, |$slot:ident, $bytes:ident| $body:expr) => {{
+            let inbox = inbox.clone();
             let sub = session
                 .declare_subscriber($key.clone())
                 .callback(move |sample| {
-                    let Ok($m) = decode::<$ty>(&sample) else { return };
-                    if let Ok(mut $l) = live.lock() {
+                    let $bytes = sample.payload().to_bytes().into_owned();
+                    if let Ok(mut $slot) = inbox.lock() {
                         $body;
                     }
                 })
@@ -43,17 +42,13 @@ pub async fn subscribe(
             guards.push(Box::new(sub));
         }};
     }
-    let run = config.run.clone();
-    feed!(keys.sim_truth, msg::GroundTruth, |l, m| {
-        l.on_truth(m, &run);
-        l.last_truth_wall_s = Some(started.elapsed().as_secs_f64());
-    });
-    feed!(keys.estimator_state, msg::BaseState, |l, m| l.estimate = Some(m));
-    feed!(keys.step_plan, msg::StepPlan, |l, m| l.plan = Some(m));
-    feed!(keys.mpc_solution, msg::MpcSolution, |l, m| l.mpc = Some(m));
-    feed!(keys.sim_status, msg::SimStatus, |l, m| l.status = Some(m));
-    feed!(keys.sim_lidar, msg::LidarScan, |l, m| l.lidar = Some(m));
-    feed!(keys.joint_cmd, msg::JointCommand, |l, m| l.on_joint_command(&m));
+    park!(keys.sim_truth, |i, b| i.truth = Some((b, started.elapsed().as_secs_f64())));
+    park!(keys.estimator_state, |i, b| i.estimate = Some(b));
+    park!(keys.step_plan, |i, b| i.plan = Some(b));
+    park!(keys.mpc_solution, |i, b| i.mpc = Some(b));
+    park!(keys.sim_status, |i, b| i.status = Some(b));
+    park!(keys.sim_lidar, |i, b| i.lidar = Some(b));
+    park!(keys.joint_cmd, |i, b| i.joint_cmd = Some(b));
     let (live_alive, keys_alive) = (live.clone(), keys.clone());
     let alive = session
         .liveliness()
@@ -84,6 +79,8 @@ pub async fn subscribe(
 /// Builds a telemetry frame every 1 / `rate_hz` s into `frames` until `shutdown`.
 pub async fn telemetry_ticker(
     live: Arc<Mutex<Live>>,
+    inbox: Arc<Mutex<Inbox>>,
+    run: brace_core::config::RunConfig,
     rate_hz: f64,
     frames: watch::Sender<Arc<str>>,
     mut shutdown: watch::Receiver<bool>,
@@ -97,6 +94,9 @@ pub async fn telemetry_ticker(
             _ = shutdown.changed() => return,
         }
         let Ok(mut l) = live.lock() else { return };
+        if let Ok(mut i) = inbox.lock() {
+            l.absorb(&mut i, &run);
+        }
         // No new tick (no run, or the simulator paused): nothing new to send.
         if l.tick().is_none() || (l.tick() == last_tick && l.lidar.is_none()) {
             continue;
@@ -133,7 +133,7 @@ pub async fn refresh_loop(session: Session, keys: Keys, live: Arc<Mutex<Live>>, 
             _ = shutdown.changed() => return,
         }
         let (stale, need_viewer) = match live.lock() {
-            Ok(l) => (l.scene_stale, l.viewer_url.is_none() && l.alive.contains("viewer")),
+            Ok(l) => (l.scene_stale || l.scene.is_none(), l.viewer_url.is_none() && l.alive.contains("viewer")),
             Err(_) => return,
         };
         if stale

@@ -11,7 +11,7 @@ use brace_core::config::GatewayConfig;
 use brace_core::msg;
 use brace_gateway::api::{ResetTarget, TokenBucket};
 use brace_gateway::http::{AppState, BusReply, Outgoing, router};
-use brace_gateway::live::Live;
+use brace_gateway::live::{Inbox, Live};
 use http_body_util::BodyExt;
 use serde_json::{Value, json};
 use tokio::sync::{mpsc, watch};
@@ -56,6 +56,9 @@ fn fixture(cfg: GatewayConfig, token: Option<&str>) -> Fixture {
         cfg,
         token: token.map(str::to_string),
         live: Arc::new(Mutex::new(Live::default())),
+        inbox: Arc::new(Mutex::new(Inbox::default())),
+        run: brace_core::config::RunConfig::default(),
+        state_cache: Mutex::new(None),
         bus: bus_tx,
         started: Instant::now(),
         scenarios,
