@@ -35,12 +35,14 @@ pub fn token_from(cfg: &GatewayConfig) -> Option<String> {
     Some(t).filter(|t| !t.is_empty())
 }
 
-/// The address to bind; anything but loopback is refused without a token.
+/// The address to bind (BRACE_GATEWAY_BIND overrides `gateway.bind`); anything but loopback is
+/// refused without a token.
 pub fn bind_address(cfg: &GatewayConfig, port: u16, token: Option<&str>) -> Result<SocketAddr> {
-    let ip: IpAddr = if cfg.bind == "localhost" {
+    let bind = std::env::var("BRACE_GATEWAY_BIND").unwrap_or_else(|_| cfg.bind.clone());
+    let ip: IpAddr = if bind == "localhost" {
         IpAddr::from([127, 0, 0, 1])
     } else {
-        cfg.bind.parse().with_context(|| format!("gateway.bind = {:?} is not an IP address", cfg.bind))?
+        bind.parse().with_context(|| format!("gateway.bind = {bind:?} is not an IP address"))?
     };
     if !ip.is_loopback() && token.is_none() {
         anyhow::bail!(
