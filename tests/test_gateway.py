@@ -164,6 +164,10 @@ def test_websocket_telemetry_arrives_at_30_hz_or_more_with_lidar_points(tmp_path
         assert lidar_frames >= 30, f"LiDAR points in {lidar_frames} frames of {len(frames)} (20 Hz scans)"
         ticks = [f["tick"] for f in frames]
         assert ticks == sorted(ticks) and ticks[-1] > ticks[0]
+        # Perception's walls (the robot's own view) ride along: the corridor's two, near 0.5 m.
+        detected = last["detected_walls"]
+        assert sorted(w["side"] for w in detected) == ["left", "right"], detected
+        assert all(abs(w["distance_m"] - 0.5) < 0.02 for w in detected), detected
 
 
 def test_health_names_the_3d_views_bound_url_and_it_serves(tmp_path):

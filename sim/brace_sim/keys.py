@@ -23,6 +23,7 @@ class Keys:
     estimator_state: str
     step_plan: str
     mpc_solution: str
+    perception_walls: str
     joint_cmd: str
     cmd_push: str
     cmd_velocity: str
@@ -51,6 +52,7 @@ class Keys:
             estimator_state=full["estimator_state"],
             step_plan=full["step_plan"],
             mpc_solution=full["mpc_solution"],
+            perception_walls=full["perception_walls"],
             joint_cmd=full["joint_cmd"],
             cmd_push=full["cmd_push"],
             cmd_velocity=full["cmd_velocity"],

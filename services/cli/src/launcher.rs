@@ -18,14 +18,19 @@ use tokio::task::JoinHandle;
 use zenoh::Session;
 
 /// Every service the CLI can host; `brace service NAME` runs one of them alone.
-pub const SERVICES: &[&str] = &["estimator", "stepping", "mpc", "control"];
+pub const SERVICES: &[&str] = &["estimator", "stepping", "mpc", "perception", "control"];
 
 /// The services a stack runs for `controller`: stepping only under a controller that steps, mpc only
-/// under one that applies its wrenches (a loop should not pay for answers nobody reads).
+/// under one that applies its wrenches, perception only in real time for now (no controller reads
+/// its walls yet; a loop should not pay for answers nobody reads).
 pub fn services_for(controller: &str) -> Vec<&'static str> {
     let steps = brace_control::STEPPING_CONTROLLERS.contains(&controller);
     let mpc = brace_control::MPC_CONTROLLERS.contains(&controller);
-    SERVICES.iter().copied().filter(|s| (*s != "stepping" || steps) && (*s != "mpc" || mpc)).collect()
+    SERVICES
+        .iter()
+        .copied()
+        .filter(|s| (*s != "stepping" || steps) && (*s != "mpc" || mpc) && *s != "perception")
+        .collect()
 }
 
 /// Everything a real-time stack runs: the simulator and every service.
@@ -227,6 +232,7 @@ pub fn spawn_service(
             let enabled = brace_control::MPC_CONTROLLERS.contains(&scenario.controller.as_str());
             tokio::spawn(brace_mpc::node::run(session, keys, model, config.mpc.clone(), lockstep, enabled, shutdown))
         }
+        "perception" => tokio::spawn(brace_perception::node::run(session, keys, shutdown)),
         "control" => {
             let controller = scenario.controller.clone();
             tokio::spawn(brace_control::node::run(session, keys, model, config, controller, !realtime, shutdown))

@@ -2,6 +2,7 @@
 
 mod bench_gateway;
 mod bench_mpc;
+mod bench_perception;
 mod evaluate;
 mod kinematics_cmd;
 mod launcher;
@@ -74,7 +75,7 @@ enum Cmd {
     },
     /// Run one service as its own process, connected to the configured endpoint.
     Service {
-        /// One of: estimator, stepping, mpc, control, gateway.
+        /// One of: estimator, stepping, mpc, perception, control, gateway.
         name: String,
         #[arg(long, default_value = "stand")]
         controller: String,
@@ -128,6 +129,15 @@ struct RunArgs {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// Walls from the LiDAR against the scene's truth (lockstep, standing): the corridor, walls turned
+    /// and leaned by 10 degrees, and 10 % of the beams dropped.
+    Perception {
+        #[arg(long)]
+        json: bool,
+        /// Simulated seconds per case.
+        #[arg(long, default_value_t = 2.0)]
+        duration: f64,
+    },
     /// The gateway under load on a real-time stack: telemetry latency (simulator tick -> client),
     /// GET /api/v1/state latency at a fixed request rate, and the control loop's deadline misses and
     /// tick latency with and without that load, in one run.
@@ -308,6 +318,17 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 browser,
             })
             .await?;
+            if json {
+                println!("{out}");
+            } else {
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            }
+        }
+        Cmd::Bench { which: BenchCmd::Perception { json, duration } } => {
+            if !(duration > 0.0 && duration <= 60.0) {
+                anyhow::bail!("--duration must be in (0, 60] s");
+            }
+            let out = bench_perception::run(root.clone(), config, config_path, duration).await?;
             if json {
                 println!("{out}");
             } else {

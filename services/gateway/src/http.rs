@@ -178,9 +178,7 @@ async fn send(state: &AppState, outgoing: Outgoing) -> Result<BusReply, ApiError
 
 async fn push(State(state): State<Shared>, headers: HeaderMap, body: Body) -> Result<Response, ApiError> {
     let req: PushRequest = read_json(&state, &headers, body).await?;
-    let n = state.next_push_id.load(Ordering::Relaxed) + 1;
-    let id = format!("push-{n}");
-    let cmd = req.validate(&state.cfg, id.clone())?;
+    let mut cmd = req.validate(&state.cfg, String::new())?;
     let now_s = state.started.elapsed().as_secs_f64();
     if let Err(wait_s) = state.bucket.lock().map_err(|_| ApiError::new(503, "unavailable", "lock"))?.take(now_s) {
         return Err(ApiError::new(
@@ -193,7 +191,9 @@ async fn push(State(state): State<Shared>, headers: HeaderMap, body: Body) -> Re
         )
         .limit(json!({"burst": state.cfg.push_burst, "per_s": state.cfg.push_rate_per_s, "retry_after_s": wait_s})));
     }
-    state.next_push_id.store(n, Ordering::Relaxed);
+    // Ids count accepted pushes only (refused ones never reach the network).
+    let id = format!("push-{}", state.next_push_id.fetch_add(1, Ordering::Relaxed) + 1);
+    cmd.id = id.clone();
     match send(&state, Outgoing::Push(cmd.clone())).await? {
         BusReply::Pushed(r) if r.ok => {
             if let Ok(mut l) = state.live.lock() {
@@ -279,7 +279,8 @@ async fn health(State(state): State<Shared>) -> Response {
         "all_alive": state.expected_services.iter().all(|s| l.alive.contains(s)),
         "last_tick": l.tick(),
         "last_tick_age_s": l.last_truth_wall_s.map(|t| now_s - t),
-        "sim_state": l.state_json()["sim"]["state"],
+        "sim_state": status
+            .map(|s| format!("{:?}", msg::SimState::try_from(s.state).unwrap_or(msg::SimState::Unspecified)).to_lowercase()),
         "deadline_misses": status.map(|s| s.deadline_misses),
         "rejected_commands": status.map(|s| s.rejected_commands),
         "viser_url": l.viewer_url,

@@ -86,8 +86,8 @@ fn lower_this_threads_priority() {
 
 impl Gateway {
     /// Binds, subscribes and serves until `shutdown` turns true. HTTP, WebSocket and the telemetry
-    /// ticker run on a thread of their own (one-thread runtime) at a lower priority than the control
-    /// loop; the Zenoh callbacks only park payloads (see [`live::Inbox`]).
+    /// ticker run on a runtime of their own (one worker) at a lower priority than the control loop;
+    /// the Zenoh callbacks only park payloads (see [`live::Inbox`]).
     pub async fn start(session: &Session, keys: &Keys, opts: Options, shutdown: watch::Receiver<bool>) -> Result<Self> {
         let cfg = opts.config.gateway.clone();
         cfg.validate().map_err(anyhow::Error::msg)?;
@@ -110,7 +110,14 @@ impl Gateway {
         let (session, keys, url_out) = (session.clone(), keys.clone(), url.clone());
         let thread = std::thread::Builder::new().name("brace-gateway".into()).spawn(move || -> Result<()> {
             lower_this_threads_priority();
-            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+            // Zenoh needs a multi-thread runtime (it panics on a current-thread one); one worker,
+            // at the same lowered priority.
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(1)
+                .thread_name("brace-gateway-worker")
+                .on_thread_start(lower_this_threads_priority)
+                .enable_all()
+                .build()?;
             rt.block_on(async move {
                 let _keep = (guards, token_guard);
                 let listener = tokio::net::TcpListener::from_std(listener)?;

@@ -34,6 +34,7 @@ pub struct Inbox {
     pub status: Option<Vec<u8>>,
     pub lidar: Option<Vec<u8>>,
     pub joint_cmd: Option<Vec<u8>>,
+    pub walls: Option<Vec<u8>>,
 }
 
 #[derive(Debug, Default)]
@@ -44,6 +45,8 @@ pub struct Live {
     pub mpc: Option<MpcSolution>,
     pub status: Option<SimStatus>,
     pub lidar: Option<LidarScan>,
+    /// The newest walls from perception (the robot's own view).
+    pub detected: Option<msg::WallList>,
     /// The controller named in the newest joint command (the one in force).
     pub controller: Option<String>,
     pub scene: Option<Scenario>,
@@ -122,6 +125,26 @@ fn take<M: prost::Message + Default>(slot: &mut Option<Vec<u8>>) -> Option<M> {
     slot.take().and_then(|b| M::decode(b.as_slice()).ok())
 }
 
+fn detected_json(list: &Option<msg::WallList>) -> Value {
+    let walls = list.as_ref().map(|l| l.walls.as_slice()).unwrap_or(&[]);
+    Value::Array(
+        walls
+            .iter()
+            .map(|w| {
+                let side = if w.side == msg::WallSide::Left as i32 { "left" } else { "right" };
+                let (a, b) = (w.start_world_m.unwrap_or_default(), w.end_world_m.unwrap_or_default());
+                json!({
+                    "side": side, "distance_m": round(w.distance_m, 4), "length_m": round(w.length_m, 3),
+                    "normal_angle_world_rad": round(w.normal_angle_world_rad, 5),
+                    "offset_std_m": round(w.var_offset_m2.sqrt(), 5), "angle_std_rad": round(w.var_angle_rad2.sqrt(), 6),
+                    "points": w.points,
+                    "segment_world_xy_m": [[round(a.x, 3), round(a.y, 3)], [round(b.x, 3), round(b.y, 3)]],
+                })
+            })
+            .collect(),
+    )
+}
+
 impl Live {
     /// Decodes what arrived since the last call (the newest of each key; older ones were replaced).
     /// The fall check runs on the truths it sees: a fall is a lasting state, so sampling finds it.
@@ -150,6 +173,9 @@ impl Live {
         if let Some(m) = take::<JointCommand>(&mut inbox.joint_cmd) {
             self.on_joint_command(&m);
         }
+        if let Some(m) = take(&mut inbox.walls) {
+            self.detected = Some(m);
+        }
     }
 
     pub fn on_truth(&mut self, t: GroundTruth, run: &RunConfig) {
@@ -161,6 +187,7 @@ impl Live {
             self.scene_stale = true;
             self.lidar = None;
             self.lidar_sent_tick = None;
+            self.detected = None;
         }
         self.last_truth_tick = Some(h.tick);
         let com_z = t.com_position_world_m.map(|p| p.z).unwrap_or(0.0);
@@ -333,7 +360,7 @@ impl Live {
                 "forces_n": self.forces(),
             },
             "walls": walls_json(&self.scene),
-            "detected_walls": [],
+            "detected_walls": detected_json(&self.detected),
             "plan": plan,
             "mpc": self.mpc_json(),
             "sim": self.sim_json(),
@@ -377,7 +404,7 @@ impl Live {
             "forces": self.forces(),
             "mpc": self.mpc_json(),
             "walls": walls_json(&self.scene),
-            "detected_walls": [],
+            "detected_walls": detected_json(&self.detected),
             "hand_target_world_m": null,
         });
         if let Some(scan) = &self.lidar {

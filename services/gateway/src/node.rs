@@ -49,6 +49,7 @@ pub async fn subscribe(
     park!(keys.sim_status, |i, b| i.status = Some(b));
     park!(keys.sim_lidar, |i, b| i.lidar = Some(b));
     park!(keys.joint_cmd, |i, b| i.joint_cmd = Some(b));
+    park!(keys.perception_walls, |i, b| i.walls = Some(b));
     let (live_alive, keys_alive) = (live.clone(), keys.clone());
     let alive = session
         .liveliness()
@@ -98,7 +99,7 @@ pub async fn telemetry_ticker(
             l.absorb(&mut i, &run);
         }
         // No new tick (no run, or the simulator paused): nothing new to send.
-        if l.tick().is_none() || (l.tick() == last_tick && l.lidar.is_none()) {
+        if l.tick().is_none() || l.tick() == last_tick {
             continue;
         }
         last_tick = l.tick();
