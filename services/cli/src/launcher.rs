@@ -43,6 +43,18 @@ pub fn stack_members(controller: &str) -> Vec<&'static str> {
     std::iter::once("sim").chain(services_for(controller)).collect()
 }
 
+/// Makes a child process get SIGTERM when this process dies, however it dies (kill_on_drop covers
+/// only orderly exits): a killed `brace up` must not leave a simulator running.
+fn die_with_parent(cmd: &mut Command) {
+    #[cfg(target_os = "linux")]
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+}
+
 /// The Python interpreter of the project's environment (BRACE_PYTHON overrides).
 pub fn python(root: &Path) -> PathBuf {
     std::env::var_os("BRACE_PYTHON").map(PathBuf::from).unwrap_or_else(|| root.join(".venv/bin/python"))
@@ -77,6 +89,7 @@ impl SimProcess {
         if quiet {
             cmd.env("BRACE_SIM_LOG", "WARNING");
         }
+        die_with_parent(&mut cmd);
         let child = cmd.spawn().with_context(|| format!("cannot start the simulator with {}", py.display()))?;
         Ok(SimProcess { child })
     }
@@ -93,8 +106,9 @@ impl SimProcess {
 /// The 3D view (`python -m brace_sim.viewer`), a display-only companion of the simulator.
 pub fn spawn_viewer(root: &Path, robot_id: &str, endpoint: &str, port: u16) -> Result<Child> {
     let py = python(root);
-    Command::new(&py)
-        .args(["-m", "brace_sim.viewer", "--robot-id", robot_id, "--endpoint", endpoint, "--port"])
+    let mut cmd = Command::new(&py);
+    die_with_parent(&mut cmd);
+    cmd.args(["-m", "brace_sim.viewer", "--robot-id", robot_id, "--endpoint", endpoint, "--port"])
         .arg(port.to_string())
         .arg("--log-level")
         .arg("WARNING")
