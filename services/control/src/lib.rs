@@ -11,6 +11,7 @@
 pub mod hlip;
 pub mod ik;
 pub mod node;
+pub mod recovery;
 
 use std::sync::Arc;
 

@@ -1,0 +1,310 @@
+//! The recovery mode's state machine (the paper's section III-G), pure: per tick, the MPC's predicted
+//! deviations, the walls perception found, the hands' contact sensors and positions in; the mode, the
+//! hand's target and contact, and the step period out.
+//!
+//! walking --push detected and a wall in reach on the fall side--> reaching
+//! reaching --hand contact--> bracing          reaching --no contact in reach_timeout_s--> releasing
+//! bracing --state back near the reference for settle_s, after min_hold_s (or max_hold_s)--> releasing
+//! releasing --release_s--> walking
+//!
+//! A push is detected when the predicted CoM velocity deviates from the reference by more than
+//! `velocity_deviation_m_s` or the angular velocity by more than `angular_deviation_rad_s` (the
+//! MPC publishes both). The fall side is the side the CoM moves toward (heading frame y velocity).
+
+use brace_core::msg::{WallEstimate, WallSide};
+use nalgebra::{Vector2, Vector3};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecoveryParams {
+    pub velocity_deviation_m_s: f64,
+    pub angular_deviation_rad_s: f64,
+    /// A wall is in reach when the shoulder's horizontal distance to it is at most this, m.
+    pub reach_m: f64,
+    /// The hand aims this far beyond the wall's face (a firm contact), m.
+    pub press_m: f64,
+    /// The hand's target lies this far ahead of the shoulder along the wall, m.
+    pub target_ahead_m: f64,
+    pub contact_force_n: f64,
+    pub reach_timeout_s: f64,
+    pub min_hold_s: f64,
+    pub max_hold_s: f64,
+    /// Back near the reference: deviations under these for settle_s.
+    pub settle_velocity_m_s: f64,
+    pub settle_angular_rad_s: f64,
+    pub settle_s: f64,
+    pub release_s: f64,
+}
+
+impl Default for RecoveryParams {
+    fn default() -> Self {
+        RecoveryParams {
+            velocity_deviation_m_s: 0.4,
+            angular_deviation_rad_s: 0.2,
+            reach_m: 0.65,
+            press_m: 0.03,
+            target_ahead_m: 0.05,
+            contact_force_n: 5.0,
+            reach_timeout_s: 0.8,
+            min_hold_s: 0.5,
+            max_hold_s: 3.0,
+            settle_velocity_m_s: 0.15,
+            settle_angular_rad_s: 0.1,
+            settle_s: 0.3,
+            release_s: 0.4,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Mode {
+    Walking,
+    Reaching { since_s: f64 },
+    Bracing { since_s: f64, settled_since_s: Option<f64> },
+    Releasing { since_s: f64 },
+}
+
+impl Mode {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Mode::Walking => "walking",
+            Mode::Reaching { .. } => "reaching",
+            Mode::Bracing { .. } => "bracing",
+            Mode::Releasing { .. } => "releasing",
+        }
+    }
+}
+
+/// 0 left, 1 right (the hand slots of the MPC and the arms of the model).
+pub type Side = usize;
+
+/// What the robot knows this tick.
+pub struct Inputs<'a> {
+    pub t_s: f64,
+    pub velocity_deviation_m_s: f64,
+    pub angular_deviation_rad_s: f64,
+    /// CoM velocity in the heading frame (x ahead, y left), m/s.
+    pub com_velocity_heading_m_s: Vector2<f64>,
+    pub heading_rad: f64,
+    pub walls: &'a [WallEstimate],
+    /// Shoulders and hands, world frame.
+    pub shoulders_world_m: [Vector3<f64>; 2],
+    pub hands_world_m: [Vector3<f64>; 2],
+    pub hand_forces_n: [f64; 2],
+}
+
+/// The wall a hand braces on: a point on its face and its normal toward the robot (world).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Brace {
+    pub side: Side,
+    pub target_world_m: Vector3<f64>,
+    pub wall_point_world_m: Vector3<f64>,
+    pub normal_world: Vector3<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Output {
+    pub mode: Mode,
+    pub brace: Option<Brace>,
+    /// The hand touches its wall (the MPC takes its force from now on).
+    pub in_contact: bool,
+    pub fast_steps: bool,
+}
+
+pub struct Recovery {
+    pub params: RecoveryParams,
+    mode: Mode,
+    brace: Option<Brace>,
+    /// Completed recoveries (bracing reached), this run.
+    pub recoveries: u64,
+}
+
+fn wall_normal_world(w: &WallEstimate, heading_rad: f64) -> Option<Vector3<f64>> {
+    let n = w.normal_toward_robot_heading?;
+    let (s, c) = heading_rad.sin_cos();
+    Some(Vector3::new(c * n.x - s * n.y, s * n.x + c * n.y, 0.0))
+}
+
+impl Recovery {
+    pub fn new(params: RecoveryParams) -> Self {
+        Recovery { params, mode: Mode::Walking, brace: None, recoveries: 0 }
+    }
+
+    pub fn reset(&mut self) {
+        self.mode = Mode::Walking;
+        self.brace = None;
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    /// The hand's target on the nearest wall of `side` in reach, if any.
+    fn plan_brace(&self, side: Side, inp: &Inputs) -> Option<Brace> {
+        let want = if side == 0 { WallSide::Left } else { WallSide::Right } as i32;
+        let shoulder = inp.shoulders_world_m[side];
+        inp.walls
+            .iter()
+            .filter(|w| w.side == want)
+            .filter_map(|w| {
+                let n = wall_normal_world(w, inp.heading_rad)?;
+                // The wall's face through its start point; the shoulder's distance to it.
+                let a = w.start_world_m?.to_vector();
+                let d = (shoulder - a).dot(&n);
+                (d > 0.0 && d <= self.params.reach_m).then_some((d, a, n))
+            })
+            .min_by(|x, y| x.0.total_cmp(&y.0))
+            .map(|(d, _a, n)| {
+                let ahead = Vector3::new(inp.heading_rad.cos(), inp.heading_rad.sin(), 0.0);
+                let on_wall = shoulder - n * d + ahead * self.params.target_ahead_m;
+                Brace {
+                    side,
+                    target_world_m: on_wall - n * self.params.press_m,
+                    wall_point_world_m: on_wall,
+                    normal_world: n,
+                }
+            })
+    }
+
+    pub fn step(&mut self, inp: &Inputs) -> Output {
+        let p = &self.params;
+        let t = inp.t_s;
+        self.mode = match self.mode {
+            Mode::Walking => {
+                let pushed = inp.velocity_deviation_m_s > p.velocity_deviation_m_s
+                    || inp.angular_deviation_rad_s > p.angular_deviation_rad_s;
+                // The fall side: where the CoM is heading sideways.
+                let side = if inp.com_velocity_heading_m_s.y >= 0.0 { 0 } else { 1 };
+                match pushed.then(|| self.plan_brace(side, inp)).flatten() {
+                    Some(b) => {
+                        self.brace = Some(b);
+                        Mode::Reaching { since_s: t }
+                    }
+                    None => Mode::Walking,
+                }
+            }
+            Mode::Reaching { since_s } => {
+                let side = self.brace.map(|b| b.side).unwrap_or(0);
+                if inp.hand_forces_n[side] > p.contact_force_n {
+                    self.recoveries += 1;
+                    // The contact is where the hand is now, on the wall's face.
+                    if let Some(b) = self.brace.as_mut() {
+                        let hand = inp.hands_world_m[side];
+                        b.wall_point_world_m =
+                            hand - b.normal_world * (hand - b.wall_point_world_m).dot(&b.normal_world);
+                    }
+                    Mode::Bracing { since_s: t, settled_since_s: None }
+                } else if t - since_s > p.reach_timeout_s {
+                    Mode::Releasing { since_s: t }
+                } else {
+                    Mode::Reaching { since_s }
+                }
+            }
+            Mode::Bracing { since_s, settled_since_s } => {
+                let settled = inp.velocity_deviation_m_s < p.settle_velocity_m_s
+                    && inp.angular_deviation_rad_s < p.settle_angular_rad_s;
+                let settled_since_s = if settled { settled_since_s.or(Some(t)) } else { None };
+                let held = t - since_s;
+                let calm = settled_since_s.is_some_and(|s0| t - s0 >= p.settle_s);
+                if (held >= p.min_hold_s && calm) || held >= p.max_hold_s {
+                    Mode::Releasing { since_s: t }
+                } else {
+                    Mode::Bracing { since_s, settled_since_s }
+                }
+            }
+            Mode::Releasing { since_s } => {
+                if t - since_s >= p.release_s {
+                    self.brace = None;
+                    Mode::Walking
+                } else {
+                    Mode::Releasing { since_s }
+                }
+            }
+        };
+        let in_contact = matches!(self.mode, Mode::Bracing { .. });
+        Output {
+            mode: self.mode,
+            brace: self.brace.filter(|_| matches!(self.mode, Mode::Reaching { .. } | Mode::Bracing { .. })),
+            in_contact,
+            fast_steps: !matches!(self.mode, Mode::Walking),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use brace_core::msg::Vec3;
+
+    fn left_wall(distance: f64) -> WallEstimate {
+        WallEstimate {
+            side: WallSide::Left as i32,
+            distance_m: distance,
+            normal_toward_robot_heading: Some(Vec3 { x: 0.0, y: -1.0, z: 0.0 }),
+            start_world_m: Some(Vec3 { x: -1.0, y: distance, z: 0.86 }),
+            end_world_m: Some(Vec3 { x: 3.0, y: distance, z: 0.86 }),
+            ..Default::default()
+        }
+    }
+
+    fn inputs<'a>(t: f64, dev: f64, vy: f64, walls: &'a [WallEstimate], force_left: f64) -> Inputs<'a> {
+        Inputs {
+            t_s: t,
+            velocity_deviation_m_s: dev,
+            angular_deviation_rad_s: 0.0,
+            com_velocity_heading_m_s: Vector2::new(0.3, vy),
+            heading_rad: 0.0,
+            walls,
+            shoulders_world_m: [Vector3::new(0.0, 0.12, 1.1), Vector3::new(0.0, -0.12, 1.1)],
+            hands_world_m: [Vector3::new(0.0, 0.45, 0.9), Vector3::new(0.0, -0.2, 0.8)],
+            hand_forces_n: [force_left, 0.0],
+        }
+    }
+
+    #[test]
+    fn a_push_toward_a_wall_in_reach_goes_through_every_mode_and_back() {
+        let walls = [left_wall(0.5)];
+        let mut r = Recovery::new(RecoveryParams::default());
+        assert_eq!(r.step(&inputs(0.0, 0.1, 0.2, &walls, 0.0)).mode, Mode::Walking, "no push");
+        let o = r.step(&inputs(1.0, 0.6, 0.5, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Reaching { .. }) && o.fast_steps && !o.in_contact);
+        let b = o.brace.unwrap();
+        assert_eq!(b.side, 0);
+        assert!((b.wall_point_world_m.y - 0.5).abs() < 1e-9 && (b.target_world_m.y - 0.53).abs() < 1e-9, "{b:?}");
+        assert!((b.normal_world - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-9);
+        let o = r.step(&inputs(1.2, 0.6, 0.3, &walls, 12.0));
+        assert!(matches!(o.mode, Mode::Bracing { .. }) && o.in_contact && r.recoveries == 1);
+        // Calm at once, but held at least min_hold_s.
+        assert!(matches!(r.step(&inputs(1.3, 0.05, 0.0, &walls, 12.0)).mode, Mode::Bracing { .. }));
+        assert!(matches!(r.step(&inputs(1.65, 0.05, 0.0, &walls, 12.0)).mode, Mode::Bracing { .. }));
+        let o = r.step(&inputs(1.75, 0.05, 0.0, &walls, 12.0));
+        assert!(matches!(o.mode, Mode::Releasing { .. }) && o.brace.is_none() && o.fast_steps, "{o:?}");
+        assert!(matches!(r.step(&inputs(2.0, 0.05, 0.0, &walls, 0.0)).mode, Mode::Releasing { .. }));
+        let o = r.step(&inputs(2.2, 0.05, 0.0, &walls, 0.0));
+        assert_eq!((o.mode, o.fast_steps), (Mode::Walking, false));
+    }
+
+    #[test]
+    fn no_wall_in_reach_or_on_the_fall_side_means_no_reach() {
+        let mut r = Recovery::new(RecoveryParams::default());
+        assert_eq!(r.step(&inputs(0.0, 0.9, 0.5, &[], 0.0)).mode, Mode::Walking, "no wall");
+        let far = [left_wall(0.9)];
+        assert_eq!(r.step(&inputs(0.0, 0.9, 0.5, &far, 0.0)).mode, Mode::Walking, "out of reach");
+        let near = [left_wall(0.5)];
+        assert_eq!(r.step(&inputs(0.0, 0.9, -0.5, &near, 0.0)).mode, Mode::Walking, "falling away from it");
+        assert_eq!(r.step(&inputs(0.0, 0.3, 0.5, &near, 0.0)).mode, Mode::Walking, "below the threshold");
+    }
+
+    #[test]
+    fn a_reach_without_contact_gives_up_and_bracing_ends_by_max_hold() {
+        let walls = [left_wall(0.5)];
+        let mut r = Recovery::new(RecoveryParams::default());
+        r.step(&inputs(0.0, 0.6, 0.5, &walls, 0.0));
+        assert!(matches!(r.step(&inputs(0.81, 0.6, 0.5, &walls, 0.0)).mode, Mode::Releasing { .. }));
+        assert_eq!(r.recoveries, 0);
+        let mut r = Recovery::new(RecoveryParams::default());
+        r.step(&inputs(0.0, 0.6, 0.5, &walls, 0.0));
+        r.step(&inputs(0.1, 0.6, 0.5, &walls, 10.0));
+        assert!(matches!(r.step(&inputs(2.9, 0.6, 0.5, &walls, 10.0)).mode, Mode::Bracing { .. }), "still pushed");
+        assert!(matches!(r.step(&inputs(3.2, 0.6, 0.5, &walls, 10.0)).mode, Mode::Releasing { .. }), "max hold");
+    }
+}
