@@ -25,6 +25,7 @@ class Keys:
     mpc_solution: str
     perception_walls: str
     joint_cmd: str
+    control_recovery: str
     cmd_push: str
     cmd_velocity: str
     cmd_gait: str
@@ -54,6 +55,7 @@ class Keys:
             mpc_solution=full["mpc_solution"],
             perception_walls=full["perception_walls"],
             joint_cmd=full["joint_cmd"],
+            control_recovery=full["control_recovery"],
             cmd_push=full["cmd_push"],
             cmd_velocity=full["cmd_velocity"],
             cmd_gait=full["cmd_gait"],

@@ -154,7 +154,7 @@ async fn run_case(
     );
     let sim = SimProcess::spawn(root, Some(cfg_file), &keys.robot_id, &config.zenoh.endpoint, true)?;
     let result: Result<(Vec<WallList>, Vec<GroundTruth>)> = async {
-        let mut members = launcher::stack_members("stand");
+        let mut members = launcher::stack_members("stand", false);
         members.push("perception");
         wait_alive(&session, &keys, &members, Duration::from_secs(60)).await?;
         let req = msg::ResetRequest { scenario: Some(scenario.clone()), mode: msg::TimingMode::Lockstep as i32 };

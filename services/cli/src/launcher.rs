@@ -21,15 +21,16 @@ use zenoh::Session;
 pub const SERVICES: &[&str] = &["estimator", "stepping", "mpc", "perception", "control"];
 
 /// The services a stack runs for `controller`: stepping only under a controller that steps, mpc only
-/// under one that applies its wrenches, perception only in real time for now (no controller reads
-/// its walls yet; a loop should not pay for answers nobody reads).
-pub fn services_for(controller: &str) -> Vec<&'static str> {
+/// under one that applies its wrenches, perception only under that one with the recovery mode on
+/// (`braces`: control.recovery.enabled), as only it reads the walls: a loop should not pay for
+/// answers nobody reads.
+pub fn services_for(controller: &str, braces: bool) -> Vec<&'static str> {
     let steps = brace_control::STEPPING_CONTROLLERS.contains(&controller);
     let mpc = brace_control::MPC_CONTROLLERS.contains(&controller);
     SERVICES
         .iter()
         .copied()
-        .filter(|s| (*s != "stepping" || steps) && (*s != "mpc" || mpc) && *s != "perception")
+        .filter(|s| (*s != "stepping" || steps) && (*s != "mpc" || mpc) && (*s != "perception" || (mpc && braces)))
         .collect()
 }
 
@@ -39,8 +40,8 @@ pub fn stack_members_all() -> Vec<&'static str> {
 }
 
 /// Everything a stack runs for `controller`: the simulator and its services (liveliness token names).
-pub fn stack_members(controller: &str) -> Vec<&'static str> {
-    std::iter::once("sim").chain(services_for(controller)).collect()
+pub fn stack_members(controller: &str, braces: bool) -> Vec<&'static str> {
+    std::iter::once("sim").chain(services_for(controller, braces)).collect()
 }
 
 /// Makes a child process get SIGTERM when this process dies, however it dies (kill_on_drop covers
@@ -177,7 +178,8 @@ impl Services {
         let (tx, rx) = watch::channel(false);
         let mut tasks = Vec::new();
         // A real-time stack runs every service: the controller can be switched at run time.
-        let names = if realtime { SERVICES.to_vec() } else { services_for(&scenario.controller) };
+        let braces = config.control.recovery.enabled;
+        let names = if realtime { SERVICES.to_vec() } else { services_for(&scenario.controller, braces) };
         for name in names {
             let handle = spawn_service(
                 name,

@@ -50,6 +50,14 @@ pub struct RunSummary {
     pub mpc_failed_solves: Option<u64>,
     pub mpc_solve_p50_us: Option<f64>,
     pub mpc_solve_p99_us: Option<f64>,
+    /// Largest deviation of the MPC's predicted CoM velocity and angular velocity from the reference
+    /// after the first second (push detection compares them with its thresholds).
+    pub mpc_max_velocity_deviation_m_s: Option<f64>,
+    pub mpc_max_angular_velocity_deviation_rad_s: Option<f64>,
+    /// Recovery mode (srb-mpc-hlip): recoveries that reached a brace, and the largest hand contact
+    /// force the robot's own sensors measured, N.
+    pub recoveries: u64,
+    pub max_hand_force_n: f64,
     pub rtt_p50_us: f64,
     pub rtt_p99_us: f64,
     pub rtt_max_us: f64,
@@ -153,6 +161,16 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         ),
         false => None,
     };
+    let recovery_sub = match brace_control::MPC_CONTROLLERS.contains(&scenario.controller.as_str()) {
+        true => Some(
+            session
+                .declare_subscriber(keys.control_recovery.clone())
+                .with(zenoh::handlers::FifoChannel::new(1 << 16))
+                .await
+                .map_err(|e| anyhow::anyhow!("subscribe recovery: {e}"))?,
+        ),
+        false => None,
+    };
     let mut services = Services::start(&session, &keys, model, &config, &scenario, false);
     let sim = SimProcess::spawn(&root, config_path.as_deref(), &robot_id, &config.zenoh.endpoint, quiet_sim)?;
     let mut csv = match &truth_csv {
@@ -165,6 +183,7 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         estimate: &estimate_sub,
         plan: plan_sub.as_ref(),
         mpc: mpc_sub.as_ref(),
+        recovery: recovery_sub.as_ref(),
     };
     let outputs = Outputs { csv: csv.as_mut(), recorder: recorder.as_mut() };
     let result = drive(&session, &keys, &config, scenario, feeds, &mut services, outputs).await;
@@ -207,6 +226,8 @@ struct Feeds<'a> {
     plan: Option<&'a SampleSubscriber>,
     /// Only under an MPC controller.
     mpc: Option<&'a SampleSubscriber>,
+    /// Only under an MPC controller (the one that braces).
+    recovery: Option<&'a SampleSubscriber>,
 }
 
 async fn drive(
@@ -219,9 +240,14 @@ async fn drive(
     outputs: Outputs<'_>,
 ) -> Result<RunSummary> {
     let Outputs { mut csv, mut recorder } = outputs;
-    wait_alive(session, keys, &launcher::stack_members(&scenario.controller), Duration::from_secs(60))
-        .await
-        .context("starting the stack")?;
+    wait_alive(
+        session,
+        keys,
+        &launcher::stack_members(&scenario.controller, config.control.recovery.enabled),
+        Duration::from_secs(60),
+    )
+    .await
+    .context("starting the stack")?;
     if let Some(name) = services.failed() {
         anyhow::bail!("service {name} ended during start-up");
     }
@@ -236,11 +262,14 @@ async fn drive(
     let mut stop_sent = false;
     let mut estimate_errors = EstimateErrors::default();
     let (mut mpc_last_tick, mut mpc_counts, mut mpc_times) = (None::<u64>, None::<(u64, u64)>, Vec::new());
+    let (mut dev_v, mut dev_w, mut max_hand_force_n, mut recoveries) = (None::<f64>, None::<f64>, 0.0f64, 0u64);
     loop {
         tokio::select! {
             s = feeds.estimate.recv_async() => {
                 let est: BaseState = decode(&s.map_err(|e| anyhow::anyhow!("estimate: {e}"))?)?;
                 let tick = est.header.map(|h| h.tick).unwrap_or(0);
+                let c = est.contacts.unwrap_or_default();
+                max_hand_force_n = max_hand_force_n.max(c.left_hand_normal_force_n).max(c.right_hand_normal_force_n);
                 let v = est.com_velocity_world_m_s.unwrap_or_default();
                 let rpy = est.rpy_rad.unwrap_or_default();
                 estimate_errors.estimate(tick, [v.x, v.y, v.z, rpy.x, rpy.y]);
@@ -259,8 +288,16 @@ async fn drive(
                     mpc_counts = Some((m.solves, m.failed_solves));
                     if m.ok {
                         mpc_times.push(m.solve_us);
+                        if m.header.map(|h| h.sim_time_s).unwrap_or(0.0) >= 1.0 {
+                            dev_v = Some(dev_v.unwrap_or(0.0).max(m.max_velocity_deviation_m_s));
+                            dev_w = Some(dev_w.unwrap_or(0.0).max(m.max_angular_velocity_deviation_rad_s));
+                        }
                     }
                 }
+            }
+            s = async { feeds.recovery.expect("guarded").recv_async().await }, if feeds.recovery.is_some() => {
+                let r: msg::RecoveryState = decode(&s.map_err(|e| anyhow::anyhow!("recovery: {e}"))?)?;
+                recoveries = recoveries.max(r.recoveries);
             }
             s = async { feeds.plan.expect("guarded").recv_async().await }, if feeds.plan.is_some() => {
                 let plan: msg::StepPlan = decode(&s.map_err(|e| anyhow::anyhow!("step plan: {e}"))?)?;
@@ -347,6 +384,10 @@ async fn drive(
         mpc_failed_solves: mpc_counts.map(|c| c.1),
         mpc_solve_p50_us: percentile(&mut mpc_times, 0.5),
         mpc_solve_p99_us: percentile(&mut mpc_times, 0.99),
+        mpc_max_velocity_deviation_m_s: dev_v,
+        mpc_max_angular_velocity_deviation_rad_s: dev_w,
+        recoveries,
+        max_hand_force_n,
         rtt_p50_us: rtt.p50_us,
         rtt_p99_us: rtt.p99_us,
         rtt_max_us: rtt.max_us,

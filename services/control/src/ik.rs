@@ -97,3 +97,60 @@ mod tests {
         assert!((a - Vector3::x()).norm() < 1e-4, "foot stays flat and straight: {a:?}");
     }
 }
+
+/// Joint indices of one arm (shoulder pitch first) and its hand and shoulder sites.
+#[derive(Debug, Clone)]
+pub struct Arm {
+    pub joints: Vec<usize>,
+    pub hand_site: usize,
+    pub shoulder_site: usize,
+}
+
+impl Arm {
+    pub fn new(model: &RobotModel, hand: &str, shoulder: &str) -> anyhow::Result<Self> {
+        let hand_site = model.site_index(hand)?;
+        let shoulder_site = model.site_index(shoulder)?;
+        let body = model.sites[hand_site].body;
+        let joints: Vec<usize> =
+            (0..model.joints.len()).filter(|&j| model.is_ancestor_or_self(model.joints[j].body, body)).collect();
+        if joints.len() != 4 {
+            anyhow::bail!("arm of {hand} has {} joints, the IK expects 4", joints.len());
+        }
+        Ok(Arm { joints, hand_site, shoulder_site })
+    }
+}
+
+/// Moves the arm's joints in `qpos` so that the hand site approaches `target_world_m` (position only,
+/// damped least squares on the 4 arm joints; the redundancy is damped away). Returns the error, m.
+pub fn solve_arm(
+    model: &RobotModel,
+    qpos: &mut [f64],
+    arm: &Arm,
+    target_world_m: &Vector3<f64>,
+    iterations: usize,
+) -> f64 {
+    const DAMPING: f64 = 1e-2;
+    let mut error = f64::INFINITY;
+    for _ in 0..iterations {
+        let kin = Kinematics::new(model, qpos);
+        let e = target_world_m - kin.site_pos_world_m(model, arm.hand_site);
+        error = e.norm();
+        let jac = kin.site_jacobian(model, arm.hand_site);
+        let mut j = SMatrix::<f64, 3, 4>::zeros();
+        for (c, &ji) in arm.joints.iter().enumerate() {
+            let dof = model.joints[ji].dof_index;
+            for r in 0..3 {
+                j[(r, c)] = jac.jacp[(r, dof)];
+            }
+        }
+        let jt = j.transpose();
+        let Some(inv) = (jt * j + SMatrix::<f64, 4, 4>::identity() * DAMPING * DAMPING).try_inverse() else { break };
+        let dq: SVector<f64, 4> = inv * jt * e;
+        for (c, &ji) in arm.joints.iter().enumerate() {
+            let joint = &model.joints[ji];
+            let [lo, hi] = joint.range_rad;
+            qpos[joint.qpos_index] = (qpos[joint.qpos_index] + dq[c]).clamp(lo, hi);
+        }
+    }
+    error
+}

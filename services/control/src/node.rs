@@ -28,6 +28,11 @@ use zenoh::{Session, Wait};
 
 use crate::StandController;
 use crate::hlip::{HlipController, HlipParams};
+use crate::ik::{Arm, solve_arm};
+use crate::recovery::{Inputs, Mode, Recovery, RecoveryParams};
+use brace_core::Kinematics;
+use nalgebra::{Vector2, Vector3};
+use std::collections::VecDeque;
 
 /// The controller in force; every one is built at start so a switch (cmd/controller) is instant.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -95,29 +100,181 @@ struct TickState {
     out: JointCommand,
     replay: TickReplay,
     rejected: u64,
+    bracing: Bracing,
+}
+
+/// Lockstep: control at tick k braces with the walls of the newest scan at or before k − this, and
+/// waits for them (perception answers a scan after its tick's estimate): deterministic walls.
+const WALLS_LAG_TICKS: u64 = 10;
+
+/// The recovery mode's part of the control service (under srb-mpc-hlip).
+struct Bracing {
+    model: Arc<RobotModel>,
+    recovery: Recovery,
+    arms: [Arm; 2],
+    walls: VecDeque<msg::WallList>,
+    /// Ticks between LiDAR scans (scans fall on multiples of it).
+    scan_period_ticks: u64,
+    qpos: Vec<f64>,
+    fast_steps_sent: bool,
+    /// control.recovery.enabled: off, the arms stay at the nominal pose and no walls are waited for.
+    enabled: bool,
+}
+
+/// What one tick publishes: the recovery state and a gait change first (the MPC and the stepping
+/// read them for the next tick), then the joint command.
+struct Answer {
+    joint: Vec<u8>,
+    recovery: Option<Vec<u8>>,
+    gait: Option<Vec<u8>>,
+}
+
+impl Bracing {
+    fn walls_for(&self, tick: u64, lockstep: bool) -> Option<Option<&msg::WallList>> {
+        if !self.enabled {
+            return Some(None);
+        }
+        if !lockstep {
+            return Some(self.walls.back());
+        }
+        if tick < WALLS_LAG_TICKS {
+            return Some(None);
+        }
+        let want = (tick - WALLS_LAG_TICKS) / self.scan_period_ticks * self.scan_period_ticks;
+        // None: wait for that scan's walls.
+        self.walls.iter().find(|w| tick_of(w.header) == want).map(Some)
+    }
+
+    fn offer_walls(&mut self, list: msg::WallList) {
+        if self.walls.back().is_some_and(|w| tick_of(w.header) > tick_of(list.header)) {
+            self.walls.clear(); // a new run
+        }
+        self.walls.push_back(list);
+        while self.walls.len() > 8 {
+            self.walls.pop_front();
+        }
+    }
+
+    /// Runs the recovery for this tick and adds the arm's command to `out`.
+    fn apply(
+        &mut self,
+        state: &BaseState,
+        plan: &StepPlan,
+        mpc: Option<&msg::MpcSolution>,
+        walls: Option<&msg::WallList>,
+        out: &mut JointCommand,
+    ) -> (Vec<u8>, Option<Vec<u8>>) {
+        let model = self.model.clone();
+        let model = &*model;
+        let h = state.header.unwrap_or_default();
+        if h.tick == 0 {
+            self.recovery.reset();
+        }
+        // The measured configuration (the estimator's base pose and the joints).
+        let (Some(q), Some(b), Some(j)) = (state.orientation_world_wxyz, state.base_position_world_m, &state.joints)
+        else {
+            return (Vec::new(), None);
+        };
+        self.qpos[0..3].copy_from_slice(&[b.x, b.y, b.z]);
+        self.qpos[3..7].copy_from_slice(&[q.w, q.x, q.y, q.z]);
+        for (i, joint) in model.joints.iter().enumerate() {
+            self.qpos[joint.qpos_index] = j.position_rad.get(i).copied().unwrap_or(0.0);
+        }
+        let kin = Kinematics::new(model, &self.qpos);
+        let site = |s: usize| kin.site_pos_world_m(model, s);
+        let v = state.com_velocity_world_m_s.map(|v| v.to_vector()).unwrap_or_default();
+        let (sh, ch) = plan.heading_rad.sin_cos();
+        let contacts = state.contacts.unwrap_or_default();
+        let empty = Vec::new();
+        let inputs = Inputs {
+            t_s: h.sim_time_s,
+            velocity_deviation_m_s: mpc.filter(|m| m.ok).map(|m| m.max_velocity_deviation_m_s).unwrap_or(0.0),
+            angular_deviation_rad_s: mpc
+                .filter(|m| m.ok)
+                .map(|m| m.max_angular_velocity_deviation_rad_s)
+                .unwrap_or(0.0),
+            com_velocity_heading_m_s: Vector2::new(ch * v.x + sh * v.y, -sh * v.x + ch * v.y),
+            heading_rad: plan.heading_rad,
+            walls: walls.map(|w| &w.walls).unwrap_or(&empty),
+            shoulders_world_m: [site(self.arms[0].shoulder_site), site(self.arms[1].shoulder_site)],
+            hands_world_m: [site(self.arms[0].hand_site), site(self.arms[1].hand_site)],
+            hand_forces_n: [contacts.left_hand_normal_force_n, contacts.right_hand_normal_force_n],
+        };
+        let o = self.recovery.step(&inputs);
+        let v3 = |v: &Vector3<f64>| msg::Vec3 { x: v.x, y: v.y, z: v.z };
+        let mut rec = msg::RecoveryState {
+            header: state.header,
+            mode: o.mode.name().into(),
+            fast_steps: o.fast_steps,
+            recoveries: self.recovery.recoveries,
+            ..Default::default()
+        };
+        if let Some(brace) = o.brace {
+            let arm = &self.arms[brace.side];
+            // Reach: the arm's joint targets from IK toward the point just beyond the wall.
+            let mut q_arm = self.qpos.clone();
+            solve_arm(model, &mut q_arm, arm, &brace.target_world_m, 3);
+            for &ji in &arm.joints {
+                out.q_des_rad[ji] = q_arm[model.joints[ji].qpos_index];
+                out.qd_des_rad_s[ji] = 0.0;
+            }
+            // Brace: the arm makes the wall push back with the MPC's hand force, τ = −Jᵀ F_h.
+            if o.in_contact
+                && let Some(f) = mpc
+                    .filter(|m| m.ok)
+                    .and_then(|m| if brace.side == 0 { m.left_hand_force_world_n } else { m.right_hand_force_world_n })
+            {
+                let jac = kin.site_jacobian(model, arm.hand_site);
+                let t = jac.jacp.transpose() * f.to_vector();
+                for &ji in &arm.joints {
+                    let joint = &model.joints[ji];
+                    let limit = joint.torque_limit_nm;
+                    out.tau_ff_nm[ji] = (out.tau_ff_nm[ji] - t[joint.dof_index]).clamp(-limit, limit);
+                }
+            }
+            rec.hand = brace.side as u32;
+            rec.has_target = true;
+            rec.hand_target_world_m = Some(v3(&brace.target_world_m));
+            rec.in_contact = o.in_contact;
+            rec.contact_point_world_m = Some(v3(&brace.wall_point_world_m));
+            rec.contact_normal_world = Some(v3(&brace.normal_world));
+        }
+        let gait = (o.fast_steps != self.fast_steps_sent).then(|| {
+            self.fast_steps_sent = o.fast_steps;
+            msg::GaitCommand { fast_steps: o.fast_steps }.encode_to_vec()
+        });
+        let _ = Mode::Walking;
+        (rec.encode_to_vec(), gait)
+    }
 }
 
 impl TickState {
-    fn on_state(&mut self, state: BaseState) -> Option<Vec<u8>> {
+    fn on_walls(&mut self, list: msg::WallList) -> Option<Answer> {
+        self.bracing.offer_walls(list);
+        let tick = self.state.latest_up_to(u64::MAX).map(|(t, _)| t)?;
+        self.answer(tick)
+    }
+
+    fn on_state(&mut self, state: BaseState) -> Option<Answer> {
         let tick = tick_of(state.header);
         self.state.offer(tick, state);
         self.answer(tick)
     }
 
-    fn on_plan(&mut self, plan: StepPlan) -> Option<Vec<u8>> {
+    fn on_plan(&mut self, plan: StepPlan) -> Option<Answer> {
         let tick = tick_of(plan.header);
         self.plan.offer(tick, plan);
         self.answer(tick)
     }
 
-    fn on_mpc(&mut self, solution: msg::MpcSolution) -> Option<Vec<u8>> {
+    fn on_mpc(&mut self, solution: msg::MpcSolution) -> Option<Answer> {
         let tick = tick_of(solution.header);
         self.mpc.offer(tick, solution);
         self.answer(tick)
     }
 
     /// The answer for `tick` once every input of that tick is here.
-    fn answer(&mut self, tick: u64) -> Option<Vec<u8>> {
+    fn answer(&mut self, tick: u64) -> Option<Answer> {
         let state = self.state.at(tick)?;
         let plan = self.plan.at(tick);
         let active = self.controller.active;
@@ -139,11 +296,16 @@ impl TickState {
             }
             _ => None,
         };
+        let walls = match active {
+            Active::SrbMpcHlip => self.bracing.walls_for(tick, self.controller.lockstep)?.cloned(),
+            _ => None,
+        };
         match self.replay.check(tick) {
-            TickAction::Replay(bytes) => return Some(bytes),
+            TickAction::Replay(bytes) => return Some(Answer { joint: bytes, recovery: None, gait: None }),
             TickAction::Ignore => return None,
             TickAction::Compute => {}
         }
+        let mut extra = (None, None);
         let c = &mut self.controller;
         let result = match active {
             Active::Stand => c.stand.step(state, &mut self.out),
@@ -151,7 +313,12 @@ impl TickState {
             Active::SrbMpcHlip => {
                 let plan = plan.expect("checked above");
                 let wrench = mpc.and_then(|m| stance_wrench(m, plan));
-                c.hlip.step_with_wrench(state, plan, wrench, &mut self.out)
+                let r = c.hlip.step_with_wrench(state, plan, wrench, &mut self.out);
+                if r.is_ok() && self.bracing.enabled {
+                    let (rec, gait) = self.bracing.apply(state, plan, mpc, walls.as_ref(), &mut self.out);
+                    extra = (Some(rec), gait);
+                }
+                r
             }
         };
         if let Err(e) = result {
@@ -161,8 +328,42 @@ impl TickState {
         }
         let bytes = self.out.encode_to_vec();
         self.replay.store(tick, &bytes);
-        Some(bytes)
+        Some(Answer { joint: bytes, recovery: extra.0, gait: extra.1 })
     }
+}
+
+/// Publishes one tick's answer: recovery and gait first, then the joint command.
+struct Outputs {
+    joint: Arc<zenoh::pubsub::Publisher<'static>>,
+    recovery: Arc<zenoh::pubsub::Publisher<'static>>,
+    gait: Arc<zenoh::pubsub::Publisher<'static>>,
+}
+
+impl Outputs {
+    fn send(&self, a: Answer) {
+        if let Some(r) = a.recovery
+            && let Err(e) = self.recovery.put(r).wait()
+        {
+            tracing::error!("publish recovery state: {e}");
+        }
+        if let Some(g) = a.gait
+            && let Err(e) = self.gait.put(g).wait()
+        {
+            tracing::error!("publish gait: {e}");
+        }
+        if let Err(e) = self.joint.put(a.joint).wait() {
+            tracing::error!("publish joint command: {e}");
+        }
+    }
+}
+
+/// Control ticks between LiDAR scans: the simulator scans every round(1 / (rate dt)) physics steps.
+fn scan_period_ticks(config: &BraceConfig, model: &RobotModel) -> u64 {
+    let get = |k: &str, d: f64| {
+        config.sim.get(k).and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64))).unwrap_or(d)
+    };
+    let steps = (1.0 / (get("lidar_rate_hz", 20.0) * model.timestep_s)).round().max(1.0);
+    ((steps / get("control_decimation", 2.0).max(1.0)).round() as u64).max(1)
 }
 
 /// Runs the control service until `shutdown` turns true.
@@ -180,10 +381,30 @@ pub async fn run(
     })?;
     let stand = StandController::new(model.clone(), &config.control.stand)?;
     let (kp, kd) = stand.gains();
-    let hlip = Box::new(HlipController::new(model, kp, kd, HlipParams::default())?);
+    let hlip = Box::new(HlipController::new(model.clone(), kp, kd, HlipParams::default())?);
+    let arms = [Arm::new(&model, "left_hand", "left_shoulder")?, Arm::new(&model, "right_hand", "right_shoulder")?];
+    let bracing = Bracing {
+        qpos: vec![0.0; model.nq()],
+        model: model.clone(),
+        recovery: Recovery::new(RecoveryParams {
+            velocity_deviation_m_s: config.control.recovery.velocity_deviation_m_s,
+            angular_deviation_rad_s: config.control.recovery.angular_deviation_rad_s,
+            reach_m: config.control.recovery.reach_m,
+            ..RecoveryParams::default()
+        }),
+        enabled: config.control.recovery.enabled,
+        arms,
+        walls: VecDeque::new(),
+        scan_period_ticks: scan_period_ticks(&config, &model),
+        fast_steps_sent: false,
+    };
     let every_ticks = u64::from(config.mpc.every_ticks);
     let controller = Controllers { active, stand, hlip, every_ticks, lockstep };
-    let publisher = Arc::new(tick_publisher(&session, &keys.joint_cmd).await?);
+    let outputs = Arc::new(Outputs {
+        joint: Arc::new(tick_publisher(&session, &keys.joint_cmd).await?),
+        recovery: Arc::new(tick_publisher(&session, &keys.control_recovery).await?),
+        gait: Arc::new(tick_publisher(&session, &keys.cmd_gait).await?),
+    });
     let join = Arc::new(Mutex::new(TickState {
         controller,
         state: TickSlot::default(),
@@ -192,8 +413,9 @@ pub async fn run(
         out: JointCommand::default(),
         replay: TickReplay::default(),
         rejected: 0,
+        bracing,
     }));
-    let (state_key, state_join, state_pub) = (keys.estimator_state.clone(), join.clone(), publisher.clone());
+    let (state_key, state_join, state_pub) = (keys.estimator_state.clone(), join.clone(), outputs.clone());
     let state_sub = session
         .declare_subscriber(keys.estimator_state.clone())
         .callback(move |sample| {
@@ -204,14 +426,12 @@ pub async fn run(
                     return;
                 }
             };
-            let Some(bytes) = state_join.lock().ok().and_then(|mut j| j.on_state(estimate)) else { return };
-            if let Err(e) = state_pub.put(bytes).wait() {
-                tracing::error!("publish joint command: {e}");
-            }
+            let Some(a) = state_join.lock().ok().and_then(|mut j| j.on_state(estimate)) else { return };
+            state_pub.send(a);
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.estimator_state))?;
-    let (mpc_key, mpc_join, mpc_pub) = (keys.mpc_solution.clone(), join.clone(), publisher.clone());
+    let (mpc_key, mpc_join, mpc_pub) = (keys.mpc_solution.clone(), join.clone(), outputs.clone());
     let mpc_sub = session
         .declare_subscriber(keys.mpc_solution.clone())
         .callback(move |sample| {
@@ -222,10 +442,8 @@ pub async fn run(
                     return;
                 }
             };
-            let Some(bytes) = mpc_join.lock().ok().and_then(|mut j| j.on_mpc(solution)) else { return };
-            if let Err(e) = mpc_pub.put(bytes).wait() {
-                tracing::error!("publish joint command: {e}");
-            }
+            let Some(a) = mpc_join.lock().ok().and_then(|mut j| j.on_mpc(solution)) else { return };
+            mpc_pub.send(a);
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.mpc_solution))?;
@@ -247,7 +465,7 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.cmd_controller))?;
-    let plan_key = keys.step_plan.clone();
+    let (plan_key, plan_join, plan_pub) = (keys.step_plan.clone(), join.clone(), outputs.clone());
     let plan_sub = session
         .declare_subscriber(keys.step_plan.clone())
         .callback(move |sample| {
@@ -258,14 +476,29 @@ pub async fn run(
                     return;
                 }
             };
-            let Some(bytes) = join.lock().ok().and_then(|mut j| j.on_plan(plan)) else { return };
-            if let Err(e) = publisher.put(bytes).wait() {
-                tracing::error!("publish joint command: {e}");
-            }
+            let Some(a) = plan_join.lock().ok().and_then(|mut j| j.on_plan(plan)) else { return };
+            plan_pub.send(a);
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.step_plan))?;
+    let walls_key = keys.perception_walls.clone();
+    let walls_sub = session
+        .declare_subscriber(keys.perception_walls.clone())
+        .callback(move |sample| {
+            let list: msg::WallList = match decode(&sample) {
+                Ok(l) => l,
+                Err(e) => {
+                    tracing::warn!(key = %walls_key, "rejected walls: {e:#}");
+                    return;
+                }
+            };
+            let Some(a) = join.lock().ok().and_then(|mut j| j.on_walls(list)) else { return };
+            outputs.send(a);
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.perception_walls))?;
     stay_alive_until_shutdown(&session, &keys, "control", shutdown).await?;
+    let _ = walls_sub.undeclare().await;
     let _ = switch_sub.undeclare().await;
     let _ = mpc_sub.undeclare().await;
     let _ = plan_sub.undeclare().await;

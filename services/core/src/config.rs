@@ -63,6 +63,26 @@ impl Default for ZenohConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct ControlConfig {
     pub stand: StandConfig,
+    pub recovery: RecoveryConfig,
+}
+
+/// The recovery mode under srb-mpc-hlip (services/control/src/recovery.rs).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecoveryConfig {
+    pub enabled: bool,
+    /// Push detection: the MPC's predicted CoM velocity / angular velocity deviates from the
+    /// reference by more than these.
+    pub velocity_deviation_m_s: f64,
+    pub angular_deviation_rad_s: f64,
+    /// A wall is in reach when the shoulder is at most this far from it, m.
+    pub reach_m: f64,
+}
+
+impl Default for RecoveryConfig {
+    fn default() -> Self {
+        RecoveryConfig { enabled: false, velocity_deviation_m_s: 0.4, angular_deviation_rad_s: 0.2, reach_m: 0.65 }
+    }
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -299,6 +319,7 @@ mod tests {
         assert_eq!(c.run.max_abs_tilt_rad, d.run.max_abs_tilt_rad);
         assert_eq!(c.mpc, d.mpc, "config/brace.toml's [mpc] matches the built-in defaults");
         assert_eq!(c.gateway, d.gateway, "config/brace.toml's [gateway] matches the built-in defaults");
+        assert_eq!(c.control.recovery, d.control.recovery, "[control.recovery] matches the defaults");
     }
 
     #[test]

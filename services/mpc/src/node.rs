@@ -36,7 +36,8 @@ fn v3(v: &Vector3<f64>) -> Vec3 {
 impl MpcService {
     /// `lockstep`: no solver time bound (answers must not depend on the machine's load).
     pub fn new(model: Arc<RobotModel>, config: MpcConfig, lockstep: bool) -> Result<Self> {
-        let mut mpc = Mpc::new(config.clone(), Formulation::Auto, 0).map_err(anyhow::Error::msg)?;
+        // Two hand slots (left, right): a hand is in the problem only while it braces on a wall.
+        let mut mpc = Mpc::new(config.clone(), Formulation::Auto, 2).map_err(anyhow::Error::msg)?;
         mpc.deterministic = lockstep;
         let every_ticks = u64::from(config.every_ticks);
         Ok(MpcService { builder: ProblemBuilder::new(model, config)?, mpc, every_ticks, solves: 0, failed: 0 })
@@ -46,14 +47,24 @@ impl MpcService {
         tick.is_multiple_of(self.every_ticks)
     }
 
-    /// The answer for `state` and `plan` (the same tick).
+    /// The answer for `state` and `plan` (the same tick), without hands.
     pub fn solve(&mut self, state: &BaseState, plan: &StepPlan) -> msg::MpcSolution {
+        self.solve_with_hands(state, plan, &[None, None])
+    }
+
+    /// The answer with the hands that brace on walls (slot 0 left, 1 right).
+    pub fn solve_with_hands(
+        &mut self,
+        state: &BaseState,
+        plan: &StepPlan,
+        hands: &[Option<crate::HandContact>; 2],
+    ) -> msg::MpcSolution {
         self.solves += 1;
         let mut out =
             msg::MpcSolution { header: state.header, horizon_dt_s: self.mpc.config.dt_s, ..Default::default() };
         let result = self
             .builder
-            .build(state, plan, &[])
+            .build(state, plan, hands)
             .map_err(anyhow::Error::from)
             .and_then(|p| self.mpc.solve(&p).map(|s| (p, s)).map_err(anyhow::Error::from));
         match result {
@@ -63,6 +74,12 @@ impl MpcService {
                 out.left_foot_moment_world_nm = Some(v3(&sol.foot_moment_world_nm[0]));
                 out.right_foot_force_world_n = Some(v3(&sol.foot_force_world_n[1]));
                 out.right_foot_moment_world_nm = Some(v3(&sol.foot_moment_world_nm[1]));
+                if hands[0].is_some() {
+                    out.left_hand_force_world_n = sol.hand_force_world_n.first().map(v3);
+                }
+                if hands[1].is_some() {
+                    out.right_hand_force_world_n = sol.hand_force_world_n.get(1).map(v3);
+                }
                 let (mut dv, mut dw) = (0.0f64, 0.0f64);
                 for (x, r) in sol.predicted.iter().zip(&problem.reference) {
                     let v = Vector3::new(x[9], x[10], x[11]);
@@ -97,6 +114,8 @@ struct Join {
     state: TickSlot<BaseState>,
     plan: TickSlot<StepPlan>,
     replay: TickReplay,
+    /// The control's newest recovery state: a bracing hand's contact (the previous tick's).
+    hands: [Option<crate::HandContact>; 2],
 }
 
 impl Join {
@@ -109,7 +128,8 @@ impl Join {
             TickAction::Replay(bytes) => Some(bytes),
             TickAction::Ignore => None,
             TickAction::Compute => {
-                let bytes = self.core.solve(state, plan).encode_to_vec();
+                let hands = self.hands;
+                let bytes = self.core.solve_with_hands(state, plan, &hands).encode_to_vec();
                 self.replay.store(tick, &bytes);
                 Some(bytes)
             }
@@ -156,6 +176,7 @@ pub async fn run(
         state: TickSlot::default(),
         plan: TickSlot::default(),
         replay: TickReplay::default(),
+        hands: [None, None],
     }));
     let publisher = Arc::new(tick_publisher(&session, &keys.mpc_solution).await?);
     let (j1, p1, k1) = (join.clone(), publisher.clone(), keys.estimator_state.clone());
@@ -170,7 +191,7 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.estimator_state))?;
-    let (k2, switch_join) = (keys.step_plan.clone(), join.clone());
+    let (k2, switch_join, recovery_join) = (keys.step_plan.clone(), join.clone(), join.clone());
     let plan_sub = session
         .declare_subscriber(keys.step_plan.clone())
         .callback(move |sample| {
@@ -182,6 +203,24 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.step_plan))?;
+    let recovery_sub = session
+        .declare_subscriber(keys.control_recovery.clone())
+        .callback(move |sample| {
+            let Ok(r) = decode::<msg::RecoveryState>(&sample) else { return };
+            let mut hands = [None, None];
+            if r.in_contact
+                && let (Some(p), Some(n)) = (r.contact_point_world_m, r.contact_normal_world)
+                && (r.hand as usize) < 2
+            {
+                hands[r.hand as usize] =
+                    Some(crate::HandContact { point_world_m: p.to_vector(), normal_world: n.to_vector() });
+            }
+            if let Ok(mut j) = recovery_join.lock() {
+                j.hands = hands;
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.control_recovery))?;
     let switch_key = keys.cmd_controller.clone();
     let switch_sub = session
         .declare_subscriber(keys.cmd_controller.clone())
@@ -197,6 +236,7 @@ pub async fn run(
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.cmd_controller))?;
     stay_alive_until_shutdown(&session, &keys, "mpc", shutdown).await?;
+    let _ = recovery_sub.undeclare().await;
     let _ = switch_sub.undeclare().await;
     let _ = plan_sub.undeclare().await;
     let _ = state_sub.undeclare().await;

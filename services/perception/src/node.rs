@@ -116,8 +116,17 @@ pub async fn run(session: Session, keys: Keys, shutdown: watch::Receiver<bool>) 
                         }
                     }
                     Err(e) => {
+                        // An empty list still answers the scan (lockstep control waits for it).
                         failures += 1;
                         tracing::warn!(failures, "no walls from scan {}: {e}", tick_of(scan.header));
+                        let list = brace_core::msg::WallList {
+                            header: scan.header,
+                            pose_tick: tick_of(pose.header),
+                            ..Default::default()
+                        };
+                        if let Err(e) = publisher.put(list.encode_to_vec()).await {
+                            tracing::error!("publish walls: {e}");
+                        }
                     }
                 }
             }
