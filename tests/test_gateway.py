@@ -120,6 +120,8 @@ def test_rest_api_pushes_steers_switches_and_resets_a_running_robot(tmp_path):
                 "the new run",
             )
             assert [w["side"] for w in s["walls"]] == ["left"] and s["walls"][0]["yaw_deg"] == 4
+            # A new run takes the new scenario's command schedule (none here) over the live command.
+            wait_for(lambda: call("GET", f"{api}/state")[1]["command"]["wz"] == 0.0, 5, "the new run's schedule")
             assert s["controller"] == "srb-mpc-hlip", "the controller in force stays over a reset"
             status, r = call("POST", f"{api}/reset", {"scenario": "corridor", "controller": "hlip"})
             assert status == 200 and r["scenario"] == "corridor" and r["controller"] == "hlip"

@@ -62,6 +62,9 @@ class SimNode:
         self.pub_truth = session.declare_publisher(keys.sim_truth, congestion_control=block, express=True)
         self.pub_lidar = session.declare_publisher(keys.sim_lidar, congestion_control=block, express=True)
         self.pub_status = session.declare_publisher(keys.sim_status, congestion_control=block)
+        # Each reset's scenario also goes out as a put on sim/scene before its first tick, so the
+        # stepping service takes the new command schedule (sim/scene is a queryable as well).
+        self.pub_scene = session.declare_publisher(keys.sim_scene, congestion_control=block)
         # Joint commands arrive in a zenoh FIFO. Measured here (Python <-> Rust round trip, p50/p99):
         # polling try_recv 57/188 us, blocking recv() 208/426 us, a Python callback into a queue
         # 217/597 us. So lockstep polls (yielding the core) for up to lockstep_spin_us, then blocks.
@@ -167,6 +170,7 @@ class SimNode:
                 if req.mode not in (pb.TIMING_MODE_LOCKSTEP, pb.TIMING_MODE_REAL_TIME):
                     raise ValueError("mode must be LOCKSTEP or REAL_TIME")
                 self.sim.reset(req.scenario)
+                self.pub_scene.put(req.scenario.SerializeToString())
                 self.mode = req.mode
                 self.state = pb.SIM_STATE_RUNNING
                 box["reply"] = pb.ResetReply(ok=True, control_decimation=self.sim.decimation, physics_dt_s=self.sim.dt)

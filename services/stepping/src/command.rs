@@ -18,6 +18,12 @@ impl CommandSource {
         CommandSource { schedule, live: None, rejected: 0 }
     }
 
+    /// A new run's schedule (from sim/scene): it replaces the old one and any live command.
+    pub fn set_schedule(&mut self, schedule: Vec<ScheduledVelocity>) {
+        self.schedule = schedule;
+        self.live = None;
+    }
+
     pub fn at(&self, t_s: f64) -> Velocity {
         if let Some(v) = self.live {
             return v;
@@ -57,5 +63,10 @@ mod tests {
         assert_eq!(c.at(2.5)[0], 0.3, "the last valid command stays in force");
         c.offer(&VelocityCommand { vx_m_s: 0.2, wz_rad_s: 0.1, ..Default::default() }).unwrap();
         assert_eq!(c.at(0.0), [0.2, 0.0, 0.1]);
+        c.set_schedule(vec![ScheduledVelocity {
+            t_s: 0.0,
+            command: Some(VelocityCommand { vy_m_s: 0.1, ..Default::default() }),
+        }]);
+        assert_eq!(c.at(5.0), [0.0, 0.1, 0.0], "a new run's schedule replaces the live command");
     }
 }

@@ -90,6 +90,18 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.estimator_state))?;
+    let scene_commands = commands.clone();
+    let scene_sub = session
+        .declare_subscriber(keys.sim_scene.clone())
+        .callback(move |sample| {
+            if let Ok(scene) = decode::<brace_core::msg::Scenario>(&sample)
+                && let Ok(mut c) = scene_commands.lock()
+            {
+                c.set_schedule(scene.commands);
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.sim_scene))?;
     let velocity_key = keys.cmd_velocity.clone();
     let velocity_sub = session
         .declare_subscriber(keys.cmd_velocity.clone())
@@ -119,6 +131,7 @@ pub async fn run(
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.cmd_gait))?;
     stay_alive_until_shutdown(&session, &keys, "stepping", shutdown).await?;
     let _ = gait_sub.undeclare().await;
+    let _ = scene_sub.undeclare().await;
     let _ = velocity_sub.undeclare().await;
     let _ = subscriber.undeclare().await;
     Ok(())
