@@ -3,7 +3,7 @@
 // velocity spike arrives in the velocity chart's data. Saves a screenshot; prints one JSON line.
 //
 //   node dashboard/tests/dashboard.test.mjs URL OUT_DIR
-import { chromium } from "playwright-core";
+import { launchChromium, openDashboard } from "./browser.mjs";
 import { mkdirSync } from "node:fs";
 import path from "node:path";
 
@@ -12,17 +12,10 @@ if (!url || !outDir) { console.error("usage: dashboard.test.mjs URL OUT_DIR"); p
 mkdirSync(outDir, { recursive: true });
 const fail = (msg) => { throw new Error(msg); };
 
-const browser = await chromium.launch({
-  executablePath: process.env.BRACE_CHROMIUM || "/usr/bin/chromium",
-  headless: true,
-  args: ["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"],
-});
+const browser = await launchChromium();
 try {
-  const page = await browser.newPage({ viewport: { width: 1400, height: 1000 } });
   const errors = [];
-  page.on("pageerror", (e) => errors.push(String(e)));
-  await page.goto(url, { waitUntil: "load" });
-  await page.waitForFunction(() => window.brace && window.brace.frames > 25, null, { timeout: 20000 });
+  const page = await openDashboard(browser, url, 25, (e) => errors.push(String(e)));
   // A 30 N push from the right (toward +y), at the CoM, for 0.2 s: about 0.3 m/s of lateral velocity.
   await page.evaluate(() => {
     for (const [id, v] of [["push-dir", 90], ["push-force", 30]]) {

@@ -3,18 +3,12 @@
 // SECONDS and prints one JSON line. Used by `brace bench gateway --browser`.
 //
 //   node dashboard/tests/latency.mjs URL SECONDS
-import { chromium } from "playwright-core";
+import { launchChromium, openDashboard } from "./browser.mjs";
 
 const [url, seconds = "8"] = process.argv.slice(2);
-const browser = await chromium.launch({
-  executablePath: process.env.BRACE_CHROMIUM || "/usr/bin/chromium",
-  headless: true,
-  args: ["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"],
-});
+const browser = await launchChromium();
 try {
-  const page = await browser.newPage({ viewport: { width: 1400, height: 1000 } });
-  await page.goto(url, { waitUntil: "load" });
-  await page.waitForFunction(() => window.brace && window.brace.frames > 10, null, { timeout: 20000 });
+  const page = await openDashboard(browser, url, 10);
   await page.waitForTimeout(2000);
   await page.evaluate(() => { window.brace.latencyMs.length = 0; });
   await page.waitForTimeout(parseFloat(seconds) * 1000);

@@ -41,24 +41,6 @@ pub struct GatewayBenchOptions {
     pub browser: bool,
 }
 
-fn percentile(sorted: &[f64], p: f64) -> Option<f64> {
-    if sorted.is_empty() {
-        return None;
-    }
-    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
-    Some(sorted[i.min(sorted.len() - 1)])
-}
-
-fn stats(mut v: Vec<f64>) -> Value {
-    v.sort_by(f64::total_cmp);
-    json!({
-        "samples": v.len(),
-        "p50": percentile(&v, 0.5),
-        "p99": percentile(&v, 0.99),
-        "max": v.last(),
-    })
-}
-
 fn unix_now_s() -> f64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
 }
@@ -75,9 +57,9 @@ struct Span {
 impl Span {
     fn report(self) -> Value {
         let (misses, ticks) = (self.misses, self.ticks);
-        let mut rt = stats(self.round_trips_us);
+        let mut rt = crate::stats::summary(self.round_trips_us);
         rt["unit"] = json!("us");
-        let mut tl = stats(self.telemetry_latency_ms);
+        let mut tl = crate::stats::summary(self.telemetry_latency_ms);
         tl["unit"] = json!("ms");
         json!({"deadline_misses": misses, "ticks": ticks, "tick_latency_us": rt, "telemetry_latency_ms": tl})
     }
@@ -209,7 +191,7 @@ pub async fn run(opts: GatewayBenchOptions) -> Result<Value> {
     let session = open_session(&config_z, Role::Hub).await?;
     let services = Services::start(&session, &keys, model, &config, &scenario, true);
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let expected = launcher::stack_members_all().iter().map(|s| s.to_string()).collect();
+    let expected = launcher::health_watch_list(false);
     let gateway = brace_gateway::Gateway::start(
         &session,
         &keys,
@@ -295,7 +277,7 @@ pub async fn run(opts: GatewayBenchOptions) -> Result<Value> {
             tokio::time::sleep(Duration::from_millis(1100)).await;
         }
         let ok = lat_us.len();
-        let mut latency = stats(lat_us);
+        let mut latency = crate::stats::summary(lat_us);
         latency["unit"] = json!("us");
         let load_report = json!({
             "path": "/api/v1/state", "requests": requests, "ok": ok, "errors": errors,

@@ -45,13 +45,7 @@ pub fn pushed_walk(root: &Path) -> Result<msg::Scenario> {
     Ok(scenario)
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((sorted.len() - 1) as f64 * p).round() as usize;
-    sorted[i]
-}
+use crate::stats::percentile;
 
 #[derive(Clone, Copy, PartialEq)]
 enum Case {

@@ -64,13 +64,6 @@ fn fold_line_angle(a: f64) -> f64 {
     d
 }
 
-fn stats(mut v: Vec<f64>) -> Value {
-    v.sort_by(f64::total_cmp);
-    let q = |p: f64| v.get(((v.len() as f64 - 1.0) * p).round() as usize).copied();
-    let mean = if v.is_empty() { None } else { Some(v.iter().sum::<f64>() / v.len() as f64) };
-    json!({"samples": v.len(), "mean": mean, "p95": q(0.95), "max": v.last()})
-}
-
 /// A config file with the base config's text and `[sim] lidar_dropout_fraction` set.
 fn config_with_dropout(base: Option<&std::path::Path>, dropout: f64, dir: &std::path::Path) -> Result<PathBuf> {
     let mut table: toml::Table = match base {
@@ -123,16 +116,8 @@ async fn run_case(
     config.zenoh.endpoint = format!("tcp/127.0.0.1:{port}");
     let keys = Keys::new(&format!("{}-perc{}-{port}", config.robot_id, std::process::id()))?;
     let session = open_session(&config.zenoh, Role::Hub).await?;
-    let walls_sub = session
-        .declare_subscriber(keys.perception_walls.clone())
-        .with(zenoh::handlers::FifoChannel::new(4096))
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe walls: {e}"))?;
-    let truth_sub = session
-        .declare_subscriber(keys.sim_truth.clone())
-        .with(zenoh::handlers::FifoChannel::new(1 << 16))
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe truth: {e}"))?;
+    let walls_sub = launcher::fifo_subscriber(&session, &keys.perception_walls, 4096).await?;
+    let truth_sub = launcher::fifo_subscriber(&session, &keys.sim_truth, 1 << 16).await?;
     let scenario = msg::Scenario {
         name: format!("perception {}", case.name),
         duration_s,
@@ -159,11 +144,7 @@ async fn run_case(
         wait_alive(&session, &keys, &members, Duration::from_secs(60)).await?;
         let req = msg::ResetRequest { scenario: Some(scenario.clone()), mode: msg::TimingMode::Lockstep as i32 };
         launcher::reset(&session, &keys, &req).await?;
-        let status = session
-            .declare_subscriber(keys.sim_status.clone())
-            .with(zenoh::handlers::FifoChannel::new(1024))
-            .await
-            .map_err(|e| anyhow::anyhow!("subscribe status: {e}"))?;
+        let status = launcher::fifo_subscriber(&session, &keys.sim_status, 1024).await?;
         let deadline = tokio::time::Instant::now() + Duration::from_secs(120);
         loop {
             let s = tokio::time::timeout_at(deadline, status.recv_async())
@@ -228,9 +209,9 @@ async fn run_case(
         "walls_expected_per_scan": case.walls.len(),
         "missed": missing,
         "extra_long_lines": extra,
-        "distance_error_m": stats(d_err),
-        "angle_error_deg": stats(a_err),
-        "compute_us": stats(lists.iter().map(|l| l.compute_us).collect()),
+        "distance_error_m": crate::stats::summary(d_err),
+        "angle_error_deg": crate::stats::summary(a_err),
+        "compute_us": crate::stats::summary(lists.iter().map(|l| l.compute_us).collect()),
     });
     if lists.is_empty() {
         anyhow::bail!("no walls published");

@@ -2,7 +2,7 @@
 //! criteria, tilt and roll-rate extremes, velocity tracking, hand contact time and the trajectory hash.
 //! A pure core: feed it `GroundTruth` samples in tick order.
 
-use brace_core::config::RunConfig;
+use brace_core::config::{InstantFailure, RunConfig};
 use brace_core::msg::{GroundTruth, Scenario};
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::Serialize;
@@ -119,14 +119,14 @@ impl Evaluator {
         if self.failure.is_some() {
             return None;
         }
-        let failure = if contacts.torso_ground || contacts.torso_wall {
-            Some(Failure::TorsoContact)
-        } else if roll.abs() > self.cfg.max_abs_tilt_rad {
-            Some(Failure::Roll)
-        } else if pitch.abs() > self.cfg.max_abs_tilt_rad {
-            Some(Failure::Pitch)
-        } else if drop > self.cfg.max_com_drop_m {
-            Some(Failure::ComDrop)
+        let instant = self.cfg.instant_failure(contacts.torso_ground || contacts.torso_wall, roll, pitch, drop);
+        let failure = if let Some(f) = instant {
+            Some(match f {
+                InstantFailure::TorsoContact => Failure::TorsoContact,
+                InstantFailure::Roll => Failure::Roll,
+                InstantFailure::Pitch => Failure::Pitch,
+                InstantFailure::ComDrop => Failure::ComDrop,
+            })
         } else if self.shoulder_contact_s.iter().any(|&s| s > self.cfg.shoulder_contact_limit_s) {
             Some(Failure::ShoulderContact)
         } else {

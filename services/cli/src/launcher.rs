@@ -39,6 +39,27 @@ pub fn stack_members_all() -> Vec<&'static str> {
     std::iter::once("sim").chain(SERVICES.iter().copied()).collect()
 }
 
+/// A subscriber on `key` whose samples queue (up to `capacity`) for the caller to take in order.
+pub type FifoSubscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+pub async fn fifo_subscriber(session: &Session, key: &str, capacity: usize) -> Result<FifoSubscriber> {
+    session
+        .declare_subscriber(key.to_string())
+        .with(zenoh::handlers::FifoChannel::new(capacity))
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {key}: {e}"))
+}
+
+/// The processes the gateway's health endpoint reports on: the real-time stack, and the 3D view when
+/// it runs.
+pub fn health_watch_list(viewer: bool) -> Vec<String> {
+    let mut names: Vec<String> = stack_members_all().iter().map(|s| s.to_string()).collect();
+    if viewer {
+        names.push("viewer".into());
+    }
+    names
+}
+
 /// Everything a stack runs for `controller`: the simulator and its services (liveliness token names).
 pub fn stack_members(controller: &str, braces: bool) -> Vec<&'static str> {
     std::iter::once("sim").chain(services_for(controller, braces)).collect()

@@ -7,6 +7,7 @@ mod evaluate;
 mod kinematics_cmd;
 mod launcher;
 mod runner;
+mod stats;
 mod sweep;
 mod up;
 
@@ -368,8 +369,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
             let keys = Keys::new(&config.robot_id)?;
             let session = open_session(&config.zenoh, Role::Member).await?;
             let (tx, rx) = tokio::sync::watch::channel(false);
-            let mut expected: Vec<String> = launcher::stack_members_all().iter().map(|s| s.to_string()).collect();
-            expected.push("viewer".into());
+            let expected = launcher::health_watch_list(true);
             let opts = brace_gateway::Options { root: root.clone(), config, port: None, expected_services: expected };
             let gateway = brace_gateway::Gateway::start(&session, &keys, opts, rx).await?;
             eprintln!("brace gateway: dashboard and REST API on {}", gateway.url);

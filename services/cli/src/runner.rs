@@ -125,51 +125,21 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     let robot_id = format!("{}-run{}-{port}", config.robot_id, std::process::id());
     let keys = Keys::new(&robot_id)?;
     let session = open_session(&config.zenoh, Role::Hub).await?;
-    let truth_sub = session
-        .declare_subscriber(keys.sim_truth.clone())
-        .with(zenoh::handlers::FifoChannel::new(1 << 16))
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe truth: {e}"))?;
-    let estimate_sub = session
-        .declare_subscriber(keys.estimator_state.clone())
-        .with(zenoh::handlers::FifoChannel::new(1 << 16))
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe estimator state: {e}"))?;
-    let status_sub = session
-        .declare_subscriber(keys.sim_status.clone())
-        .with(zenoh::handlers::FifoChannel::new(1024))
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe status: {e}"))?;
+    let truth_sub = launcher::fifo_subscriber(&session, &keys.sim_truth, 1 << 16).await?;
+    let estimate_sub = launcher::fifo_subscriber(&session, &keys.estimator_state, 1 << 16).await?;
+    let status_sub = launcher::fifo_subscriber(&session, &keys.sim_status, 1024).await?;
     let plan_sub = match &record {
-        Some(_) => Some(
-            session
-                .declare_subscriber(keys.step_plan.clone())
-                .with(zenoh::handlers::FifoChannel::new(1 << 16))
-                .await
-                .map_err(|e| anyhow::anyhow!("subscribe step plan: {e}"))?,
-        ),
+        Some(_) => Some(launcher::fifo_subscriber(&session, &keys.step_plan, 1 << 16).await?),
         None => None,
     };
     let mut recorder = record.as_ref().map(|_| Recorder::default());
-    let mpc_sub = match brace_control::MPC_CONTROLLERS.contains(&scenario.controller.as_str()) {
-        true => Some(
-            session
-                .declare_subscriber(keys.mpc_solution.clone())
-                .with(zenoh::handlers::FifoChannel::new(1 << 16))
-                .await
-                .map_err(|e| anyhow::anyhow!("subscribe MPC solution: {e}"))?,
+    // The MPC's answers and the recovery state exist only under a controller that uses the MPC.
+    let (mpc_sub, recovery_sub) = match brace_control::MPC_CONTROLLERS.contains(&scenario.controller.as_str()) {
+        true => (
+            Some(launcher::fifo_subscriber(&session, &keys.mpc_solution, 1 << 16).await?),
+            Some(launcher::fifo_subscriber(&session, &keys.control_recovery, 1 << 16).await?),
         ),
-        false => None,
-    };
-    let recovery_sub = match brace_control::MPC_CONTROLLERS.contains(&scenario.controller.as_str()) {
-        true => Some(
-            session
-                .declare_subscriber(keys.control_recovery.clone())
-                .with(zenoh::handlers::FifoChannel::new(1 << 16))
-                .await
-                .map_err(|e| anyhow::anyhow!("subscribe recovery: {e}"))?,
-        ),
-        false => None,
+        false => (None, None),
     };
     let mut services = Services::start(&session, &keys, model, &config, &scenario, false);
     let sim = SimProcess::spawn(&root, config_path.as_deref(), &robot_id, &config.zenoh.endpoint, quiet_sim)?;
@@ -202,11 +172,8 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
 }
 
 fn percentile(values: &mut [f64], p: f64) -> Option<f64> {
-    if values.is_empty() {
-        return None;
-    }
     values.sort_by(f64::total_cmp);
-    Some(values[((values.len() - 1) as f64 * p).round() as usize])
+    crate::stats::percentile(values, p)
 }
 
 /// What a run writes besides its summary.
@@ -215,7 +182,7 @@ struct Outputs<'a> {
     recorder: Option<&'a mut Recorder>,
 }
 
-type SampleSubscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+type SampleSubscriber = launcher::FifoSubscriber;
 
 /// The simulator's outputs the runner listens to.
 struct Feeds<'a> {

@@ -14,16 +14,21 @@ pub struct Leg {
     pub site: usize,
 }
 
+/// The joints (indices into `model.joints`, root first) that move `site`; there must be `expected`.
+fn chain_joints(model: &RobotModel, site: usize, expected: usize, what: &str) -> anyhow::Result<Vec<usize>> {
+    let body = model.sites[site].body;
+    let joints: Vec<usize> =
+        (0..model.joints.len()).filter(|&j| model.is_ancestor_or_self(model.joints[j].body, body)).collect();
+    if joints.len() != expected {
+        anyhow::bail!("{what} has {} joints, the IK expects {expected}", joints.len());
+    }
+    Ok(joints)
+}
+
 impl Leg {
     pub fn new(model: &RobotModel, site_name: &str) -> anyhow::Result<Self> {
         let site = model.site_index(site_name)?;
-        let body = model.sites[site].body;
-        let joints: Vec<usize> =
-            (0..model.joints.len()).filter(|&j| model.is_ancestor_or_self(model.joints[j].body, body)).collect();
-        if joints.len() != 5 {
-            anyhow::bail!("leg of {site_name} has {} joints, the IK expects 5", joints.len());
-        }
-        Ok(Leg { joints, site })
+        Ok(Leg { joints: chain_joints(model, site, 5, &format!("leg of {site_name}"))?, site })
     }
 }
 
@@ -110,13 +115,7 @@ impl Arm {
     pub fn new(model: &RobotModel, hand: &str, shoulder: &str) -> anyhow::Result<Self> {
         let hand_site = model.site_index(hand)?;
         let shoulder_site = model.site_index(shoulder)?;
-        let body = model.sites[hand_site].body;
-        let joints: Vec<usize> =
-            (0..model.joints.len()).filter(|&j| model.is_ancestor_or_self(model.joints[j].body, body)).collect();
-        if joints.len() != 4 {
-            anyhow::bail!("arm of {hand} has {} joints, the IK expects 4", joints.len());
-        }
-        Ok(Arm { joints, hand_site, shoulder_site })
+        Ok(Arm { joints: chain_joints(model, hand_site, 4, &format!("arm of {hand}"))?, hand_site, shoulder_site })
     }
 }
 

@@ -29,7 +29,7 @@ use zenoh::{Session, Wait};
 use crate::StandController;
 use crate::hlip::{HlipController, HlipParams};
 use crate::ik::{Arm, solve_arm};
-use crate::recovery::{Inputs, Mode, Recovery, RecoveryParams};
+use crate::recovery::{Inputs, Recovery, RecoveryParams};
 use brace_core::Kinematics;
 use nalgebra::{Vector2, Vector3};
 use std::collections::VecDeque;
@@ -243,7 +243,6 @@ impl Bracing {
             self.fast_steps_sent = o.fast_steps;
             msg::GaitCommand { fast_steps: o.fast_steps }.encode_to_vec()
         });
-        let _ = Mode::Walking;
         (rec.encode_to_vec(), gait)
     }
 }
@@ -357,6 +356,34 @@ impl Outputs {
     }
 }
 
+/// Subscribes `on` to `key`: each decoded message goes into the join, and the tick's answer it
+/// completes (if any) is published, inside the callback.
+async fn answer_on<M: Message + Default + 'static>(
+    session: &Session,
+    key: &str,
+    join: &Arc<Mutex<TickState>>,
+    outputs: &Arc<Outputs>,
+    what: &'static str,
+    on: fn(&mut TickState, M) -> Option<Answer>,
+) -> Result<zenoh::pubsub::Subscriber<()>> {
+    let (join, outputs, name) = (join.clone(), outputs.clone(), key.to_string());
+    session
+        .declare_subscriber(key.to_string())
+        .callback(move |sample| {
+            let message: M = match decode(&sample) {
+                Ok(m) => m,
+                Err(e) => {
+                    tracing::warn!(key = %name, "rejected {what}: {e:#}");
+                    return;
+                }
+            };
+            let Some(a) = join.lock().ok().and_then(|mut j| on(&mut j, message)) else { return };
+            outputs.send(a);
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {key}: {e}"))
+}
+
 /// Control ticks between LiDAR scans: the simulator scans every round(1 / (rate dt)) physics steps.
 fn scan_period_ticks(config: &BraceConfig, model: &RobotModel) -> u64 {
     let get = |k: &str, d: f64| {
@@ -415,38 +442,11 @@ pub async fn run(
         rejected: 0,
         bracing,
     }));
-    let (state_key, state_join, state_pub) = (keys.estimator_state.clone(), join.clone(), outputs.clone());
-    let state_sub = session
-        .declare_subscriber(keys.estimator_state.clone())
-        .callback(move |sample| {
-            let estimate: BaseState = match decode(&sample) {
-                Ok(s) => s,
-                Err(e) => {
-                    tracing::warn!(key = %state_key, "rejected estimator state: {e:#}");
-                    return;
-                }
-            };
-            let Some(a) = state_join.lock().ok().and_then(|mut j| j.on_state(estimate)) else { return };
-            state_pub.send(a);
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.estimator_state))?;
-    let (mpc_key, mpc_join, mpc_pub) = (keys.mpc_solution.clone(), join.clone(), outputs.clone());
-    let mpc_sub = session
-        .declare_subscriber(keys.mpc_solution.clone())
-        .callback(move |sample| {
-            let solution: msg::MpcSolution = match decode(&sample) {
-                Ok(m) => m,
-                Err(e) => {
-                    tracing::warn!(key = %mpc_key, "rejected MPC solution: {e:#}");
-                    return;
-                }
-            };
-            let Some(a) = mpc_join.lock().ok().and_then(|mut j| j.on_mpc(solution)) else { return };
-            mpc_pub.send(a);
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.mpc_solution))?;
+    let state_sub =
+        answer_on(&session, &keys.estimator_state, &join, &outputs, "estimator state", TickState::on_state).await?;
+    let mpc_sub = answer_on(&session, &keys.mpc_solution, &join, &outputs, "MPC solution", TickState::on_mpc).await?;
+    let plan_sub = answer_on(&session, &keys.step_plan, &join, &outputs, "step plan", TickState::on_plan).await?;
+    let walls_sub = answer_on(&session, &keys.perception_walls, &join, &outputs, "walls", TickState::on_walls).await?;
     let (switch_key, switch_join) = (keys.cmd_controller.clone(), join.clone());
     let switch_sub = session
         .declare_subscriber(keys.cmd_controller.clone())
@@ -465,38 +465,6 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.cmd_controller))?;
-    let (plan_key, plan_join, plan_pub) = (keys.step_plan.clone(), join.clone(), outputs.clone());
-    let plan_sub = session
-        .declare_subscriber(keys.step_plan.clone())
-        .callback(move |sample| {
-            let plan: StepPlan = match decode(&sample) {
-                Ok(p) => p,
-                Err(e) => {
-                    tracing::warn!(key = %plan_key, "rejected step plan: {e:#}");
-                    return;
-                }
-            };
-            let Some(a) = plan_join.lock().ok().and_then(|mut j| j.on_plan(plan)) else { return };
-            plan_pub.send(a);
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.step_plan))?;
-    let walls_key = keys.perception_walls.clone();
-    let walls_sub = session
-        .declare_subscriber(keys.perception_walls.clone())
-        .callback(move |sample| {
-            let list: msg::WallList = match decode(&sample) {
-                Ok(l) => l,
-                Err(e) => {
-                    tracing::warn!(key = %walls_key, "rejected walls: {e:#}");
-                    return;
-                }
-            };
-            let Some(a) = join.lock().ok().and_then(|mut j| j.on_walls(list)) else { return };
-            outputs.send(a);
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.perception_walls))?;
     stay_alive_until_shutdown(&session, &keys, "control", shutdown).await?;
     let _ = walls_sub.undeclare().await;
     let _ = switch_sub.undeclare().await;

@@ -210,6 +210,50 @@ pub struct RunConfig {
     pub tracking_settle_s: f64,
 }
 
+/// The paper's failure criteria that hold at an instant (the shoulder-contact one needs a duration).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InstantFailure {
+    TorsoContact,
+    Roll,
+    Pitch,
+    ComDrop,
+}
+
+impl InstantFailure {
+    pub fn name(self) -> &'static str {
+        match self {
+            InstantFailure::TorsoContact => "torso_contact",
+            InstantFailure::Roll => "roll",
+            InstantFailure::Pitch => "pitch",
+            InstantFailure::ComDrop => "com_drop",
+        }
+    }
+}
+
+impl RunConfig {
+    /// The first instant failure criterion met, in the paper's order: the torso touching the ground
+    /// or a wall, |roll| or |pitch| beyond the limit, the CoM `com_drop_m` below its nominal height.
+    pub fn instant_failure(
+        &self,
+        torso_contact: bool,
+        roll: f64,
+        pitch: f64,
+        com_drop_m: f64,
+    ) -> Option<InstantFailure> {
+        if torso_contact {
+            Some(InstantFailure::TorsoContact)
+        } else if roll.abs() > self.max_abs_tilt_rad {
+            Some(InstantFailure::Roll)
+        } else if pitch.abs() > self.max_abs_tilt_rad {
+            Some(InstantFailure::Pitch)
+        } else if com_drop_m > self.max_com_drop_m {
+            Some(InstantFailure::ComDrop)
+        } else {
+            None
+        }
+    }
+}
+
 impl Default for RunConfig {
     fn default() -> Self {
         RunConfig { max_abs_tilt_rad: 0.3, max_com_drop_m: 0.1, shoulder_contact_limit_s: 0.5, tracking_settle_s: 2.0 }

@@ -105,13 +105,17 @@ pub fn wall_segment(w: &msg::Wall) -> [[f64; 2]; 2] {
     [at(-1.0), at(w.length_m - 1.0)]
 }
 
+fn side_name(side: i32) -> &'static str {
+    if side == msg::WallSide::Left as i32 { "left" } else { "right" }
+}
+
 fn walls_json(scene: &Option<Scenario>) -> Value {
     let walls = scene.as_ref().map(|s| s.walls.as_slice()).unwrap_or(&[]);
     Value::Array(
         walls
             .iter()
             .map(|w| {
-                let side = if w.side == msg::WallSide::Left as i32 { "left" } else { "right" };
+                let side = side_name(w.side);
                 json!({
                     "side": side, "distance_m": w.distance_m, "yaw_deg": w.yaw_deg, "tilt_deg": w.tilt_deg,
                     "length_m": w.length_m, "height_m": w.height_m, "segment_world_xy_m": wall_segment(w),
@@ -131,7 +135,7 @@ fn detected_json(list: &Option<msg::WallList>) -> Value {
         walls
             .iter()
             .map(|w| {
-                let side = if w.side == msg::WallSide::Left as i32 { "left" } else { "right" };
+                let side = side_name(w.side);
                 let (a, b) = (w.start_world_m.unwrap_or_default(), w.end_world_m.unwrap_or_default());
                 json!({
                     "side": side, "distance_m": round(w.distance_m, 4), "length_m": round(w.length_m, 3),
@@ -195,17 +199,8 @@ impl Live {
         if self.fallen.is_none() {
             let (roll, pitch, _) = rot(&t.base_orientation_world_wxyz).euler_angles();
             let c = t.contacts.unwrap_or_default();
-            let reason = if c.torso_ground || c.torso_wall {
-                Some("torso_contact")
-            } else if roll.abs() > run.max_abs_tilt_rad {
-                Some("roll")
-            } else if pitch.abs() > run.max_abs_tilt_rad {
-                Some("pitch")
-            } else if first - com_z > run.max_com_drop_m {
-                Some("com_drop")
-            } else {
-                None
-            };
+            let reason =
+                run.instant_failure(c.torso_ground || c.torso_wall, roll, pitch, first - com_z).map(|f| f.name());
             if let Some(reason) = reason {
                 self.fallen = Some(Fall { t_s: h.sim_time_s, reason });
             }
