@@ -95,10 +95,13 @@ function onFrame(f) {
   }
   const fo = f.forces;
   pushPoint(charts.forces, [f.t_s, fo.left_foot_n, fo.right_foot_n, fo.left_hand_n, fo.right_hand_n]);
-  pushPoint(charts.mpc, [f.t_s, Math.max(0, MODES.indexOf(f.mode)), f.mpc ? f.mpc.solve_us : null]);
+  // The recovery mode (reaching, bracing, releasing) shows as "recovering" while the robot walks.
+  const rec = f.recovery && f.recovery.mode !== "walking" ? f.recovery.mode : null;
+  const mode = rec && f.mode === "walking" ? "recovering" : f.mode;
+  pushPoint(charts.mpc, [f.t_s, Math.max(0, MODES.indexOf(mode)), f.mpc ? f.mpc.solve_us : null]);
   dirty = true;
-  $("mode").textContent = f.mode + (f.controller ? ` · ${f.controller}` : "");
-  $("mode").dataset.mode = f.mode;
+  $("mode").textContent = mode + (rec ? ` (${rec}, ${f.recovery.hand} hand)` : "") + (f.controller ? ` · ${f.controller}` : "");
+  $("mode").dataset.mode = mode;
   $("clock").textContent = `t = ${f.t_s.toFixed(2)} s · tick ${f.tick}` + (f.scenario ? ` · ${f.scenario}` : "");
   $("fallen").hidden = !f.fallen;
   $("fallen-reason").textContent = f.fallen_reason || "";
@@ -143,7 +146,9 @@ function drawTop() {
     const v = e.com_velocity_world_m_s; ctx.strokeStyle = "#d81b60"; ctx.lineWidth = 2;
     ctx.beginPath(); ctx.moveTo(x, y); ctx.lineTo(x + v[0] * SCALE, y - v[1] * SCALE); ctx.stroke();
   }
-  if (f.hand_target_world_m) { const [x, y] = toPx(f.hand_target_world_m, c); ctx.strokeStyle = "#00acc1"; ctx.strokeRect(x - 5, y - 5, 10, 10); }
+  // The bracing hand's target (open square) and, once it touches, its contact point (filled).
+  if (f.hand_target_world_m) { const [x, y] = toPx(f.hand_target_world_m, c); ctx.strokeStyle = "#8e24aa"; ctx.lineWidth = 2; ctx.strokeRect(x - 5, y - 5, 10, 10); }
+  if (f.recovery && f.recovery.contact_point_world_m) { const [x, y] = toPx(f.recovery.contact_point_world_m, c); ctx.fillStyle = "#8e24aa"; ctx.fillRect(x - 4, y - 4, 8, 8); }
   // The aimed push (dashed) and a push being applied (truth, solid).
   const [cx, cy] = toPx(c, c), a = (+$("push-dir").value * Math.PI) / 180, len = 20 + (+$("push-force").value) * 0.3;
   ctx.setLineDash([5, 4]); ctx.strokeStyle = "#f4511e"; ctx.lineWidth = 2;

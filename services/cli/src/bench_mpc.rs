@@ -122,11 +122,10 @@ pub async fn run(opts: BenchOptions) -> Result<Value> {
                 let started = std::time::Instant::now();
                 let result = builder.build(state, &plan, &hand_slots).map_err(anyhow::Error::from).and_then(|p| {
                     if let Some(dir) = &opts.dump_qp
-                        && formulation == Formulation::Sparse
                         && i < opts.dump_count
                     {
                         let r = mpc.solve(&p).map_err(anyhow::Error::from);
-                        dump(dir, case.name(), i, &mpc, &mpc_config)?;
+                        dump(dir, &format!("{fname}_{}", case.name()), i, &mpc, &mpc_config)?;
                         return r;
                     }
                     mpc.solve(&p).map_err(anyhow::Error::from)

@@ -54,9 +54,14 @@ pub struct RunSummary {
     /// after the first second (push detection compares them with its thresholds).
     pub mpc_max_velocity_deviation_m_s: Option<f64>,
     pub mpc_max_angular_velocity_deviation_rad_s: Option<f64>,
+    /// The same for what push detection compares: horizontal CoM velocity and tilt (roll, pitch) rates.
+    pub mpc_max_horizontal_velocity_deviation_m_s: Option<f64>,
+    pub mpc_max_tilt_rate_deviation_rad_s: Option<f64>,
     /// Recovery mode (srb-mpc-hlip): recoveries that reached a brace, and the largest hand contact
     /// force the robot's own sensors measured, N.
     pub recoveries: u64,
+    /// Pushes detected with a wall in reach: reaches started (a hand raised), this run.
+    pub recovery_reaches: u64,
     pub max_hand_force_n: f64,
     pub rtt_p50_us: f64,
     pub rtt_p99_us: f64,
@@ -96,6 +101,8 @@ pub fn read_recording(path: &std::path::Path) -> Result<Vec<msg::RecordedTick>> 
 struct Recorder {
     states: Vec<BaseState>,
     plans: std::collections::HashMap<u64, msg::StepPlan>,
+    mpc: std::collections::HashMap<u64, msg::MpcSolution>,
+    recovery: std::collections::HashMap<u64, msg::RecoveryState>,
 }
 
 impl Recorder {
@@ -109,7 +116,8 @@ impl Recorder {
                 continue; // a re-sent tick
             }
             let plan = self.plans.get(&tick).cloned();
-            msg::RecordedTick { state: Some(state), plan }.encode_length_delimited(&mut out)?;
+            let (mpc, recovery) = (self.mpc.get(&tick).cloned(), self.recovery.get(&tick).cloned());
+            msg::RecordedTick { state: Some(state), plan, mpc, recovery }.encode_length_delimited(&mut out)?;
         }
         std::fs::write(path, out).with_context(|| format!("write {}", path.display()))
     }
@@ -230,6 +238,7 @@ async fn drive(
     let mut estimate_errors = EstimateErrors::default();
     let (mut mpc_last_tick, mut mpc_counts, mut mpc_times) = (None::<u64>, None::<(u64, u64)>, Vec::new());
     let (mut dev_v, mut dev_w, mut max_hand_force_n, mut recoveries) = (None::<f64>, None::<f64>, 0.0f64, 0u64);
+    let (mut dev_v_xy, mut dev_tilt, mut reaches) = (None::<f64>, None::<f64>, 0u64);
     loop {
         tokio::select! {
             s = feeds.estimate.recv_async() => {
@@ -250,6 +259,9 @@ async fn drive(
             s = async { feeds.mpc.expect("guarded").recv_async().await }, if feeds.mpc.is_some() => {
                 let m: msg::MpcSolution = decode(&s.map_err(|e| anyhow::anyhow!("MPC solution: {e}"))?)?;
                 let tick = m.header.map(|h| h.tick).unwrap_or(0);
+                if let Some(r) = recorder.as_deref_mut() {
+                    r.mpc.insert(tick, m.clone());
+                }
                 if mpc_last_tick.is_none_or(|t| tick > t) {
                     mpc_last_tick = Some(tick);
                     mpc_counts = Some((m.solves, m.failed_solves));
@@ -258,6 +270,8 @@ async fn drive(
                         if m.header.map(|h| h.sim_time_s).unwrap_or(0.0) >= 1.0 {
                             dev_v = Some(dev_v.unwrap_or(0.0).max(m.max_velocity_deviation_m_s));
                             dev_w = Some(dev_w.unwrap_or(0.0).max(m.max_angular_velocity_deviation_rad_s));
+                            dev_v_xy = Some(dev_v_xy.unwrap_or(0.0).max(m.max_horizontal_velocity_deviation_m_s));
+                            dev_tilt = Some(dev_tilt.unwrap_or(0.0).max(m.max_tilt_rate_deviation_rad_s));
                         }
                     }
                 }
@@ -265,6 +279,10 @@ async fn drive(
             s = async { feeds.recovery.expect("guarded").recv_async().await }, if feeds.recovery.is_some() => {
                 let r: msg::RecoveryState = decode(&s.map_err(|e| anyhow::anyhow!("recovery: {e}"))?)?;
                 recoveries = recoveries.max(r.recoveries);
+                reaches = reaches.max(r.reaches);
+                if let Some(rec) = recorder.as_deref_mut() {
+                    rec.recovery.insert(r.header.map(|h| h.tick).unwrap_or(0), r);
+                }
             }
             s = async { feeds.plan.expect("guarded").recv_async().await }, if feeds.plan.is_some() => {
                 let plan: msg::StepPlan = decode(&s.map_err(|e| anyhow::anyhow!("step plan: {e}"))?)?;
@@ -353,7 +371,10 @@ async fn drive(
         mpc_solve_p99_us: percentile(&mut mpc_times, 0.99),
         mpc_max_velocity_deviation_m_s: dev_v,
         mpc_max_angular_velocity_deviation_rad_s: dev_w,
+        mpc_max_horizontal_velocity_deviation_m_s: dev_v_xy,
+        mpc_max_tilt_rate_deviation_rad_s: dev_tilt,
         recoveries,
+        recovery_reaches: reaches,
         max_hand_force_n,
         rtt_p50_us: rtt.p50_us,
         rtt_p99_us: rtt.p99_us,

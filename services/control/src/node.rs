@@ -119,6 +119,8 @@ struct Bracing {
     fast_steps_sent: bool,
     /// control.recovery.enabled: off, the arms stay at the nominal pose and no walls are waited for.
     enabled: bool,
+    /// Fraction of the arm's PD gains while its hand braces.
+    brace_arm_gain_scale: f64,
 }
 
 /// What one tick publishes: the recovery state and a gait change first (the MPC and the stepping
@@ -188,11 +190,11 @@ impl Bracing {
         let empty = Vec::new();
         let inputs = Inputs {
             t_s: h.sim_time_s,
-            velocity_deviation_m_s: mpc.filter(|m| m.ok).map(|m| m.max_velocity_deviation_m_s).unwrap_or(0.0),
-            angular_deviation_rad_s: mpc
+            velocity_deviation_m_s: mpc
                 .filter(|m| m.ok)
-                .map(|m| m.max_angular_velocity_deviation_rad_s)
+                .map(|m| m.max_horizontal_velocity_deviation_m_s)
                 .unwrap_or(0.0),
+            angular_deviation_rad_s: mpc.filter(|m| m.ok).map(|m| m.max_tilt_rate_deviation_rad_s).unwrap_or(0.0),
             com_velocity_heading_m_s: Vector2::new(ch * v.x + sh * v.y, -sh * v.x + ch * v.y),
             heading_rad: plan.heading_rad,
             walls: walls.map(|w| &w.walls).unwrap_or(&empty),
@@ -207,16 +209,23 @@ impl Bracing {
             mode: o.mode.name().into(),
             fast_steps: o.fast_steps,
             recoveries: self.recovery.recoveries,
+            reaches: self.recovery.reaches,
             ..Default::default()
         };
         if let Some(brace) = o.brace {
             let arm = &self.arms[brace.side];
-            // Reach: the arm's joint targets from IK toward the point just beyond the wall.
+            // Reach: the arm's joint targets from IK toward the point just beyond the wall. Brace:
+            // toward the contact point itself, at reduced gains (the force is the MPC's, below).
+            let target = if o.in_contact { brace.wall_point_world_m } else { brace.target_world_m };
             let mut q_arm = self.qpos.clone();
-            solve_arm(model, &mut q_arm, arm, &brace.target_world_m, 3);
+            solve_arm(model, &mut q_arm, arm, &target, 3);
             for &ji in &arm.joints {
                 out.q_des_rad[ji] = q_arm[model.joints[ji].qpos_index];
                 out.qd_des_rad_s[ji] = 0.0;
+                if o.in_contact {
+                    out.kp_nm_per_rad[ji] *= self.brace_arm_gain_scale;
+                    out.kd_nm_s_per_rad[ji] *= self.brace_arm_gain_scale;
+                }
             }
             // Brace: the arm makes the wall push back with the MPC's hand force, τ = −Jᵀ F_h.
             if o.in_contact
@@ -417,8 +426,10 @@ pub async fn run(
             velocity_deviation_m_s: config.control.recovery.velocity_deviation_m_s,
             angular_deviation_rad_s: config.control.recovery.angular_deviation_rad_s,
             reach_m: config.control.recovery.reach_m,
+            press_m: config.control.recovery.press_m,
             ..RecoveryParams::default()
         }),
+        brace_arm_gain_scale: config.control.recovery.brace_arm_gain_scale,
         enabled: config.control.recovery.enabled,
         arms,
         walls: VecDeque::new(),

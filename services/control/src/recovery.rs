@@ -38,8 +38,8 @@ pub struct RecoveryParams {
 impl Default for RecoveryParams {
     fn default() -> Self {
         RecoveryParams {
-            velocity_deviation_m_s: 0.4,
-            angular_deviation_rad_s: 0.2,
+            velocity_deviation_m_s: 0.7,
+            angular_deviation_rad_s: 0.5,
             reach_m: 0.65,
             press_m: 0.03,
             target_ahead_m: 0.05,
@@ -116,6 +116,8 @@ pub struct Recovery {
     brace: Option<Brace>,
     /// Completed recoveries (bracing reached), this run.
     pub recoveries: u64,
+    /// Reaches started (a push detected with a wall in reach), this run.
+    pub reaches: u64,
 }
 
 fn wall_normal_world(w: &WallEstimate, heading_rad: f64) -> Option<Vector3<f64>> {
@@ -126,12 +128,15 @@ fn wall_normal_world(w: &WallEstimate, heading_rad: f64) -> Option<Vector3<f64>>
 
 impl Recovery {
     pub fn new(params: RecoveryParams) -> Self {
-        Recovery { params, mode: Mode::Walking, brace: None, recoveries: 0 }
+        Recovery { params, mode: Mode::Walking, brace: None, recoveries: 0, reaches: 0 }
     }
 
+    /// A new run: walking, no brace, the counts at zero.
     pub fn reset(&mut self) {
         self.mode = Mode::Walking;
         self.brace = None;
+        self.recoveries = 0;
+        self.reaches = 0;
     }
 
     pub fn mode(&self) -> Mode {
@@ -155,6 +160,8 @@ impl Recovery {
             .min_by(|x, y| x.0.total_cmp(&y.0))
             .map(|(d, _a, n)| {
                 let ahead = Vector3::new(inp.heading_rad.cos(), inp.heading_rad.sin(), 0.0);
+                // Level with the shoulder: a horizontal arm holds a horizontal wall force along its
+                // links (the shoulder roll's 12 N m would hold 25 N across a 0.48 m arm).
                 let on_wall = shoulder - n * d + ahead * self.params.target_ahead_m;
                 Brace {
                     side,
@@ -177,6 +184,7 @@ impl Recovery {
                 match pushed.then(|| self.plan_brace(side, inp)).flatten() {
                     Some(b) => {
                         self.brace = Some(b);
+                        self.reaches += 1;
                         Mode::Reaching { since_s: t }
                     }
                     None => Mode::Walking,
@@ -200,6 +208,12 @@ impl Recovery {
                 }
             }
             Mode::Bracing { since_s, settled_since_s } => {
+                // The contact is where the hand is (it may slide): the MPC's contact point and the
+                // arm's hold point follow it on the wall's face.
+                if let Some(b) = self.brace.as_mut() {
+                    let hand = inp.hands_world_m[b.side];
+                    b.wall_point_world_m = hand - b.normal_world * (hand - b.wall_point_world_m).dot(&b.normal_world);
+                }
                 let settled = inp.velocity_deviation_m_s < p.settle_velocity_m_s
                     && inp.angular_deviation_rad_s < p.settle_angular_rad_s;
                 let settled_since_s = if settled { settled_since_s.or(Some(t)) } else { None };
@@ -265,13 +279,13 @@ mod tests {
         let walls = [left_wall(0.5)];
         let mut r = Recovery::new(RecoveryParams::default());
         assert_eq!(r.step(&inputs(0.0, 0.1, 0.2, &walls, 0.0)).mode, Mode::Walking, "no push");
-        let o = r.step(&inputs(1.0, 0.6, 0.5, &walls, 0.0));
+        let o = r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
         assert!(matches!(o.mode, Mode::Reaching { .. }) && o.fast_steps && !o.in_contact);
         let b = o.brace.unwrap();
         assert_eq!(b.side, 0);
         assert!((b.wall_point_world_m.y - 0.5).abs() < 1e-9 && (b.target_world_m.y - 0.53).abs() < 1e-9, "{b:?}");
         assert!((b.normal_world - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-9);
-        let o = r.step(&inputs(1.2, 0.6, 0.3, &walls, 12.0));
+        let o = r.step(&inputs(1.2, 0.9, 0.3, &walls, 12.0));
         assert!(matches!(o.mode, Mode::Bracing { .. }) && o.in_contact && r.recoveries == 1);
         // Calm at once, but held at least min_hold_s.
         assert!(matches!(r.step(&inputs(1.3, 0.05, 0.0, &walls, 12.0)).mode, Mode::Bracing { .. }));
@@ -291,20 +305,43 @@ mod tests {
         assert_eq!(r.step(&inputs(0.0, 0.9, 0.5, &far, 0.0)).mode, Mode::Walking, "out of reach");
         let near = [left_wall(0.5)];
         assert_eq!(r.step(&inputs(0.0, 0.9, -0.5, &near, 0.0)).mode, Mode::Walking, "falling away from it");
-        assert_eq!(r.step(&inputs(0.0, 0.3, 0.5, &near, 0.0)).mode, Mode::Walking, "below the threshold");
+        assert_eq!(r.step(&inputs(0.0, 0.6, 0.5, &near, 0.0)).mode, Mode::Walking, "below the threshold");
+        assert_eq!(r.reaches, 0, "no hand raised");
+    }
+
+    #[test]
+    fn a_tilt_rate_alone_detects_a_push_and_the_contact_follows_the_hand_while_bracing() {
+        let walls = [left_wall(0.5)];
+        let mut r = Recovery::new(RecoveryParams::default());
+        let mut pushed = inputs(0.0, 0.1, 0.5, &walls, 0.0);
+        pushed.angular_deviation_rad_s = 0.6;
+        assert!(matches!(r.step(&pushed).mode, Mode::Reaching { .. }));
+        assert_eq!((r.reaches, r.recoveries), (1, 0));
+        let mut touch = inputs(0.1, 0.9, 0.3, &walls, 12.0);
+        touch.hands_world_m[0] = Vector3::new(0.02, 0.51, 0.9);
+        let o = r.step(&touch);
+        assert!(o.in_contact && r.recoveries == 1);
+        assert!((o.brace.unwrap().wall_point_world_m - Vector3::new(0.02, 0.5, 0.9)).norm() < 1e-9, "on the face");
+        // The hand slides 4 cm along the wall and 2 cm down: the contact goes with it.
+        touch.t_s = 0.2;
+        touch.hands_world_m[0] = Vector3::new(0.06, 0.5, 0.88);
+        let b = r.step(&touch).brace.unwrap();
+        assert!((b.wall_point_world_m - Vector3::new(0.06, 0.5, 0.88)).norm() < 1e-9, "{b:?}");
+        r.reset();
+        assert_eq!((r.reaches, r.recoveries, r.mode()), (0, 0, Mode::Walking), "a new run");
     }
 
     #[test]
     fn a_reach_without_contact_gives_up_and_bracing_ends_by_max_hold() {
         let walls = [left_wall(0.5)];
         let mut r = Recovery::new(RecoveryParams::default());
-        r.step(&inputs(0.0, 0.6, 0.5, &walls, 0.0));
-        assert!(matches!(r.step(&inputs(0.81, 0.6, 0.5, &walls, 0.0)).mode, Mode::Releasing { .. }));
+        r.step(&inputs(0.0, 0.9, 0.5, &walls, 0.0));
+        assert!(matches!(r.step(&inputs(0.81, 0.9, 0.5, &walls, 0.0)).mode, Mode::Releasing { .. }));
         assert_eq!(r.recoveries, 0);
         let mut r = Recovery::new(RecoveryParams::default());
-        r.step(&inputs(0.0, 0.6, 0.5, &walls, 0.0));
-        r.step(&inputs(0.1, 0.6, 0.5, &walls, 10.0));
-        assert!(matches!(r.step(&inputs(2.9, 0.6, 0.5, &walls, 10.0)).mode, Mode::Bracing { .. }), "still pushed");
-        assert!(matches!(r.step(&inputs(3.2, 0.6, 0.5, &walls, 10.0)).mode, Mode::Releasing { .. }), "max hold");
+        r.step(&inputs(0.0, 0.9, 0.5, &walls, 0.0));
+        r.step(&inputs(0.1, 0.9, 0.5, &walls, 10.0));
+        assert!(matches!(r.step(&inputs(2.9, 0.9, 0.5, &walls, 10.0)).mode, Mode::Bracing { .. }), "still pushed");
+        assert!(matches!(r.step(&inputs(3.2, 0.9, 0.5, &walls, 10.0)).mode, Mode::Releasing { .. }), "max hold");
     }
 }

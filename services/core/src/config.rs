@@ -71,17 +71,29 @@ pub struct ControlConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct RecoveryConfig {
     pub enabled: bool,
-    /// Push detection: the MPC's predicted CoM velocity / angular velocity deviates from the
-    /// reference by more than these.
+    /// Push detection: the MPC's predicted horizontal CoM velocity / tilt (roll, pitch) rates
+    /// deviate from the reference by more than these.
     pub velocity_deviation_m_s: f64,
     pub angular_deviation_rad_s: f64,
     /// A wall is in reach when the shoulder is at most this far from it, m.
     pub reach_m: f64,
+    /// While reaching, the hand aims this far beyond the wall's face (a firm touch), m.
+    pub press_m: f64,
+    /// While bracing, the arm's PD holds the contact point at this fraction of its stiffness and
+    /// damping: the hand's force is then mostly the MPC's (τ = −Jᵀ F_h), not the PD's.
+    pub brace_arm_gain_scale: f64,
 }
 
 impl Default for RecoveryConfig {
     fn default() -> Self {
-        RecoveryConfig { enabled: false, velocity_deviation_m_s: 0.4, angular_deviation_rad_s: 0.2, reach_m: 0.65 }
+        RecoveryConfig {
+            enabled: false,
+            velocity_deviation_m_s: 0.7,
+            angular_deviation_rad_s: 0.5,
+            reach_m: 0.65,
+            press_m: 0.03,
+            brace_arm_gain_scale: 0.2,
+        }
     }
 }
 
@@ -115,6 +127,11 @@ pub struct MpcConfig {
     pub horizon: usize,
     /// Step of the horizon, s.
     pub dt_s: f64,
+    /// Move blocking: the horizon's steps in consecutive blocks that share one input vector (the
+    /// lengths sum to `horizon`; empty = every step its own inputs). A block is split further where
+    /// the contacts change inside it. Fewer inputs make a smaller QP; the states and the contact
+    /// timing keep the full resolution.
+    pub input_blocks: Vec<usize>,
     /// State weights: θ (roll, pitch, yaw), p_c (x, y, z), ω (x, y, z), ṗ_c (x, y, z).
     pub q: [f64; 12],
     /// Input weight on forces (N⁻²) and on moments ((N m)⁻²).
@@ -149,6 +166,7 @@ impl Default for MpcConfig {
         MpcConfig {
             horizon: 10,
             dt_s: 0.04,
+            input_blocks: vec![1, 1, 2, 3, 3],
             q: [100.0, 100.0, 0.0, 200.0, 200.0, 300.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
             r_force: 1e-4,
             r_moment: 1e-2,
@@ -190,6 +208,14 @@ impl MpcConfig {
         }
         if self.horizon == 0 || self.horizon > 50 {
             return Err(format!("mpc.horizon = {} must be 1..50", self.horizon));
+        }
+        if !self.input_blocks.is_empty()
+            && (self.input_blocks.contains(&0) || self.input_blocks.iter().sum::<usize>() != self.horizon)
+        {
+            return Err(format!(
+                "mpc.input_blocks = {:?}: every block >= 1 step, summing to mpc.horizon = {}",
+                self.input_blocks, self.horizon
+            ));
         }
         if self.q.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
             return Err("mpc.q: every weight must be finite and >= 0".into());
@@ -364,6 +390,16 @@ mod tests {
         assert_eq!(c.mpc, d.mpc, "config/brace.toml's [mpc] matches the built-in defaults");
         assert_eq!(c.gateway, d.gateway, "config/brace.toml's [gateway] matches the built-in defaults");
         assert_eq!(c.control.recovery, d.control.recovery, "[control.recovery] matches the defaults");
+    }
+
+    #[test]
+    fn input_blocks_must_cover_the_horizon() {
+        let ok = |blocks: Vec<usize>| MpcConfig { input_blocks: blocks, ..MpcConfig::default() }.validate();
+        assert!(ok(vec![]).is_ok() && ok(vec![1; 10]).is_ok() && ok(vec![4, 6]).is_ok());
+        for bad in [vec![1, 2, 3], vec![5, 6], vec![0, 10]] {
+            let err = ok(bad.clone()).unwrap_err();
+            assert!(err.contains("input_blocks"), "{bad:?}: {err}");
+        }
     }
 
     #[test]

@@ -35,6 +35,7 @@ pub struct Inbox {
     pub lidar: Option<Vec<u8>>,
     pub joint_cmd: Option<Vec<u8>>,
     pub walls: Option<Vec<u8>>,
+    pub recovery: Option<Vec<u8>>,
 }
 
 #[derive(Debug, Default)]
@@ -47,6 +48,8 @@ pub struct Live {
     pub lidar: Option<LidarScan>,
     /// The newest walls from perception (the robot's own view).
     pub detected: Option<msg::WallList>,
+    /// The control's recovery mode (srb-mpc-hlip): mode, hand target, contact.
+    pub recovery: Option<msg::RecoveryState>,
     /// The controller named in the newest joint command (the one in force).
     pub controller: Option<String>,
     pub scene: Option<Scenario>,
@@ -180,6 +183,9 @@ impl Live {
         if let Some(m) = take(&mut inbox.walls) {
             self.detected = Some(m);
         }
+        if let Some(m) = take(&mut inbox.recovery) {
+            self.recovery = Some(m);
+        }
     }
 
     pub fn on_truth(&mut self, t: GroundTruth, run: &RunConfig) {
@@ -192,6 +198,7 @@ impl Live {
             self.lidar = None;
             self.lidar_sent_tick = None;
             self.detected = None;
+            self.recovery = None;
         }
         self.last_truth_tick = Some(h.tick);
         let com_z = t.com_position_world_m.map(|p| p.z).unwrap_or(0.0);
@@ -324,6 +331,23 @@ impl Live {
         })
     }
 
+    /// The recovery mode as the control publishes it; null before its first message.
+    fn recovery_json(&self) -> Value {
+        let Some(r) = &self.recovery else { return Value::Null };
+        let point = |v: &Option<Vec3>, on: bool| if on { json!(r3(arr(v))) } else { Value::Null };
+        json!({
+            "mode": r.mode,
+            "hand": if r.hand == 0 { "left" } else { "right" },
+            "hand_target_world_m": point(&r.hand_target_world_m, r.has_target),
+            "in_contact": r.in_contact,
+            "contact_point_world_m": point(&r.contact_point_world_m, r.in_contact),
+            "contact_normal_world": point(&r.contact_normal_world, r.in_contact),
+            "fast_steps": r.fast_steps,
+            "reaches": r.reaches,
+            "recoveries": r.recoveries,
+        })
+    }
+
     /// The body of `GET /api/v1/state`.
     pub fn state_json(&self) -> Value {
         let h = self.truth.as_ref().and_then(|t| t.header).unwrap_or_default();
@@ -358,6 +382,7 @@ impl Live {
             "detected_walls": detected_json(&self.detected),
             "plan": plan,
             "mpc": self.mpc_json(),
+            "recovery": self.recovery_json(),
             "sim": self.sim_json(),
         })
     }
@@ -400,7 +425,12 @@ impl Live {
             "mpc": self.mpc_json(),
             "walls": walls_json(&self.scene),
             "detected_walls": detected_json(&self.detected),
-            "hand_target_world_m": null,
+            "recovery": self.recovery_json(),
+            "hand_target_world_m": self
+                .recovery
+                .as_ref()
+                .filter(|r| r.has_target)
+                .map(|r| r3(arr(&r.hand_target_world_m))),
         });
         if let Some(scan) = &self.lidar {
             let tick = scan.header.map(|h| h.tick);
@@ -526,5 +556,36 @@ mod tests {
         assert_eq!(s["contacts"]["left_foot"], true);
         assert_eq!(s["contacts"]["right_foot"], false);
         assert_eq!(s["sim"]["state"], "running");
+        assert_eq!(s["recovery"], Value::Null, "no recovery state yet");
+    }
+
+    #[test]
+    fn the_recovery_state_and_hand_target_reach_state_and_telemetry_until_a_new_run() {
+        let mut live = Live::default();
+        live.on_truth(truth(5, 0.7, 0.0), &RunConfig::default());
+        let mut inbox = Inbox {
+            recovery: Some(
+                msg::RecoveryState {
+                    mode: "reaching".into(),
+                    hand: 1,
+                    has_target: true,
+                    hand_target_world_m: Some(Vec3 { x: 0.1, y: -0.53, z: 1.0 }),
+                    reaches: 1,
+                    ..Default::default()
+                }
+                .encode_to_vec(),
+            ),
+            ..Default::default()
+        };
+        live.absorb(&mut inbox, &RunConfig::default());
+        let s = live.state_json();
+        assert_eq!(s["recovery"]["mode"], "reaching");
+        assert_eq!(s["recovery"]["hand"], "right");
+        assert_eq!(s["recovery"]["contact_point_world_m"], Value::Null, "not in contact yet");
+        assert_eq!(s["recovery"]["reaches"], 1);
+        let f = live.telemetry_frame();
+        assert_eq!(f["hand_target_world_m"], json!([0.1, -0.53, 1.0]));
+        live.on_truth(truth(0, 0.7, 0.0), &RunConfig::default());
+        assert_eq!(live.telemetry_frame()["hand_target_world_m"], Value::Null, "a new run starts without one");
     }
 }

@@ -50,6 +50,7 @@ pub async fn subscribe(
     park!(keys.sim_lidar, |i, b| i.lidar = Some(b));
     park!(keys.joint_cmd, |i, b| i.joint_cmd = Some(b));
     park!(keys.perception_walls, |i, b| i.walls = Some(b));
+    park!(keys.control_recovery, |i, b| i.recovery = Some(b));
     let (live_alive, keys_alive) = (live.clone(), keys.clone());
     let alive = session
         .liveliness()

@@ -55,7 +55,7 @@ pub fn document(cfg: &GatewayConfig, scenarios: &[String]) -> Value {
                 ("200", "the simulator restarted"),
                 &[("503", "the simulator refused the reset or did not answer")],
             )},
-            "/api/v1/state": {"get": {"summary": "Newest estimate, ground truth (marked), mode, contacts, walls, MPC solve time",
+            "/api/v1/state": {"get": {"summary": "Newest estimate, ground truth (marked), mode, contacts, walls, MPC solve time, recovery mode and hand target",
                 "responses": {"200": ok_json("the robot's state")}}},
             "/api/v1/health": {"get": {"summary": "Each service alive or not (Zenoh liveliness), last tick, deadline misses, the 3D view's URL",
                 "responses": {"200": ok_json("health")}}},

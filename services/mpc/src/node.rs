@@ -80,17 +80,22 @@ impl MpcService {
                 if hands[1].is_some() {
                     out.right_hand_force_world_n = sol.hand_force_world_n.get(1).map(v3);
                 }
-                let (mut dv, mut dw) = (0.0f64, 0.0f64);
+                let (mut dv, mut dw, mut dv_xy, mut dw_xy) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
                 for (x, r) in sol.predicted.iter().zip(&problem.reference) {
                     let v = Vector3::new(x[9], x[10], x[11]);
                     let w = Vector3::new(x[6], x[7], x[8]);
-                    dv = dv.max((v - Vector3::new(r[9], r[10], r[11])).norm());
-                    dw = dw.max((w - Vector3::new(r[6], r[7], r[8])).norm());
+                    let (ev, ew) = (v - Vector3::new(r[9], r[10], r[11]), w - Vector3::new(r[6], r[7], r[8]));
+                    dv = dv.max(ev.norm());
+                    dw = dw.max(ew.norm());
+                    dv_xy = dv_xy.max(ev.xy().norm());
+                    dw_xy = dw_xy.max(ew.xy().norm());
                     out.predicted_com_velocity_world_m_s.push(v3(&v));
                     out.predicted_angular_velocity_world_rad_s.push(v3(&w));
                 }
                 out.max_velocity_deviation_m_s = dv;
                 out.max_angular_velocity_deviation_rad_s = dw;
+                out.max_horizontal_velocity_deviation_m_s = dv_xy;
+                out.max_tilt_rate_deviation_rad_s = dw_xy;
                 out.solve_us = sol.solve_us;
                 out.iterations = sol.iterations;
             }

@@ -8,6 +8,11 @@
 //! - [`Formulation::Auto`] (the service's): condensed for small patterns, sparse for large ones, as
 //!   `brace bench mpc` measured.
 //!
+//! Move blocking (`mpc.input_blocks`): consecutive horizon steps share one input vector, split where
+//! the contacts change, so the default [1, 1, 2, 3, 3] solves 5 (or 6) input groups instead of 10
+//! while every step keeps its state, its cost and its contacts. The condensed Hessian, whose
+//! factorisation is most of the solve, shrinks with the square of the inputs.
+//!
 //! A contact out of contact has no inputs at that horizon step (a swing foot is removed from the
 //! problem, not forced to zero): single support solves half the foot inputs of double support. The
 //! problem's structure is then its contact pattern (which contacts act at each step); one Clarabel
@@ -91,8 +96,9 @@ pub enum Formulation {
     Sparse,
     Condensed,
     /// Per contact pattern, whichever `brace bench mpc` measured faster: condensed up to
-    /// [`CONDENSED_MAX_INPUTS`] inputs over the horizon (single support), sparse above (double
-    /// support, a hand on a wall), where the dense Hessian's factorisation costs more than the states.
+    /// [`CONDENSED_MAX_INPUTS`] inputs over the horizon (with the default blocks every pattern but
+    /// both feet and a hand throughout), sparse above, where the dense Hessian's factorisation costs
+    /// more than the states.
     Auto,
 }
 
@@ -160,9 +166,16 @@ struct Discrete {
     cd: StateVec,
 }
 
-/// The contacts in play at each horizon step: the problem's structure. One bit per slot: left foot,
-/// right foot, then the hands.
+/// The contacts in play at each horizon step and the input groups: the problem's structure. One bit
+/// per slot (left foot, right foot, then the hands), and [`GROUP_START`] on a step that starts an
+/// input group.
 type Pattern = Vec<u8>;
+
+/// The pattern's flag for a step whose inputs start a new group (move blocking).
+const GROUP_START: u8 = 0x80;
+
+/// At most this many hand slots: the pattern's bits hold the feet, the hands and [`GROUP_START`].
+pub const MAX_HANDS: usize = 5;
 
 /// A contact slot acting at one step: which slot, its inputs' offset within the step's inputs.
 #[derive(Clone, Copy)]
@@ -200,10 +213,13 @@ pub struct Mpc {
     hands: usize,
     solvers: std::collections::HashMap<Pattern, PatternSolver>,
     uses: u64,
-    /// The last solve's pattern and layout.
+    /// The last solve's pattern and, per input group, its active contacts and input count.
     pattern: Pattern,
     layout: Vec<Vec<ActiveSlot>>,
     nu: Vec<usize>,
+    /// Per input group its number of steps; per horizon step its input group.
+    group_len: Vec<usize>,
+    step_group: Vec<usize>,
     p_trip: Triplets,
     a_trip: Triplets,
     q_vec: Vec<f64>,
@@ -219,6 +235,9 @@ impl Mpc {
     /// An MPC for problems with two feet and `hands` hand slots.
     pub fn new(config: MpcConfig, formulation: Formulation, hands: usize) -> Result<Self, String> {
         config.validate()?;
+        if hands > MAX_HANDS {
+            return Err(format!("{hands} hand slots: at most {MAX_HANDS}"));
+        }
         Ok(Mpc {
             config,
             formulation,
@@ -230,6 +249,8 @@ impl Mpc {
             pattern: Vec::new(),
             layout: Vec::new(),
             nu: Vec::new(),
+            group_len: Vec::new(),
+            step_group: Vec::new(),
             p_trip: Triplets::default(),
             a_trip: Triplets::default(),
             q_vec: Vec::new(),
@@ -266,11 +287,17 @@ impl Mpc {
         if slot < 2 { step.feet[slot].as_ref() } else { step.hands.get(slot - 2).and_then(|c| c.as_ref()) }
     }
 
-    /// The pattern and per-step layout of `problem`.
+    /// The pattern of `problem` and its input groups: the configured blocks, each split where the
+    /// contacts change inside it (a group's steps share one input vector, so one contact set).
     fn plan_layout(&mut self, problem: &MpcProblem) {
         self.pattern.clear();
         self.layout.clear();
         self.nu.clear();
+        self.group_len.clear();
+        self.step_group.clear();
+        let n = problem.steps.len();
+        let blocks = if self.config.input_blocks.is_empty() { vec![1; n] } else { self.config.input_blocks.clone() };
+        let mut active_at = Vec::with_capacity(n);
         for step in &problem.steps {
             let mut bits = 0u8;
             let mut active = Vec::new();
@@ -283,9 +310,32 @@ impl Mpc {
                 }
             }
             self.pattern.push(bits);
-            self.layout.push(active);
-            self.nu.push(offset);
+            active_at.push((active, offset));
         }
+        let mut block_start = 0;
+        for len in blocks {
+            let block_end = block_start + len;
+            let mut k = block_start;
+            while k < block_end {
+                let mut end = k + 1;
+                while end < block_end && self.pattern[end] == self.pattern[k] {
+                    end += 1;
+                }
+                self.pattern[k] |= GROUP_START;
+                let (active, nu) = active_at[k].clone();
+                self.layout.push(active);
+                self.nu.push(nu);
+                self.group_len.push(end - k);
+                self.step_group.extend(std::iter::repeat_n(self.layout.len() - 1, end - k));
+                k = end;
+            }
+            block_start = block_end;
+        }
+    }
+
+    /// Number of input groups of the last layout.
+    fn groups(&self) -> usize {
+        self.nu.len()
     }
 
     fn discretise(&self, problem: &MpcProblem) -> Discrete {
@@ -296,8 +346,9 @@ impl Mpc {
             .steps
             .iter()
             .zip(&problem.reference)
-            .zip(&self.layout)
-            .map(|((step, xref), active)| {
+            .zip(&self.step_group)
+            .map(|((step, xref), &g)| {
+                let active = &self.layout[g];
                 let com = Vector3::new(xref[3], xref[4], xref[5]);
                 let contacts: Vec<&Contact> =
                     active.iter().map(|s| Self::contact(step, s.slot).expect("active")).collect();
@@ -309,7 +360,7 @@ impl Mpc {
         Discrete { ad, bd, cd }
     }
 
-    /// Inequality rows of step `k`'s inputs at column `u0` into `a`, their right-hand sides into `b`.
+    /// Inequality rows of input group `k` at column `u0` into `a`, their right-hand sides into `b`.
     fn input_rows(&self, k: usize, u0: usize, row: &mut usize, a: &mut Triplets, b: &mut Vec<f64>) {
         let c = &self.config;
         for s in &self.layout[k] {
@@ -359,7 +410,7 @@ impl Mpc {
         }
     }
 
-    /// The inequality rows of every step's inputs (step k's first input at column `u_at[k]`), from `row`.
+    /// The inequality rows of every group's inputs (group g's first input at column `u_at[g]`), from `row`.
     fn all_input_rows(&mut self, u_at: &[usize], row: &mut usize) {
         let mut a = std::mem::take(&mut self.a_trip);
         let mut b = std::mem::take(&mut self.b_vec);
@@ -370,9 +421,11 @@ impl Mpc {
         self.b_vec = b;
     }
 
-    /// Input weights of step `k` and ū_k: the weight shared by the stance feet (F_z only).
+    /// Input weights of group `k` and its ū: the weight shared by the stance feet (F_z only). The
+    /// weights count once per step the group holds its inputs, so blocking keeps the objective.
     fn input_cost(&self, problem: &MpcProblem, k: usize) -> (Vec<f64>, Vec<f64>) {
-        let (rf, rm) = (self.config.r_force, self.config.r_moment);
+        let steps = self.group_len[k] as f64;
+        let (rf, rm) = (self.config.r_force * steps, self.config.r_moment * steps);
         let feet = self.layout[k].iter().filter(|s| s.slot < 2).count();
         let share = if feet > 0 { problem.body.mass_kg * -problem.gravity_m_s2.z / feet as f64 } else { 0.0 };
         let (mut w, mut u) = (Vec::with_capacity(self.nu[k]), vec![0.0; self.nu[k]]);
@@ -387,15 +440,31 @@ impl Mpc {
         (w, u)
     }
 
-    /// Column of step k's first input and of x_{k+1} in the sparse formulation.
+    /// Columns in the sparse formulation: of each group's first input, and of each x_{k+1}. A group's
+    /// inputs come just before the states of its steps (z = [u_g0, x₁ … x_{L0}, u_g1, …]): banded.
     fn sparse_columns(&self) -> (Vec<usize>, Vec<usize>) {
         let (mut u_at, mut x_at, mut col) = (Vec::new(), Vec::new(), 0);
-        for &nu in &self.nu {
+        for (&nu, &len) in self.nu.iter().zip(&self.group_len) {
             u_at.push(col);
-            x_at.push(col + nu);
-            col += nu + NX;
+            col += nu;
+            for _ in 0..len {
+                x_at.push(col);
+                col += NX;
+            }
         }
         (u_at, x_at)
+    }
+
+    /// Column of each group's first input in the condensed formulation (inputs only).
+    fn condensed_columns(&self) -> Vec<usize> {
+        self.nu
+            .iter()
+            .scan(0, |acc, &nu| {
+                let at = *acc;
+                *acc += nu;
+                Some(at)
+            })
+            .collect()
     }
 
     /// Builds the sparse formulation's P, q, A, b, cones.
@@ -406,15 +475,19 @@ impl Mpc {
         self.a_trip.clear_values();
         self.q_vec.clear();
         self.b_vec.clear();
-        for k in 0..n {
-            let (r, u_nom) = self.input_cost(problem, k);
-            for (i, w) in r.iter().enumerate() {
-                self.p_trip.push(u_at[k] + i, u_at[k] + i, *w);
-                self.q_vec.push(-w * u_nom[i]);
+        // q in column order: each group's inputs, then its steps' states.
+        for (k, (&x_col, xref)) in x_at.iter().zip(&problem.reference).enumerate() {
+            let g = self.step_group[k];
+            if k == 0 || self.step_group[k - 1] != g {
+                let (r, u_nom) = self.input_cost(problem, g);
+                for (i, w) in r.iter().enumerate() {
+                    self.p_trip.push(u_at[g] + i, u_at[g] + i, *w);
+                    self.q_vec.push(-w * u_nom[i]);
+                }
             }
             for i in 0..NX {
-                self.p_trip.push(x_at[k] + i, x_at[k] + i, self.config.q[i]);
-                self.q_vec.push(-self.config.q[i] * problem.reference[k][i]);
+                self.p_trip.push(x_col + i, x_col + i, self.config.q[i]);
+                self.q_vec.push(-self.config.q[i] * xref[i]);
             }
         }
         // Dynamics: x_{k+1} − A_d x_k − B_d u_k = c_d (+ A_d x_0 for k = 0).
@@ -430,8 +503,9 @@ impl Mpc {
                         }
                     }
                 }
-                for j in 0..self.nu[k] {
-                    self.a_trip.push(row + i, u_at[k] + j, -d.bd[k][(i, j)]);
+                let g = self.step_group[k];
+                for j in 0..self.nu[g] {
+                    self.a_trip.push(row + i, u_at[g] + j, -d.bd[k][(i, j)]);
                 }
                 self.b_vec.push(d.cd[i] + if k == 0 { ax0[i] } else { 0.0 });
             }
@@ -447,15 +521,7 @@ impl Mpc {
     /// Builds the condensed formulation: X = S x₀ + T U + c, H = Tᵀ Q̄ T + R̄, q = Tᵀ Q̄ (S x₀ + c − X_ref).
     fn build_condensed(&mut self, problem: &MpcProblem, d: &Discrete) {
         let n = self.config.horizon;
-        let u_at: Vec<usize> = self
-            .nu
-            .iter()
-            .scan(0, |acc, &nu| {
-                let at = *acc;
-                *acc += nu;
-                Some(at)
-            })
-            .collect();
+        let u_at = self.condensed_columns();
         let n_u: usize = self.nu.iter().sum();
         // The free response (U = 0) and powers of A_d.
         let mut free = Vec::with_capacity(n);
@@ -468,12 +534,14 @@ impl Mpc {
         for k in 1..n {
             ad_pow[k] = d.ad * ad_pow[k - 1];
         }
-        // T block (k, j) = A_d^{k−j} B_d[j] for j ≤ k: the effect of u_j on x_{k+1}.
+        // T block (k, g) = Σ_{j ∈ g, j ≤ k} A_d^{k−j} B_d[j]: the effect of group g's inputs on x_{k+1}.
         let mut t = DMatrix::<f64>::zeros(n * NX, n_u);
         for k in 0..n {
             for j in 0..=k {
+                let g = self.step_group[j];
                 let blk = ad_pow[k - j] * &d.bd[j];
-                t.view_mut((k * NX, u_at[j]), (NX, self.nu[j])).copy_from(&blk);
+                let mut view = t.view_mut((k * NX, u_at[g]), (NX, self.nu[g]));
+                view += blk;
             }
         }
         let qbar = DVector::from_iterator(n * NX, (0..n).flat_map(|_| self.config.q.iter().copied()));
@@ -486,7 +554,7 @@ impl Mpc {
             }
         }
         let mut g = qt.transpose() * err;
-        for k in 0..n {
+        for k in 0..self.groups() {
             let (r, u_nom) = self.input_cost(problem, k);
             for (i, w) in r.iter().enumerate() {
                 h[(u_at[k] + i, u_at[k] + i)] += w;
@@ -601,11 +669,11 @@ impl Mpc {
             }
             Formulation::Condensed => {
                 let mut x = problem.x0;
-                let mut at = 0;
+                let u_at = self.condensed_columns();
                 (0..n)
                     .map(|k| {
-                        let u = DVector::from_column_slice(&z[at..at + self.nu[k]]);
-                        at += self.nu[k];
+                        let g = self.step_group[k];
+                        let u = DVector::from_column_slice(&z[u_at[g]..u_at[g] + self.nu[g]]);
                         let bu = &d.bd[k] * u;
                         x = d.ad * x + StateVec::from_iterator(bu.iter().copied()) + d.cd;
                         x
@@ -626,7 +694,7 @@ impl Mpc {
         self.used
     }
 
-    /// The stacked inputs u₀ … u_{N−1} of the last solve (active contacts only), for cross-checks.
+    /// The stacked inputs of the last solve's groups (active contacts only), for cross-checks.
     pub fn last_inputs(&self) -> Option<Vec<f64>> {
         let x = &self.last_solver()?.solution.x;
         Some(match self.used {
@@ -770,13 +838,20 @@ mod tests {
     }
 
     #[test]
-    fn auto_takes_condensed_for_single_support_and_sparse_for_double_support() {
-        let mut mpc = Mpc::new(config(), Formulation::Auto, 0).unwrap();
+    fn auto_takes_condensed_for_few_inputs_and_sparse_for_many() {
+        // Unblocked: single support's 50 inputs condensed, double support's 100 sparse.
+        let unblocked = MpcConfig { input_blocks: vec![], ..config() };
+        let mut mpc = Mpc::new(unblocked, Formulation::Auto, 0).unwrap();
         let single = mpc.solve(&pushed(10, false)).unwrap();
         assert_eq!(mpc.used_formulation(), Formulation::Condensed);
         mpc.solve(&at_rest(10, [true, true], false)).unwrap();
         assert_eq!(mpc.used_formulation(), Formulation::Sparse);
-        let (_, sparse) = solve(Formulation::Sparse, &pushed(10, false), 0);
+        // With the default blocks double support has 50 inputs: condensed.
+        let mut blocked = Mpc::new(config(), Formulation::Auto, 0).unwrap();
+        blocked.solve(&at_rest(10, [true, true], false)).unwrap();
+        assert_eq!(blocked.used_formulation(), Formulation::Condensed);
+        let mut sparse = Mpc::new(MpcConfig { input_blocks: vec![], ..config() }, Formulation::Sparse, 0).unwrap();
+        let sparse = sparse.solve(&pushed(10, false)).unwrap();
         assert!((single.foot_force_world_n[1] - sparse.foot_force_world_n[1]).norm() < 1e-3);
         assert!((single.predicted[9] - sparse.predicted[9]).norm() < 1e-6);
     }
@@ -784,12 +859,64 @@ mod tests {
     #[test]
     fn sparse_and_condensed_find_the_same_optimum() {
         let problem = pushed(10, true);
-        let (sparse, _) = solve(Formulation::Sparse, &problem, 1);
-        let (condensed, _) = solve(Formulation::Condensed, &problem, 1);
-        let (us, uc) = (sparse.last_inputs().unwrap(), condensed.last_inputs().unwrap());
-        let scale = us.iter().map(|v| v.abs()).fold(0.0, f64::max);
-        let worst = us.iter().zip(&uc).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-        assert!(worst <= 1e-4 * scale, "worst input difference {worst} of {scale}");
+        for blocks in [vec![], MpcConfig::default().input_blocks] {
+            let config = MpcConfig { input_blocks: blocks.clone(), ..config() };
+            let mut sparse = Mpc::new(config.clone(), Formulation::Sparse, 1).unwrap();
+            let mut condensed = Mpc::new(config, Formulation::Condensed, 1).unwrap();
+            let (xs, xc) = (sparse.solve(&problem).unwrap(), condensed.solve(&problem).unwrap());
+            let (us, uc) = (sparse.last_inputs().unwrap(), condensed.last_inputs().unwrap());
+            assert_eq!(us.len(), uc.len());
+            let scale = us.iter().map(|v| v.abs()).fold(0.0, f64::max);
+            let worst = us.iter().zip(&uc).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            assert!(worst <= 1e-4 * scale, "blocks {blocks:?}: worst input difference {worst} of {scale}");
+            assert!((xs.predicted[9] - xc.predicted[9]).norm() < 1e-4, "blocks {blocks:?}: same prediction");
+        }
+    }
+
+    /// Problem with the stance on the right foot for steps 0..switch and on the left one after.
+    fn stance_switch_at(switch: usize) -> MpcProblem {
+        let mut p = pushed(10, false);
+        let left = Contact::line_foot(Vector3::new(0.15, 0.1, 0.0), 0.0);
+        for step in &mut p.steps[switch..] {
+            step.feet = [Some(left.clone()), None];
+        }
+        p
+    }
+
+    #[test]
+    fn move_blocking_holds_inputs_over_its_blocks_and_splits_them_at_contact_changes() {
+        let blocked = MpcConfig { input_blocks: vec![1, 1, 2, 3, 3], ..config() };
+        let mut mpc = Mpc::new(blocked.clone(), Formulation::Sparse, 0).unwrap();
+        mpc.solve(&at_rest(10, [true, true], false)).unwrap();
+        assert_eq!(mpc.size(), (5 * 10 + 10 * 12, 10 * 12 + 5 * 20), "five input groups on two feet");
+        // The stance switches inside the block of steps 4..=6: it splits into {4} and {5, 6}.
+        mpc.solve(&stance_switch_at(5)).unwrap();
+        assert_eq!(mpc.group_len, vec![1, 1, 2, 1, 2, 3]);
+        assert_eq!(mpc.size(), (6 * 5 + 10 * 12, 10 * 12 + 6 * 10));
+        // A held input is one vector: replaying the sparse solution's inputs through the dynamics,
+        // each group's inputs at each of its steps, gives its predicted states.
+        let problem = stance_switch_at(5);
+        let sol = mpc.solve(&problem).unwrap();
+        let d = mpc.discretise(&problem);
+        let (u_at, _) = mpc.sparse_columns();
+        let z = mpc.last_solution().unwrap();
+        let mut x = problem.x0;
+        for k in 0..10 {
+            let g = mpc.step_group[k];
+            let u = DVector::from_column_slice(&z[u_at[g]..u_at[g] + mpc.nu[g]]);
+            let bu = &d.bd[k] * u;
+            x = d.ad * x + StateVec::from_iterator(bu.iter().copied()) + d.cd;
+            assert!((x - sol.predicted[k]).norm() < 1e-6, "step {k}");
+        }
+        // Blocks of one step are no blocking at all.
+        let ones = MpcConfig { input_blocks: vec![1; 10], ..config() };
+        let none = MpcConfig { input_blocks: vec![], ..config() };
+        let a = Mpc::new(ones, Formulation::Sparse, 0).unwrap().solve(&problem).unwrap();
+        let b = Mpc::new(none, Formulation::Sparse, 0).unwrap().solve(&problem).unwrap();
+        assert_eq!(a.foot_force_world_n, b.foot_force_world_n);
+        // Blocking costs the objective little: the first step's force moves by a few percent at most.
+        let f_blocked = sol.foot_force_world_n[1];
+        assert!((f_blocked - b.foot_force_world_n[1]).norm() < 0.05 * b.foot_force_world_n[1].norm());
     }
 
     #[test]
@@ -807,13 +934,14 @@ mod tests {
 
     #[test]
     fn solves_reuse_the_solver_and_a_bounded_solve_is_an_error() {
-        let mut mpc = Mpc::new(config(), Formulation::Sparse, 0).unwrap();
+        let unblocked = MpcConfig { input_blocks: vec![], ..config() };
+        let mut mpc = Mpc::new(unblocked.clone(), Formulation::Sparse, 0).unwrap();
         let first = mpc.solve(&pushed(10, false)).unwrap();
         let mut harder = pushed(10, false);
         harder.x0[10] = 0.6;
         let second = mpc.solve(&harder).unwrap();
         assert_eq!(mpc.setups, 1, "the same contact pattern reuses its solver");
-        let fresh = Mpc::new(config(), Formulation::Sparse, 0).unwrap().solve(&harder).unwrap();
+        let fresh = Mpc::new(unblocked, Formulation::Sparse, 0).unwrap().solve(&harder).unwrap();
         let diff = (second.foot_force_world_n[1] - fresh.foot_force_world_n[1]).norm();
         assert!(diff < 1e-4 * fresh.foot_force_world_n[1].norm(), "in-place update: {diff} N apart");
         assert!(first.iterations > 0 && (first.foot_force_world_n[1] - second.foot_force_world_n[1]).norm() > 1.0);
