@@ -97,6 +97,24 @@ impl Default for RecoveryConfig {
     }
 }
 
+impl RecoveryConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let checks = [
+            ("velocity_deviation_m_s", self.velocity_deviation_m_s, 0.0, 10.0),
+            ("angular_deviation_rad_s", self.angular_deviation_rad_s, 0.0, 50.0),
+            ("reach_m", self.reach_m, 0.0, 2.0),
+            ("press_m", self.press_m, 0.0, 0.2),
+            ("brace_arm_gain_scale", self.brace_arm_gain_scale, 0.0, 1.0),
+        ];
+        for (name, v, lo, hi) in checks {
+            if !(v.is_finite() && (lo..=hi).contains(&v)) {
+                return Err(format!("control.recovery.{name} = {v} must be in [{lo}, {hi}]"));
+            }
+        }
+        Ok(())
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct StandConfig {
@@ -368,6 +386,7 @@ impl BraceConfig {
         let config: BraceConfig =
             toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {}", path.display(), e.message()))?;
         config.mpc.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
+        config.control.recovery.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         config.gateway.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         Ok((config, Some(path)))
     }
@@ -390,6 +409,15 @@ mod tests {
         assert_eq!(c.mpc, d.mpc, "config/brace.toml's [mpc] matches the built-in defaults");
         assert_eq!(c.gateway, d.gateway, "config/brace.toml's [gateway] matches the built-in defaults");
         assert_eq!(c.control.recovery, d.control.recovery, "[control.recovery] matches the defaults");
+    }
+
+    #[test]
+    fn recovery_values_out_of_range_are_errors() {
+        assert!(RecoveryConfig::default().validate().is_ok());
+        let bad = RecoveryConfig { brace_arm_gain_scale: 1.5, ..RecoveryConfig::default() };
+        assert!(bad.validate().unwrap_err().contains("brace_arm_gain_scale"));
+        let nan = RecoveryConfig { velocity_deviation_m_s: f64::NAN, ..RecoveryConfig::default() };
+        assert!(nan.validate().unwrap_err().contains("velocity_deviation_m_s"));
     }
 
     #[test]

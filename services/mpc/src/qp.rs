@@ -9,8 +9,8 @@
 //!   `brace bench mpc` measured.
 //!
 //! Move blocking (`mpc.input_blocks`): consecutive horizon steps share one input vector, split where
-//! the contacts change, so the default [1, 1, 2, 3, 3] solves 5 (or 6) input groups instead of 10
-//! while every step keeps its state, its cost and its contacts. The condensed Hessian, whose
+//! the contacts change, so the default [1, 1, 2, 3, 3] solves 5 input groups instead of 10 (one more
+//! per block a stance switch splits) while every step keeps its state, its cost and its contacts. The condensed Hessian, whose
 //! factorisation is most of the solve, shrinks with the square of the inputs.
 //!
 //! A contact out of contact has no inputs at that horizon step (a swing foot is removed from the
