@@ -179,6 +179,11 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     Ok(summary)
 }
 
+/// `slot` becomes the larger of itself and `v` (None counts as 0).
+fn raise(slot: &mut Option<f64>, v: f64) {
+    *slot = Some(slot.unwrap_or(0.0).max(v));
+}
+
 fn percentile(values: &mut [f64], p: f64) -> Option<f64> {
     values.sort_by(f64::total_cmp);
     crate::stats::percentile(values, p)
@@ -268,10 +273,10 @@ async fn drive(
                     if m.ok {
                         mpc_times.push(m.solve_us);
                         if m.header.map(|h| h.sim_time_s).unwrap_or(0.0) >= 1.0 {
-                            dev_v = Some(dev_v.unwrap_or(0.0).max(m.max_velocity_deviation_m_s));
-                            dev_w = Some(dev_w.unwrap_or(0.0).max(m.max_angular_velocity_deviation_rad_s));
-                            dev_v_xy = Some(dev_v_xy.unwrap_or(0.0).max(m.max_horizontal_velocity_deviation_m_s));
-                            dev_tilt = Some(dev_tilt.unwrap_or(0.0).max(m.max_tilt_rate_deviation_rad_s));
+                            raise(&mut dev_v, m.max_velocity_deviation_m_s);
+                            raise(&mut dev_w, m.max_angular_velocity_deviation_rad_s);
+                            raise(&mut dev_v_xy, m.max_horizontal_velocity_deviation_m_s);
+                            raise(&mut dev_tilt, m.max_tilt_rate_deviation_rad_s);
                         }
                     }
                 }

@@ -34,7 +34,10 @@ pub struct HlipController {
     kp: Vec<f64>,
     kd: Vec<f64>,
     base_height_m: f64,
+    /// The measured configuration (the estimator's base pose and the joints) of the last command.
     qpos: Vec<f64>,
+    /// Its kinematics, for what runs after the command on the same tick (the recovery's arm).
+    kin_measured: Option<Kinematics>,
 }
 
 impl HlipController {
@@ -44,7 +47,12 @@ impl HlipController {
         let legs = [Leg::new(&model, "left_foot")?, Leg::new(&model, "right_foot")?];
         let base_height_m = -brace_core::kinematics::NominalStance::of(&model)?.sole_z_m;
         let qpos = key.qpos.clone();
-        Ok(HlipController { model, params, legs, nominal_q, kp, kd, base_height_m, qpos })
+        Ok(HlipController { model, params, legs, nominal_q, kp, kd, base_height_m, qpos, kin_measured: None })
+    }
+
+    /// The measured configuration and its kinematics of the last successful command.
+    pub fn measured(&self) -> Option<(&[f64], &Kinematics)> {
+        self.kin_measured.as_ref().map(|k| (self.qpos.as_slice(), k))
     }
 
     /// Joint command for `state` following `plan` (the plan of the same tick).
@@ -103,8 +111,9 @@ impl HlipController {
         for (j, joint) in model.joints.iter().enumerate() {
             self.qpos[joint.qpos_index] = joints.position_rad[j];
         }
-        let measured = self.qpos.clone();
-        let kin_measured = Kinematics::new(model, &measured);
+        self.kin_measured = None;
+        let measured = &self.qpos;
+        let kin_measured = Kinematics::new(model, measured);
         // Swing leg: IK at the estimated base pose.
         let mut q_swing = measured.clone();
         solve_leg(model, &mut q_swing, &self.legs[swing], &swing_des, &heading_axis, 4);
@@ -151,6 +160,7 @@ impl HlipController {
                 out.tau_ff_nm[j] = (out.tau_ff_nm[j] + gain * rate).clamp(-limit, limit);
             }
         }
+        self.kin_measured = Some(kin_measured);
         Ok(())
     }
 }

@@ -68,12 +68,8 @@ pub fn solve_leg(
             }
         }
         let e = SVector::<f64, 6>::new(e_p.x, e_p.y, e_p.z, e_r.x, e_r.y, e_r.z);
-        let jtj = j.transpose() * j + SMatrix::<f64, 5, 5>::identity() * (DAMPING * DAMPING);
-        let Some(dq) = jtj.cholesky().map(|c| c.solve(&(j.transpose() * e))) else { break };
-        for (c, &ji) in leg.joints.iter().enumerate() {
-            let joint = &model.joints[ji];
-            let q = &mut qpos[joint.qpos_index];
-            *q = (*q + dq[c]).clamp(joint.range_rad[0], joint.range_rad[1]);
+        if !damped_step(model, qpos, &leg.joints, &j, &e, DAMPING) {
+            break;
         }
         if error < 1e-6 && e_r.norm() < 1e-6 {
             return error;
@@ -142,14 +138,29 @@ pub fn solve_arm(
                 j[(r, c)] = jac.jacp[(r, dof)];
             }
         }
-        let jt = j.transpose();
-        let Some(inv) = (jt * j + SMatrix::<f64, 4, 4>::identity() * DAMPING * DAMPING).try_inverse() else { break };
-        let dq: SVector<f64, 4> = inv * jt * e;
-        for (c, &ji) in arm.joints.iter().enumerate() {
-            let joint = &model.joints[ji];
-            let [lo, hi] = joint.range_rad;
-            qpos[joint.qpos_index] = (qpos[joint.qpos_index] + dq[c]).clamp(lo, hi);
+        if !damped_step(model, qpos, &arm.joints, &j, &e, DAMPING) {
+            break;
         }
     }
     error
+}
+
+/// One damped least-squares step dq = (Jᵀ J + λ² I)⁻¹ Jᵀ e on `joints` (J's columns), each joint
+/// clamped to its range. False when the system cannot be solved.
+fn damped_step<const R: usize, const C: usize>(
+    model: &RobotModel,
+    qpos: &mut [f64],
+    joints: &[usize],
+    j: &SMatrix<f64, R, C>,
+    e: &SVector<f64, R>,
+    damping: f64,
+) -> bool {
+    let jtj = j.transpose() * j + SMatrix::<f64, C, C>::identity() * (damping * damping);
+    let Some(dq) = jtj.cholesky().map(|c| c.solve(&(j.transpose() * e))) else { return false };
+    for (c, &ji) in joints.iter().enumerate() {
+        let joint = &model.joints[ji];
+        let q = &mut qpos[joint.qpos_index];
+        *q = (*q + dq[c]).clamp(joint.range_rad[0], joint.range_rad[1]);
+    }
+    true
 }

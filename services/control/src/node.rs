@@ -115,7 +115,6 @@ struct Bracing {
     walls: VecDeque<msg::WallList>,
     /// Ticks between LiDAR scans (scans fall on multiples of it).
     scan_period_ticks: u64,
-    qpos: Vec<f64>,
     fast_steps_sent: bool,
     /// control.recovery.enabled: off, the arms stay at the nominal pose and no walls are waited for.
     enabled: bool,
@@ -157,13 +156,15 @@ impl Bracing {
         }
     }
 
-    /// Runs the recovery for this tick and adds the arm's command to `out`.
+    /// Runs the recovery for this tick and adds the arm's command to `out`. `measured` is the
+    /// configuration and kinematics the walking controller built for this tick's command.
     fn apply(
         &mut self,
         state: &BaseState,
         plan: &StepPlan,
         mpc: Option<&msg::MpcSolution>,
         walls: Option<&msg::WallList>,
+        (qpos, kin): (&[f64], &Kinematics),
         out: &mut JointCommand,
     ) -> (Vec<u8>, Option<Vec<u8>>) {
         let model = self.model.clone();
@@ -172,29 +173,16 @@ impl Bracing {
         if h.tick == 0 {
             self.recovery.reset();
         }
-        // The measured configuration (the estimator's base pose and the joints).
-        let (Some(q), Some(b), Some(j)) = (state.orientation_world_wxyz, state.base_position_world_m, &state.joints)
-        else {
-            return (Vec::new(), None);
-        };
-        self.qpos[0..3].copy_from_slice(&[b.x, b.y, b.z]);
-        self.qpos[3..7].copy_from_slice(&[q.w, q.x, q.y, q.z]);
-        for (i, joint) in model.joints.iter().enumerate() {
-            self.qpos[joint.qpos_index] = j.position_rad.get(i).copied().unwrap_or(0.0);
-        }
-        let kin = Kinematics::new(model, &self.qpos);
         let site = |s: usize| kin.site_pos_world_m(model, s);
+        let mpc = mpc.filter(|m| m.ok);
         let v = state.com_velocity_world_m_s.map(|v| v.to_vector()).unwrap_or_default();
         let (sh, ch) = plan.heading_rad.sin_cos();
         let contacts = state.contacts.unwrap_or_default();
         let empty = Vec::new();
         let inputs = Inputs {
             t_s: h.sim_time_s,
-            velocity_deviation_m_s: mpc
-                .filter(|m| m.ok)
-                .map(|m| m.max_horizontal_velocity_deviation_m_s)
-                .unwrap_or(0.0),
-            angular_deviation_rad_s: mpc.filter(|m| m.ok).map(|m| m.max_tilt_rate_deviation_rad_s).unwrap_or(0.0),
+            velocity_deviation_m_s: mpc.map(|m| m.max_horizontal_velocity_deviation_m_s).unwrap_or(0.0),
+            angular_deviation_rad_s: mpc.map(|m| m.max_tilt_rate_deviation_rad_s).unwrap_or(0.0),
             com_velocity_heading_m_s: Vector2::new(ch * v.x + sh * v.y, -sh * v.x + ch * v.y),
             heading_rad: plan.heading_rad,
             walls: walls.map(|w| &w.walls).unwrap_or(&empty),
@@ -217,7 +205,7 @@ impl Bracing {
             // Reach: the arm's joint targets from IK toward the point just beyond the wall. Brace:
             // toward the contact point itself, at reduced gains (the force is the MPC's, below).
             let target = if o.in_contact { brace.wall_point_world_m } else { brace.target_world_m };
-            let mut q_arm = self.qpos.clone();
+            let mut q_arm = qpos.to_vec();
             solve_arm(model, &mut q_arm, arm, &target, 3);
             for &ji in &arm.joints {
                 out.q_des_rad[ji] = q_arm[model.joints[ji].qpos_index];
@@ -230,7 +218,6 @@ impl Bracing {
             // Brace: the arm makes the wall push back with the MPC's hand force, τ = −Jᵀ F_h.
             if o.in_contact
                 && let Some(f) = mpc
-                    .filter(|m| m.ok)
                     .and_then(|m| if brace.side == 0 { m.left_hand_force_world_n } else { m.right_hand_force_world_n })
             {
                 let jac = kin.site_jacobian(model, arm.hand_site);
@@ -322,8 +309,8 @@ impl TickState {
                 let plan = plan.expect("checked above");
                 let wrench = mpc.and_then(|m| stance_wrench(m, plan));
                 let r = c.hlip.step_with_wrench(state, plan, wrench, &mut self.out);
-                if r.is_ok() && self.bracing.enabled {
-                    let (rec, gait) = self.bracing.apply(state, plan, mpc, walls.as_ref(), &mut self.out);
+                if let (Ok(()), true, Some(measured)) = (&r, self.bracing.enabled, c.hlip.measured()) {
+                    let (rec, gait) = self.bracing.apply(state, plan, mpc, walls.as_ref(), measured, &mut self.out);
                     extra = (Some(rec), gait);
                 }
                 r
@@ -420,7 +407,6 @@ pub async fn run(
     let hlip = Box::new(HlipController::new(model.clone(), kp, kd, HlipParams::default())?);
     let arms = [Arm::new(&model, "left_hand", "left_shoulder")?, Arm::new(&model, "right_hand", "right_shoulder")?];
     let bracing = Bracing {
-        qpos: vec![0.0; model.nq()],
         model: model.clone(),
         recovery: Recovery::new(RecoveryParams {
             velocity_deviation_m_s: config.control.recovery.velocity_deviation_m_s,

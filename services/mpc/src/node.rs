@@ -47,12 +47,8 @@ impl MpcService {
         tick.is_multiple_of(self.every_ticks)
     }
 
-    /// The answer for `state` and `plan` (the same tick), without hands.
-    pub fn solve(&mut self, state: &BaseState, plan: &StepPlan) -> msg::MpcSolution {
-        self.solve_with_hands(state, plan, &[None, None])
-    }
-
-    /// The answer with the hands that brace on walls (slot 0 left, 1 right).
+    /// The answer for `state` and `plan` (the same tick) with the hands that brace on walls (slot 0
+    /// left, 1 right).
     pub fn solve_with_hands(
         &mut self,
         state: &BaseState,
@@ -259,7 +255,7 @@ mod tests {
         );
         let mut service = MpcService::new(model, MpcConfig::default(), true).unwrap();
         assert!(service.is_mpc_tick(0) && !service.is_mpc_tick(1) && service.is_mpc_tick(2));
-        let answer = service.solve(&BaseState::default(), &StepPlan::default());
+        let answer = service.solve_with_hands(&BaseState::default(), &StepPlan::default(), &[None, None]);
         assert!(!answer.ok && answer.error.contains("missing"), "{answer:?}");
         assert_eq!((answer.solves, answer.failed_solves), (1, 1));
         assert!(answer.left_foot_force_world_n.is_none(), "no wrench to apply");
