@@ -4,6 +4,8 @@ import csv
 import json
 import subprocess
 
+import pytest
+
 from .test_closed_loop import BRACE, brace, env, run_json
 
 
@@ -72,3 +74,32 @@ def test_smoke_sweep_writes_rows_summary_figures_and_resumes(tmp_path):
     assert "12 already done, 0 to run" in second.stderr
     assert json.loads(second.stdout)["survived"] == summary["survived"]
     assert len(list(csv.DictReader((out_dir / "trials.csv").open()))) == 12
+
+
+STEP_START_PUSH = r"^paper-f30-right-h0\.3-v0\.0-t2\.0$"
+
+
+@pytest.mark.parametrize("controller", ["hlip", "srb-mpc-hlip"])
+def test_a_lateral_push_as_a_step_starts_is_stepped_out(tmp_path, controller):
+    # One paper-grid trial chosen with --only: 30 N from the right for 0.2 s, 0.3 m above the CoM, at
+    # 2.0 s as the left foot lifts. Its wide step lands early; before the stance switched at that
+    # touchdown, the leg still swinging shoved the body back and both controllers fell about 1.2 s
+    # after the push.
+    out = subprocess.run(
+        [str(BRACE), "sweep", "--grid", "paper", "--only", STEP_START_PUSH, "--controller", controller]
+        + ["--jobs", "1", "--out", str(tmp_path / "one"), "--no-plots"],
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    summary = json.loads(out.stdout)
+    assert summary["trials"] == 1 and summary["only"] == STEP_START_PUSH and summary["errors"] == 0, summary
+    rows = list(csv.DictReader((tmp_path / "one" / "trials.csv").open()))
+    assert summary["survived"] == 1, rows
+
+
+def test_a_sweep_filter_that_matches_nothing_is_refused(tmp_path):
+    out = brace("sweep", "--grid", "smoke", "--only", "no-such-trial", "--out", str(tmp_path / "x"), check=False)
+    assert out.returncode != 0 and "matches no trial" in out.stderr

@@ -62,6 +62,10 @@ enum Cmd {
         /// Output directory (a rerun with the same one resumes).
         #[arg(long)]
         out: PathBuf,
+        /// Run only the trials whose id matches this regular expression (ids look like
+        /// paper-f30-left-h0.1-v0.0-t2.0; e.g. --only 'v0\.[45]-' for the two fastest speeds), before --limit.
+        #[arg(long)]
+        only: Option<String>,
         /// Run only the first N trials of the grid.
         #[arg(long)]
         limit: Option<usize>,
@@ -403,7 +407,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
             }
             let _ = session.close().await;
         }
-        Cmd::Sweep { grid, controller, jobs, out, limit, no_plots } => {
+        Cmd::Sweep { grid, controller, jobs, out, only, limit, no_plots } => {
             check_controller(&controller)?;
             let summary = sweep::sweep(sweep::SweepOptions {
                 root: root.clone(),
@@ -413,6 +417,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 controller,
                 jobs,
                 out: out.clone(),
+                only,
                 limit,
             })
             .await?;

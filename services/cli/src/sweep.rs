@@ -226,6 +226,9 @@ fn read_done(path: &Path) -> Result<Vec<Outcome>> {
 #[derive(Debug, Serialize)]
 pub struct SweepSummary {
     pub grid: String,
+    /// The `--only` pattern the trials were chosen by, if any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub only: Option<String>,
     pub controller: String,
     pub trials: usize,
     pub survived: usize,
@@ -264,6 +267,8 @@ pub struct SweepOptions {
     pub controller: String,
     pub jobs: usize,
     pub out: PathBuf,
+    /// A regular expression: only the trials whose id it matches.
+    pub only: Option<String>,
     pub limit: Option<usize>,
 }
 
@@ -274,6 +279,11 @@ fn fmt_duration(s: f64) -> String {
 
 pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
     let mut trials = grid(&opts.grid)?;
+    if let Some(pattern) = &opts.only {
+        let re = regex::Regex::new(pattern).with_context(|| format!("--only {pattern:?}"))?;
+        trials.retain(|t| re.is_match(&t.id));
+        anyhow::ensure!(!trials.is_empty(), "--only {pattern:?} matches no trial of the {} grid", opts.grid);
+    }
     if let Some(n) = opts.limit {
         trials.truncate(n);
     }
@@ -334,6 +344,7 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
     let survived = outcomes.iter().filter(|o| o.survived).count();
     let summary = SweepSummary {
         grid: opts.grid.clone(),
+        only: opts.only.clone(),
         controller: opts.controller.clone(),
         trials: outcomes.len(),
         survived,

@@ -5,7 +5,10 @@
 //! fast steps; a switch takes effect at the next step). The step of each plane is u = u* + K (x⁻ − x*)
 //! with x⁻ the pre-impact state predicted from the current one, K the deadbeat gain (eq. 23), clipped
 //! to what the legs reach. The swing reference blends from where the swing foot is now to the foothold
-//! (eqs. 24-25).
+//! (eqs. 24-25). A swing foot that lands before its step's end (in its last 30 %; the estimator's
+//! contact flag) ends the step there, and HLIP's step time follows how long the steps have lately
+//! lasted (walking, the foot meets the ground at about 94 % of the swing; planned for the full
+//! period, the steps overshoot and the robot walks 14 % slower than commanded at 0.5 m/s).
 
 use std::sync::Arc;
 
@@ -19,6 +22,9 @@ use crate::hlip::Hlip;
 /// How many single-support windows the plan's contact schedule covers (the current one included).
 pub const STEPS_AHEAD: usize = 4;
 
+/// Weight of the last step in the running average of the steps' touchdown fraction.
+const TOUCHDOWN_AVERAGING: f64 = 0.3;
+
 #[derive(Debug, Clone)]
 pub struct StepParams {
     pub t_ssp_s: f64,
@@ -31,6 +37,10 @@ pub struct StepParams {
     pub min_step_lateral_m: f64,
     /// The command the gait follows changes at most this fast: m/s² for vx and vy, rad/s² for wz.
     pub max_accel: [f64; 3],
+    /// A swing foot that touches the ground after this fraction of its step ends the step there
+    /// (the stance switches at touchdown, not at the clock): a foot that lands early and is still
+    /// driven along its swing path shoves the body back. > 1 disables it.
+    pub early_touchdown_phase: f64,
 }
 
 impl Default for StepParams {
@@ -44,6 +54,7 @@ impl Default for StepParams {
             max_step_lateral_m: 0.4,
             min_step_lateral_m: 0.12,
             max_accel: [0.4, 0.4, 1.0],
+            early_touchdown_phase: 0.7,
         }
     }
 }
@@ -69,6 +80,9 @@ pub struct StepPlanner {
     step_start_s: f64,
     /// The step period of the current step (a fast-steps switch waits for the next step).
     step_period_s: f64,
+    /// The fraction of its period a step lasts, averaged over the last steps (a foot touching down
+    /// early ends its step there): HLIP predicts the pre-impact state at the touchdown expected.
+    pub touchdown_fraction: f64,
     heading_rad: f64,
     last_time_s: Option<f64>,
     /// Step fast (1/5 s) from the next step on.
@@ -90,6 +104,7 @@ impl StepPlanner {
             stance: 1,
             step_start_s: 0.0,
             step_period_s,
+            touchdown_fraction: 1.0,
             heading_rad: 0.0,
             last_time_s: None,
             fast_steps: false,
@@ -105,6 +120,7 @@ impl StepPlanner {
         self.stance = 1;
         self.step_start_s = 0.0;
         self.step_period_s = self.params.t_ssp_s;
+        self.touchdown_fraction = 1.0;
     }
 
     /// The current stance foot (0 left, 1 right) and the phase of the step in [0, 1].
@@ -144,8 +160,13 @@ impl StepPlanner {
         let command = self.command_followed;
         self.heading_rad += command[2] * dt;
 
-        // Gait clock: switch stance at the end of each single-support phase.
-        if t - self.step_start_s >= self.step_period_s - 1e-9 {
+        // Gait clock: switch stance at the end of each single-support phase, or at an early touchdown.
+        let swing_contact = if self.stance == 0 { state.right_foot_contact } else { state.left_foot_contact };
+        let elapsed = t - self.step_start_s;
+        let early_touchdown = swing_contact && elapsed >= self.params.early_touchdown_phase * self.step_period_s;
+        if elapsed >= self.step_period_s - 1e-9 || early_touchdown {
+            let fraction = (elapsed / self.step_period_s).clamp(self.params.early_touchdown_phase, 1.0);
+            self.touchdown_fraction += TOUCHDOWN_AVERAGING * (fraction - self.touchdown_fraction);
             self.stance = 1 - self.stance;
             self.step_start_s = t;
             self.step_period_s = if self.fast_steps { self.params.t_ssp_fast_s } else { self.params.t_ssp_s };
@@ -153,7 +174,9 @@ impl StepPlanner {
         let t_ssp = self.step_period_s;
         let swing = 1 - self.stance;
         let tau = ((t - self.step_start_s) / t_ssp).clamp(0.0, 1.0);
-        let remaining = (t_ssp - (t - self.step_start_s)).max(0.0);
+        // HLIP's step lasts as long as the steps have lately lasted.
+        let t_hlip = t_ssp * self.touchdown_fraction;
+        let remaining = (t_hlip - (t - self.step_start_s)).max(0.0);
 
         // HLIP in the heading frame, relative to the stance foot.
         let heading = Rotation3::from_axis_angle(&Vector3::z_axis(), self.heading_rad);
@@ -163,7 +186,7 @@ impl StepPlanner {
         // origin's either: it sits 0.16 m above the torso's CoM and sways with every step's roll.
         let torso_com_v = base_v + omega.cross(&(orientation * self.model.bodies[0].com_in_body_m)); // body 0: the torso
         let vel = heading.inverse() * torso_com_v;
-        let hlip = Hlip::new(self.z0_m, -self.model.gravity_m_s2.z, t_ssp, 0.0).expect("valid HLIP parameters");
+        let hlip = Hlip::new(self.z0_m, -self.model.gravity_m_s2.z, t_hlip, 0.0).expect("valid HLIP parameters");
         let gain = hlip.deadbeat_gain();
         let x_pre = hlip.predict_pre_impact(Vector2::new(rel.x, vel.x), remaining);
         let sagittal = hlip.period1_orbit(command[0]);
@@ -250,6 +273,16 @@ mod tests {
         }
     }
 
+    /// `state` with the swing foot of `plan` in the air until the plan's touchdown time (before the
+    /// first plan: both feet down).
+    fn on_stance_foot(mut state: BaseState, plan: &StepPlan) -> BaseState {
+        let t = state.header.unwrap().sim_time_s;
+        let landed = t >= plan.touchdown_time_s - 1e-9;
+        state.left_foot_contact = plan.stance_foot != Foot::Right as i32 || landed;
+        state.right_foot_contact = plan.stance_foot != Foot::Left as i32 || landed;
+        state
+    }
+
     fn planner() -> (Arc<RobotModel>, StepPlanner) {
         let model = Arc::new(
             RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap(),
@@ -265,7 +298,7 @@ mod tests {
         let mut stances = Vec::new();
         for k in 0..400 {
             let t = k as f64 * 0.002;
-            p.step(&nominal_state(&model, t), [0.3, 0.0, 0.0], &mut plan).unwrap();
+            p.step(&on_stance_foot(nominal_state(&model, t), &plan), [0.3, 0.0, 0.0], &mut plan).unwrap();
             stances.push(plan.stance_foot);
             let f = plan.foothold_world_m.unwrap();
             assert!(f.x.is_finite() && f.y.is_finite());
@@ -296,7 +329,7 @@ mod tests {
             if k == 50 {
                 p.fast_steps = true; // mid-step: this step keeps 1/3 s
             }
-            p.step(&nominal_state(&model, t), [0.0; 3], &mut plan).unwrap();
+            p.step(&on_stance_foot(nominal_state(&model, t), &plan), [0.0; 3], &mut plan).unwrap();
             if last.is_some_and(|s| s != plan.stance_foot) {
                 switches.push(t);
             }
@@ -307,6 +340,64 @@ mod tests {
         assert!((switches[0] - 0.334).abs() < 0.003, "{switches:?}");
         assert!(switches.windows(2).all(|w| (w[1] - w[0] - 0.2).abs() < 0.003), "{switches:?}");
         assert!(plan.schedule.iter().skip(1).all(|w| (w.t_end_s - w.t_start_s - 0.2).abs() < 1e-9));
+    }
+
+    #[test]
+    fn a_touchdown_late_in_the_step_ends_it_and_an_early_scuff_does_not() {
+        let (model, mut p) = planner();
+        let mut plan = StepPlan::default();
+        let mut switches = Vec::new();
+        let mut last = None;
+        for k in 0..200 {
+            let t = k as f64 * 0.002;
+            let mut s = on_stance_foot(nominal_state(&model, t), &plan);
+            // The left swing foot scuffs the ground at 30 % of the first step (ignored) and lands at
+            // 80 % (0.266 s, before the clock's 0.334 s): the right foot swings from then on.
+            if plan.stance_foot == Foot::Right as i32 && ((0.098..0.102).contains(&t) || t > 0.2655) {
+                s.left_foot_contact = true;
+            }
+            p.step(&s, [0.0; 3], &mut plan).unwrap();
+            if last.is_some_and(|s| s != plan.stance_foot) {
+                switches.push(t);
+            }
+            last = Some(plan.stance_foot);
+        }
+        assert_eq!(switches.len(), 1, "{switches:?}");
+        assert!((switches[0] - 0.266).abs() < 1e-9, "{switches:?}");
+        assert_eq!(plan.stance_foot, Foot::Left as i32);
+        assert!((plan.touchdown_time_s - (0.266 + 1.0 / 3.0)).abs() < 1e-9, "the next step gets its full period");
+        // HLIP expects the next steps to end early too: the fraction moved from 1 toward 0.8.
+        let expected = 1.0 - TOUCHDOWN_AVERAGING * (1.0 - 0.266 / (1.0 / 3.0));
+        assert!((p.touchdown_fraction - expected).abs() < 1e-9, "{}", p.touchdown_fraction);
+    }
+
+    #[test]
+    fn steps_that_end_early_shorten_hlip_s_step_and_full_steps_restore_it() {
+        let (model, mut p) = planner();
+        let mut plan = StepPlan::default();
+        let mut step_start = 0.0;
+        let period = 1.0 / 3.0;
+        let mut fractions = Vec::new();
+        for k in 0..3000 {
+            let t = k as f64 * 0.002;
+            let mut s = on_stance_foot(nominal_state(&model, t), &plan);
+            // The first 3 s every swing foot lands at 85 % of its step; later on the clock.
+            if t < 3.0 && t - step_start >= 0.85 * period {
+                s.left_foot_contact = true;
+                s.right_foot_contact = true;
+            }
+            let before = plan.stance_foot;
+            p.step(&s, [0.3, 0.0, 0.0], &mut plan).unwrap();
+            if plan.stance_foot != before {
+                step_start = t;
+                fractions.push((t, p.touchdown_fraction));
+            }
+        }
+        let at_3_s = fractions.iter().rfind(|(t, _)| *t < 3.0).unwrap().1;
+        assert!((at_3_s - 0.85).abs() < 0.01, "early steps: {fractions:?}");
+        assert!(fractions.last().unwrap().1 > 0.99, "full steps again: {fractions:?}");
+        p.reset();
+        assert_eq!(p.touchdown_fraction, 1.0);
     }
 
     #[test]
