@@ -938,7 +938,8 @@ mod tests {
         let mut mpc = Mpc::new(unblocked.clone(), Formulation::Sparse, 0).unwrap();
         let first = mpc.solve(&pushed(10, false)).unwrap();
         let mut harder = pushed(10, false);
-        harder.x0[10] = 0.6;
+        harder.x0[10] = 0.6; // faster sideways
+        harder.x0[6] = 0.5; // and rolling
         let second = mpc.solve(&harder).unwrap();
         assert_eq!(mpc.setups, 1, "the same contact pattern reuses its solver");
         let fresh = Mpc::new(unblocked, Formulation::Sparse, 0).unwrap().solve(&harder).unwrap();
