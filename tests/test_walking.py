@@ -2,11 +2,10 @@
 
 import csv
 import json
-import subprocess
 
 import pytest
 
-from .test_closed_loop import BRACE, brace, env, run_json
+from .test_closed_loop import brace, run_json
 
 
 def test_hlip_walks_10_s_at_0_3_m_s_and_tracks_the_command(tmp_path):
@@ -33,14 +32,7 @@ def test_a_nan_velocity_command_is_refused_and_the_walk_goes_on():
 
 def test_smoke_sweep_writes_rows_summary_figures_and_resumes(tmp_path):
     out_dir = tmp_path / "smoke"
-    first = subprocess.run(
-        [str(BRACE), "sweep", "--grid", "smoke", "--controller", "hlip", "--jobs", "2", "--out", str(out_dir)],
-        env=env(),
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=True,
-    )
+    first = brace("sweep", "--grid", "smoke", "--controller", "hlip", "--jobs", "2", "--out", str(out_dir), timeout=600)
     summary = json.loads(first.stdout)
     assert summary["grid"] == "smoke" and summary["trials"] == 12 and summary["errors"] == 0
     assert summary["safe_set_pct"] == 100.0 * summary["survived"] / 12
@@ -63,14 +55,7 @@ def test_smoke_sweep_writes_rows_summary_figures_and_resumes(tmp_path):
     again = run_json("--scenario", str(out_dir / "trials" / f"{one['id']}.toml"))
     assert str(not again["fell"]).lower() == one["survived"]
     # A restarted sweep skips finished trials.
-    second = subprocess.run(
-        [str(BRACE), "sweep", "--grid", "smoke", "--jobs", "2", "--out", str(out_dir), "--no-plots"],
-        env=env(),
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=True,
-    )
+    second = brace("sweep", "--grid", "smoke", "--jobs", "2", "--out", str(out_dir), "--no-plots", timeout=120)
     assert "12 already done, 0 to run" in second.stderr
     assert json.loads(second.stdout)["survived"] == summary["survived"]
     assert len(list(csv.DictReader((out_dir / "trials.csv").open()))) == 12
@@ -85,14 +70,9 @@ def test_a_lateral_push_as_a_step_starts_is_stepped_out(tmp_path, controller):
     # 2.0 s as the left foot lifts. Its wide step lands early; before the stance switched at that
     # touchdown, the leg still swinging shoved the body back and both controllers fell about 1.2 s
     # after the push.
-    out = subprocess.run(
-        [str(BRACE), "sweep", "--grid", "paper", "--only", STEP_START_PUSH, "--controller", controller]
-        + ["--jobs", "1", "--out", str(tmp_path / "one"), "--no-plots"],
-        env=env(),
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=True,
+    out = brace(
+        *("sweep", "--grid", "paper", "--only", STEP_START_PUSH, "--controller", controller),
+        *("--jobs", "1", "--out", str(tmp_path / "one"), "--no-plots"),
     )
     summary = json.loads(out.stdout)
     assert summary["trials"] == 1 and summary["only"] == STEP_START_PUSH and summary["errors"] == 0, summary

@@ -283,6 +283,14 @@ mod tests {
         state
     }
 
+    /// Appends `t` to `switches` when the plan's stance foot differs from the last tick's.
+    fn note_switch(last: &mut Option<i32>, plan: &StepPlan, t: f64, switches: &mut Vec<f64>) {
+        if last.is_some_and(|s| s != plan.stance_foot) {
+            switches.push(t);
+        }
+        *last = Some(plan.stance_foot);
+    }
+
     fn planner() -> (Arc<RobotModel>, StepPlanner) {
         let model = Arc::new(
             RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap(),
@@ -330,10 +338,7 @@ mod tests {
                 p.fast_steps = true; // mid-step: this step keeps 1/3 s
             }
             p.step(&on_stance_foot(nominal_state(&model, t), &plan), [0.0; 3], &mut plan).unwrap();
-            if last.is_some_and(|s| s != plan.stance_foot) {
-                switches.push(t);
-            }
-            last = Some(plan.stance_foot);
+            note_switch(&mut last, &plan, t, &mut switches);
         }
         assert!(plan.fast_steps && plan.step_period_s == 0.2);
         // Switches at 0.334, then every 0.2 s (rounded up to the 2 ms tick).
@@ -357,10 +362,7 @@ mod tests {
                 s.left_foot_contact = true;
             }
             p.step(&s, [0.0; 3], &mut plan).unwrap();
-            if last.is_some_and(|s| s != plan.stance_foot) {
-                switches.push(t);
-            }
-            last = Some(plan.stance_foot);
+            note_switch(&mut last, &plan, t, &mut switches);
         }
         assert_eq!(switches.len(), 1, "{switches:?}");
         assert!((switches[0] - 0.266).abs() < 1e-9, "{switches:?}");
