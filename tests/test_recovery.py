@@ -1,9 +1,7 @@
-"""The recovery mode's wiring through the whole stack (lockstep, srb-mpc-hlip, recovery enabled):
-perception's walls, push detection in the MPC's prediction, the reach toward the wall on the fall side,
-the hand's own contact sensor, and no hand raised without a push or without a wall.
-
-What is not asserted, because it does not hold yet (issue 6): that the brace saves the fall. The
-pushed run below falls after the brace; its figures are printed for the record."""
+"""The recovery mode through the whole stack (lockstep, srb-mpc-hlip, the shipped config, which has
+it on): perception's walls, push detection in the MPC's prediction, the reach toward the wall on the
+fall side, the hand's own contact sensor, the brace, the release and walking on; the paper's Fig. 5;
+and no hand raised without a push or without a wall."""
 
 import csv
 import json
@@ -14,7 +12,7 @@ from .test_closed_loop import REPO, brace
 
 WALK = """
 name = "{name}"
-duration = 6.0
+duration = {duration}
 controller = "srb-mpc-hlip"
 seed = 1
 {walls}
@@ -44,16 +42,18 @@ duration = 0.2
 
 
 def recovery_config(tmp_path: Path) -> tuple[Path, dict]:
-    text = (REPO / "config" / "brace.toml").read_text()
-    assert "\nenabled = false\n" in text, "the shipped config keeps the recovery mode off"
-    path = tmp_path / "recovery.toml"
-    path.write_text(text.replace("\nenabled = false\n", "\nenabled = true\n", 1))
-    return path, tomllib.loads(path.read_text())["control"]["recovery"]
+    """The shipped config (the recovery mode is on by default) and its recovery section."""
+    path = REPO / "config" / "brace.toml"
+    section = tomllib.loads(path.read_text())["control"]["recovery"]
+    assert section["enabled"] is True, "the shipped config braces"
+    return path, section
 
 
-def run(tmp_path: Path, config: Path, name: str, walls: str, push: str) -> tuple[dict, list[dict]]:
+def run(
+    tmp_path: Path, config: Path, name: str, walls: str, push: str, duration_s: float = 6.0
+) -> tuple[dict, list[dict]]:
     scenario = tmp_path / f"{name}.toml"
-    scenario.write_text(WALK.format(name=name, walls=walls, push=push))
+    scenario.write_text(WALK.format(name=name, walls=walls, push=push, duration=duration_s))
     truth = tmp_path / f"{name}.csv"
     out = brace("--config", str(config), "run", "--scenario", str(scenario), "--json", "--truth-csv", str(truth))
     with truth.open() as f:
@@ -70,18 +70,39 @@ def test_walking_between_walls_without_a_push_raises_no_hand(tmp_path):
     assert r["mpc_max_tilt_rate_deviation_rad_s"] < thresholds["angular_deviation_rad_s"], r
 
 
-def test_a_push_toward_a_wall_is_detected_and_the_hand_on_that_side_braces(tmp_path):
+def test_a_100_n_push_toward_a_wall_is_braced_on_that_side_and_the_robot_walks_on(tmp_path):
     config, _ = recovery_config(tmp_path)
-    r, rows = run(tmp_path, config, "corridor-push", CORRIDOR, PUSH_FROM_LEFT)
-    print("pushed run:", {k: r[k] for k in ("fell", "failure", "t_fail_s", "recoveries", "max_hand_force_n")})
-    assert r["recovery_reaches"] >= 1, r
-    assert r["recoveries"] >= 1, "the hand's own sensor reported the wall: " + json.dumps(r)
-    assert r["max_hand_force_n"] > 5.0, r
+    r, rows = run(tmp_path, config, "corridor-push", CORRIDOR, PUSH_FROM_LEFT, duration_s=8.0)
+    assert not r["fell"], r
+    assert r["recovery_reaches"] == 1 and r["recoveries"] == 1, "one reach, braced by the hand's own sensor"
+    assert r["max_hand_force_n"] > 20.0 and r["hand_contact_s"] > 0.2, r
     # Pushed toward -y, the right hand braces on the right wall (truth, for the check only); the left
-    # one stays off its wall while the robot stands.
+    # one stays off its wall.
     after_push = [row for row in rows if 2.0 <= float(row["t_s"])]
     assert any(row["right_hand_wall"] == "1" for row in after_push)
     assert not any(row["left_hand_wall"] == "1" for row in after_push)
+    # The hand let go (after about 2 s here) and the robot walks on: walking again at the end, and
+    # moving on (0.37 m in the last second, at 0.5 m/s commanded: the gait walks slower than asked).
+    assert r["recovery_mode_at_end"] == "walking", r
+    x = {round(float(row["t_s"]), 3): float(row["com_x_m"]) for row in rows}
+    assert x[8.0] - x[7.0] > 0.25, f"0.5 m/s commanded, {x[8.0] - x[7.0]:.2f} m in the last second"
+
+
+def test_fig5_braces_on_each_wall_in_turn_and_survives():
+    truth = REPO / "test-artifacts" / "fig5.csv"
+    truth.parent.mkdir(exist_ok=True)
+    out = brace("run", "--scenario", "fig5", "--json", "--truth-csv", str(truth))
+    r = json.loads(out.stdout)
+    assert not r["fell"] and r["recoveries"] == 2 and r["recovery_mode_at_end"] == "walking", r
+    with truth.open() as f:
+        rows = list(csv.DictReader(f))
+
+    def touched(side: str, t0: float, t1: float) -> bool:
+        return any(row[f"{side}_hand_wall"] == "1" for row in rows if t0 <= float(row["t_s"]) < t1)
+
+    # Pushed toward +y at 2 s: the left hand on the left wall; toward -y at 12 s: the right one.
+    assert touched("left", 2.0, 4.0) and not touched("right", 2.0, 4.0)
+    assert touched("right", 12.0, 14.0) and not touched("left", 12.0, 14.0)
 
 
 def test_a_push_without_a_wall_raises_no_hand(tmp_path):

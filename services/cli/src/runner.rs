@@ -62,6 +62,9 @@ pub struct RunSummary {
     pub recoveries: u64,
     /// Pushes detected with a wall in reach: reaches started (a hand raised), this run.
     pub recovery_reaches: u64,
+    /// The recovery mode's state at the run's last tick (walking, reaching, bracing, releasing);
+    /// null without the recovery mode.
+    pub recovery_mode_at_end: Option<String>,
     pub max_hand_force_n: f64,
     pub rtt_p50_us: f64,
     pub rtt_p99_us: f64,
@@ -103,6 +106,7 @@ struct Recorder {
     plans: std::collections::HashMap<u64, msg::StepPlan>,
     mpc: std::collections::HashMap<u64, msg::MpcSolution>,
     recovery: std::collections::HashMap<u64, msg::RecoveryState>,
+    commands: std::collections::HashMap<u64, msg::JointCommand>,
 }
 
 impl Recorder {
@@ -117,7 +121,8 @@ impl Recorder {
             }
             let plan = self.plans.get(&tick).cloned();
             let (mpc, recovery) = (self.mpc.get(&tick).cloned(), self.recovery.get(&tick).cloned());
-            msg::RecordedTick { state: Some(state), plan, mpc, recovery }.encode_length_delimited(&mut out)?;
+            let command = self.commands.get(&tick).cloned();
+            msg::RecordedTick { state: Some(state), plan, mpc, recovery, command }.encode_length_delimited(&mut out)?;
         }
         std::fs::write(path, out).with_context(|| format!("write {}", path.display()))
     }
@@ -136,9 +141,12 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     let truth_sub = launcher::fifo_subscriber(&session, &keys.sim_truth, 1 << 16).await?;
     let estimate_sub = launcher::fifo_subscriber(&session, &keys.estimator_state, 1 << 16).await?;
     let status_sub = launcher::fifo_subscriber(&session, &keys.sim_status, 1024).await?;
-    let plan_sub = match &record {
-        Some(_) => Some(launcher::fifo_subscriber(&session, &keys.step_plan, 1 << 16).await?),
-        None => None,
+    let (plan_sub, command_sub) = match &record {
+        Some(_) => (
+            Some(launcher::fifo_subscriber(&session, &keys.step_plan, 1 << 16).await?),
+            Some(launcher::fifo_subscriber(&session, &keys.joint_cmd, 1 << 16).await?),
+        ),
+        None => (None, None),
     };
     let mut recorder = record.as_ref().map(|_| Recorder::default());
     // The MPC's answers and the recovery state exist only under a controller that uses the MPC.
@@ -160,6 +168,7 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         status: &status_sub,
         estimate: &estimate_sub,
         plan: plan_sub.as_ref(),
+        command: command_sub.as_ref(),
         mpc: mpc_sub.as_ref(),
         recovery: recovery_sub.as_ref(),
     };
@@ -204,6 +213,8 @@ struct Feeds<'a> {
     estimate: &'a SampleSubscriber,
     /// Only while recording.
     plan: Option<&'a SampleSubscriber>,
+    /// The joint commands, only while recording.
+    command: Option<&'a SampleSubscriber>,
     /// Only under an MPC controller.
     mpc: Option<&'a SampleSubscriber>,
     /// Only under an MPC controller (the one that braces).
@@ -244,6 +255,7 @@ async fn drive(
     let (mut mpc_last_tick, mut mpc_counts, mut mpc_times) = (None::<u64>, None::<(u64, u64)>, Vec::new());
     let (mut dev_v, mut dev_w, mut max_hand_force_n, mut recoveries) = (None::<f64>, None::<f64>, 0.0f64, 0u64);
     let (mut dev_v_xy, mut dev_tilt, mut reaches) = (None::<f64>, None::<f64>, 0u64);
+    let mut last_mode: Option<(u64, String)> = None;
     loop {
         tokio::select! {
             s = feeds.estimate.recv_async() => {
@@ -284,6 +296,10 @@ async fn drive(
             s = async { feeds.recovery.expect("guarded").recv_async().await }, if feeds.recovery.is_some() => {
                 let r: msg::RecoveryState = decode(&s.map_err(|e| anyhow::anyhow!("recovery: {e}"))?)?;
                 recoveries = recoveries.max(r.recoveries);
+                let tick = r.header.map(|h| h.tick).unwrap_or(0);
+                if last_mode.as_ref().is_none_or(|(t, _)| tick >= *t) {
+                    last_mode = Some((tick, r.mode.clone()));
+                }
                 reaches = reaches.max(r.reaches);
                 if let Some(rec) = recorder.as_deref_mut() {
                     rec.recovery.insert(r.header.map(|h| h.tick).unwrap_or(0), r);
@@ -293,6 +309,12 @@ async fn drive(
                 let plan: msg::StepPlan = decode(&s.map_err(|e| anyhow::anyhow!("step plan: {e}"))?)?;
                 if let Some(r) = recorder.as_deref_mut() {
                     r.plans.insert(plan.header.map(|h| h.tick).unwrap_or(0), plan);
+                }
+            }
+            s = async { feeds.command.expect("guarded").recv_async().await }, if feeds.command.is_some() => {
+                let c: msg::JointCommand = decode(&s.map_err(|e| anyhow::anyhow!("joint command: {e}"))?)?;
+                if let Some(r) = recorder.as_deref_mut() {
+                    r.commands.insert(c.header.map(|h| h.tick).unwrap_or(0), c);
                 }
             }
             s = feeds.truth.recv_async() => {
@@ -380,6 +402,7 @@ async fn drive(
         mpc_max_tilt_rate_deviation_rad_s: dev_tilt,
         recoveries,
         recovery_reaches: reaches,
+        recovery_mode_at_end: last_mode.map(|(_, mode)| mode),
         max_hand_force_n,
         rtt_p50_us: rtt.p50_us,
         rtt_p99_us: rtt.p99_us,

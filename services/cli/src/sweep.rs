@@ -10,6 +10,9 @@
 //! - `in-place`: stepping in place, no walls, pushes at CoM height in 8 directions, 5..80 N step 5,
 //!   at three phases of the gait (push at 2.0 s + 0, 1/3, 2/3 of a step), 0.2 s.
 //! - `smoke`: 12 trials spread over the paper grid, for CI.
+//! - `corridor-push`: the recovery issue's test, walking at 0.5 m/s in the default corridor, pushed
+//!   0.1 m above the CoM for 0.2 s with 40, 60 and 100 N from either side at 2.0 / 2.1 / 2.2 s
+//!   (three phases of the 1/3 s step): 18 trials.
 //!
 //! Every trial runs 6 s unless it fails first (at least 2.8 s after its push ends).
 
@@ -29,7 +32,7 @@ use crate::runner::{self, RunOptions};
 
 pub const TRIAL_DURATION_S: f64 = 6.0;
 pub const PUSH_DURATION_S: f64 = 0.2;
-pub const GRIDS: &[&str] = &["paper", "in-place", "smoke"];
+pub const GRIDS: &[&str] = &["paper", "in-place", "smoke", "corridor-push"];
 /// Step period of the default gait, s (the in-place grid's phases are fractions of it).
 const STEP_PERIOD_S: f64 = 1.0 / 3.0;
 
@@ -178,11 +181,36 @@ pub fn smoke_grid() -> Vec<Trial> {
     ]
 }
 
+/// 18 trials: 40, 60, 100 N from either side while walking at 0.5 m/s between walls, at three
+/// phases of the step (push at 2.0, 2.1, 2.2 s), 0.1 m above the CoM.
+pub fn corridor_push_grid() -> Vec<Trial> {
+    let mut out = Vec::new();
+    for force in [40.0, 60.0, 100.0] {
+        for side in ["left", "right"] {
+            for (phase, push_t) in [2.0, 2.1, 2.2].into_iter().enumerate() {
+                out.push(Trial {
+                    id: format!("corridor-f{force:.0}-{side}-t{push_t:.1}"),
+                    force_n: force,
+                    side: side.into(),
+                    direction_deg: if side == "left" { -90.0 } else { 90.0 },
+                    height_m: 0.1,
+                    vx_m_s: 0.5,
+                    push_t_s: push_t,
+                    phase: phase as u32,
+                    walls: true,
+                });
+            }
+        }
+    }
+    out
+}
+
 pub fn grid(name: &str) -> Result<Vec<Trial>> {
     match name {
         "paper" => Ok(paper_grid()),
         "in-place" => Ok(in_place_grid()),
         "smoke" => Ok(smoke_grid()),
+        "corridor-push" => Ok(corridor_push_grid()),
         other => anyhow::bail!("unknown grid {other:?}; grids: {}", GRIDS.join(", ")),
     }
 }
@@ -449,12 +477,13 @@ mod tests {
         assert_eq!(paper_grid().len(), 1440);
         assert_eq!(in_place_grid().len(), 384);
         assert!(smoke_grid().len() <= 16);
-        for g in [paper_grid(), in_place_grid()] {
+        assert_eq!(corridor_push_grid().len(), 18);
+        for g in [paper_grid(), in_place_grid(), corridor_push_grid()] {
             let ids: HashSet<_> = g.iter().map(|t| t.id.clone()).collect();
             assert_eq!(ids.len(), g.len());
+            assert!(g.iter().all(|t| t.push_t_s + PUSH_DURATION_S + 2.8 <= TRIAL_DURATION_S + 1e-9));
         }
         let p = paper_grid();
-        assert!(p.iter().all(|t| t.push_t_s + PUSH_DURATION_S + 2.8 <= TRIAL_DURATION_S + 1e-9));
         let s = p[0].scenario("hlip");
         assert_eq!(s.walls.len(), 2);
         assert_eq!(s.pushes[0].push.clone().unwrap().duration_s, 0.2);

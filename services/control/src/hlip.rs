@@ -26,6 +26,24 @@ impl Default for HlipParams {
     }
 }
 
+/// The most a lifting swing foot's yaw target jumps toward the heading, rad.
+const SWING_YAW_JUMP_RAD: f64 = 0.25;
+
+/// The swing foot's yaw target at `phase` of its step: the heading, except that a foot which lifted
+/// off more than SWING_YAW_JUMP_RAD away from it keeps the excess at lift-off and loses it by
+/// half the step.
+pub fn swing_yaw_target_rad(lift_off_yaw_rad: f64, heading_rad: f64, phase: f64) -> f64 {
+    let offset = wrap_angle(lift_off_yaw_rad - heading_rad);
+    let left_over = (offset.abs() - SWING_YAW_JUMP_RAD).max(0.0) * (1.0 - 2.0 * phase).clamp(0.0, 1.0);
+    heading_rad + offset.signum() * left_over
+}
+
+/// `a` wrapped into (−π, π].
+fn wrap_angle(a: f64) -> f64 {
+    let a = a.rem_euclid(std::f64::consts::TAU);
+    if a > std::f64::consts::PI { a - std::f64::consts::TAU } else { a }
+}
+
 pub struct HlipController {
     model: Arc<RobotModel>,
     params: HlipParams,
@@ -38,6 +56,8 @@ pub struct HlipController {
     qpos: Vec<f64>,
     /// Its kinematics, for what runs after the command on the same tick (the recovery's arm).
     kin_measured: Option<Kinematics>,
+    /// The swing foot's yaw when it lifted off, rad (and the stance foot of that step).
+    lift_off_yaw: Option<(i32, f64)>,
 }
 
 impl HlipController {
@@ -47,7 +67,18 @@ impl HlipController {
         let legs = [Leg::new(&model, "left_foot")?, Leg::new(&model, "right_foot")?];
         let base_height_m = -brace_core::kinematics::NominalStance::of(&model)?.sole_z_m;
         let qpos = key.qpos.clone();
-        Ok(HlipController { model, params, legs, nominal_q, kp, kd, base_height_m, qpos, kin_measured: None })
+        Ok(HlipController {
+            model,
+            params,
+            legs,
+            nominal_q,
+            kp,
+            kd,
+            base_height_m,
+            qpos,
+            kin_measured: None,
+            lift_off_yaw: None,
+        })
     }
 
     /// The measured configuration and its kinematics of the last successful command.
@@ -103,7 +134,6 @@ impl HlipController {
         let swing = 1 - stance;
         let wz_command = plan.command.map(|c| c.wz_rad_s).unwrap_or(0.0);
         let heading = Rotation3::from_axis_angle(&Vector3::z_axis(), plan.heading_rad);
-        let heading_axis = heading * Vector3::x();
 
         // Joint targets: start from the measured joints.
         self.qpos[3..7].copy_from_slice(&[q.w, q.x, q.y, q.z]);
@@ -114,9 +144,23 @@ impl HlipController {
         self.kin_measured = None;
         let measured = &self.qpos;
         let kin_measured = Kinematics::new(model, measured);
-        // Swing leg: IK at the estimated base pose.
+        // Swing leg: IK at the estimated base pose, the foot facing the heading. A foot that lifts
+        // off turned further than SWING_YAW_JUMP_RAD from the heading (a push spins the robot)
+        // turns the rest over the first half of the swing: asked to face the heading at once, its hip
+        // yaw swings by up to a radian while the foot is still on the ground, and that leg kicks
+        // the robot off it. (Smaller offsets are corrected at once: that is much of the gait's yaw
+        // control.)
+        let new_run = state.header.is_some_and(|h| h.tick == 0);
+        if new_run || self.lift_off_yaw.is_none_or(|(foot, _)| foot != plan.stance_foot) {
+            let site = &model.sites[self.legs[swing].site];
+            let own = kin_measured.body_rot_world[site.body].column(0);
+            self.lift_off_yaw = Some((plan.stance_foot, own.y.atan2(own.x)));
+        }
+        let lift_off_yaw = self.lift_off_yaw.map(|(_, yaw)| yaw).unwrap_or(plan.heading_rad);
+        let swing_yaw = swing_yaw_target_rad(lift_off_yaw, plan.heading_rad, plan.phase);
+        let swing_axis = Vector3::new(swing_yaw.cos(), swing_yaw.sin(), 0.0);
         let mut q_swing = measured.clone();
-        solve_leg(model, &mut q_swing, &self.legs[swing], &swing_des, &heading_axis, 4);
+        solve_leg(model, &mut q_swing, &self.legs[swing], &swing_des, &swing_axis, 4);
         // Stance leg: IK at the desired base pose (current x, y; nominal height; level, heading yaw),
         // keeping the stance foot where it is, flat, with its own yaw.
         let stance_site = &model.sites[self.legs[stance].site];
@@ -232,6 +276,23 @@ mod tests {
                 if plan.stance_foot == Foot::Left as i32 { (left_knee, right_knee) } else { (right_knee, left_knee) };
             assert!(out.tau_ff_nm[stance_knee].abs() > out.tau_ff_nm[swing_knee].abs(), "tick {k}");
         }
+    }
+
+    #[test]
+    fn a_swing_foot_turned_far_from_the_heading_turns_gradually_and_a_near_one_at_once() {
+        let heading = 0.3;
+        // Within the jump: the heading from lift-off on.
+        assert!((swing_yaw_target_rad(heading + 0.2, heading, 0.0) - heading).abs() < 1e-12);
+        // 1 rad off (either side, across ±π too): 0.75 rad kept at lift-off, none by half the step.
+        for (lift_off, sign) in [(heading + 1.0, 1.0), (heading - 1.0, -1.0)] {
+            let at = |phase| swing_yaw_target_rad(lift_off, heading, phase);
+            assert!((at(0.0) - (heading + sign * 0.75)).abs() < 1e-12, "{}", at(0.0));
+            assert!((at(0.25) - (heading + sign * 0.375)).abs() < 1e-12);
+            assert!((at(0.5) - heading).abs() < 1e-12 && (at(1.0) - heading).abs() < 1e-12);
+        }
+        // −3 and 3 rad are 2π − 6 = 0.28 rad apart (across ±π), not 6.
+        let across = swing_yaw_target_rad(-3.0, 3.0, 0.0);
+        assert!((across - (3.0 + std::f64::consts::TAU - 6.0 - SWING_YAW_JUMP_RAD)).abs() < 1e-9, "{across}");
     }
 
     #[test]

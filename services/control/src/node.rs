@@ -115,7 +115,8 @@ struct Bracing {
     walls: VecDeque<msg::WallList>,
     /// Ticks between LiDAR scans (scans fall on multiples of it).
     scan_period_ticks: u64,
-    fast_steps_sent: bool,
+    /// The gait command last sent (cmd/gait), sent again on a change.
+    gait_sent: msg::GaitCommand,
     /// control.recovery.enabled: off, the arms stay at the nominal pose and no walls are waited for.
     enabled: bool,
     /// Fraction of the arm's PD gains while its hand braces.
@@ -203,8 +204,13 @@ impl Bracing {
         if let Some(brace) = o.brace {
             let arm = &self.arms[brace.side];
             // Reach: the arm's joint targets from IK toward the point just beyond the wall. Brace:
-            // toward the contact point itself, at reduced gains (the force is the MPC's, below).
-            let target = if o.in_contact { brace.wall_point_world_m } else { brace.target_world_m };
+            // toward where the hand is, at the reach's height, at reduced gains: the arm's PD only
+            // holds the hand up, and the force on the wall is the MPC's (below). A PD pulling the
+            // hand onto the wall's face kept pushing the body away from the wall after the push was
+            // spent, across the corridor into the other wall.
+            let hand = site(arm.hand_site);
+            let target =
+                if o.in_contact { Vector3::new(hand.x, hand.y, brace.target_world_m.z) } else { brace.target_world_m };
             let mut q_arm = qpos.to_vec();
             solve_arm(model, &mut q_arm, arm, &target, 3);
             for &ji in &arm.joints {
@@ -235,9 +241,20 @@ impl Bracing {
             rec.contact_point_world_m = Some(v3(&brace.wall_point_world_m));
             rec.contact_normal_world = Some(v3(&brace.normal_world));
         }
-        let gait = (o.fast_steps != self.fast_steps_sent).then(|| {
-            self.fast_steps_sent = o.fast_steps;
-            msg::GaitCommand { fast_steps: o.fast_steps }.encode_to_vec()
+        let clearances = o
+            .foothold_clearances
+            .iter()
+            .map(|(point, normal, margin)| msg::FootholdClearance {
+                point_world_m: Some(v3(point)),
+                normal_world: Some(v3(normal)),
+                margin_m: *margin,
+            })
+            .collect();
+        let wanted = msg::GaitCommand { fast_steps: o.fast_steps, hold_still: o.hold_still, clearances };
+        let gait = (wanted != self.gait_sent).then(|| {
+            let bytes = wanted.encode_to_vec();
+            self.gait_sent = wanted;
+            bytes
         });
         (rec.encode_to_vec(), gait)
     }
@@ -408,19 +425,13 @@ pub async fn run(
     let arms = [Arm::new(&model, "left_hand", "left_shoulder")?, Arm::new(&model, "right_hand", "right_shoulder")?];
     let bracing = Bracing {
         model: model.clone(),
-        recovery: Recovery::new(RecoveryParams {
-            velocity_deviation_m_s: config.control.recovery.velocity_deviation_m_s,
-            angular_deviation_rad_s: config.control.recovery.angular_deviation_rad_s,
-            reach_m: config.control.recovery.reach_m,
-            press_m: config.control.recovery.press_m,
-            ..RecoveryParams::default()
-        }),
+        recovery: Recovery::new(RecoveryParams::from_config(&config.control.recovery)),
         brace_arm_gain_scale: config.control.recovery.brace_arm_gain_scale,
         enabled: config.control.recovery.enabled,
         arms,
         walls: VecDeque::new(),
         scan_period_ticks: scan_period_ticks(&config, &model),
-        fast_steps_sent: false,
+        gait_sent: msg::GaitCommand::default(),
     };
     let every_ticks = u64::from(config.mpc.every_ticks);
     let controller = Controllers { active, stand, hlip, every_ticks, lockstep };

@@ -5,7 +5,10 @@
 //! walking --push detected and a wall in reach on the fall side--> reaching
 //! reaching --hand contact--> bracing          reaching --no contact in reach_timeout_s--> releasing
 //! bracing --state back near the reference for settle_s, after min_hold_s (or max_hold_s)--> releasing
+//! bracing --no hand force for contact_lost_s (the body moved off the wall)--> releasing
 //! releasing --release_s--> walking
+//!
+//! Fast steps from the push until walking again; the gait holds still while reaching and bracing.
 //!
 //! A push is detected when the predicted CoM velocity deviates from the reference by more than
 //! `velocity_deviation_m_s` or the angular velocity by more than `angular_deviation_rad_s` (the
@@ -25,6 +28,9 @@ pub struct RecoveryParams {
     /// The hand's target lies this far ahead of the shoulder along the wall, m.
     pub target_ahead_m: f64,
     pub contact_force_n: f64,
+    /// A bracing hand whose force stays under `contact_force_n` this long has left the wall (the
+    /// body moved off it): the hand lets go, s.
+    pub contact_lost_s: f64,
     pub reach_timeout_s: f64,
     pub min_hold_s: f64,
     pub max_hold_s: f64,
@@ -33,6 +39,14 @@ pub struct RecoveryParams {
     pub settle_angular_rad_s: f64,
     pub settle_s: f64,
     pub release_s: f64,
+    /// Step at the fast period (1/5 s) from the push until walking again.
+    pub fast_steps: bool,
+    /// Stand still (the gait's command at zero) while the hand reaches and braces: a hand dragged
+    /// along the wall by a walking body yaws it with the wall's friction and stretches the arm.
+    pub hold_still: bool,
+    /// From the push until walking again the footholds keep this far from the faces of the walls
+    /// perception sees, m (0: not limited).
+    pub foothold_wall_margin_m: f64,
 }
 
 impl Default for RecoveryParams {
@@ -44,6 +58,7 @@ impl Default for RecoveryParams {
             press_m: 0.03,
             target_ahead_m: 0.05,
             contact_force_n: 5.0,
+            contact_lost_s: 0.1,
             reach_timeout_s: 0.8,
             min_hold_s: 0.5,
             max_hold_s: 3.0,
@@ -51,6 +66,33 @@ impl Default for RecoveryParams {
             settle_angular_rad_s: 0.1,
             settle_s: 0.3,
             release_s: 0.4,
+            fast_steps: true,
+            hold_still: true,
+            foothold_wall_margin_m: 0.0,
+        }
+    }
+}
+
+impl RecoveryParams {
+    /// The configured thresholds and timing (control.recovery); the geometry of the hand's target
+    /// (`target_ahead_m`) and the contact threshold keep their defaults.
+    pub fn from_config(c: &brace_core::config::RecoveryConfig) -> Self {
+        RecoveryParams {
+            velocity_deviation_m_s: c.velocity_deviation_m_s,
+            angular_deviation_rad_s: c.angular_deviation_rad_s,
+            reach_m: c.reach_m,
+            press_m: c.press_m,
+            reach_timeout_s: c.reach_timeout_s,
+            min_hold_s: c.min_hold_s,
+            max_hold_s: c.max_hold_s,
+            settle_velocity_m_s: c.settle_velocity_m_s,
+            settle_angular_rad_s: c.settle_angular_rad_s,
+            settle_s: c.settle_s,
+            release_s: c.release_s,
+            fast_steps: c.fast_steps,
+            hold_still: c.hold_still,
+            foothold_wall_margin_m: c.foothold_wall_margin_m,
+            ..RecoveryParams::default()
         }
     }
 }
@@ -59,7 +101,7 @@ impl Default for RecoveryParams {
 pub enum Mode {
     Walking,
     Reaching { since_s: f64 },
-    Bracing { since_s: f64, settled_since_s: Option<f64> },
+    Bracing { since_s: f64, settled_since_s: Option<f64>, touched_s: f64 },
     Releasing { since_s: f64 },
 }
 
@@ -108,6 +150,11 @@ pub struct Output {
     /// The hand touches its wall (the MPC takes its force from now on).
     pub in_contact: bool,
     pub fast_steps: bool,
+    /// The gait should stand still (reaching or bracing).
+    pub hold_still: bool,
+    /// Wall faces the footholds keep clear of (world: a point, the unit normal toward the robot,
+    /// the margin, m); empty while walking or without a margin.
+    pub foothold_clearances: Vec<(Vector3<f64>, Vector3<f64>, f64)>,
 }
 
 pub struct Recovery {
@@ -200,14 +247,14 @@ impl Recovery {
                         b.wall_point_world_m =
                             hand - b.normal_world * (hand - b.wall_point_world_m).dot(&b.normal_world);
                     }
-                    Mode::Bracing { since_s: t, settled_since_s: None }
+                    Mode::Bracing { since_s: t, settled_since_s: None, touched_s: t }
                 } else if t - since_s > p.reach_timeout_s {
                     Mode::Releasing { since_s: t }
                 } else {
                     Mode::Reaching { since_s }
                 }
             }
-            Mode::Bracing { since_s, settled_since_s } => {
+            Mode::Bracing { since_s, settled_since_s, touched_s } => {
                 // The contact is where the hand is (it may slide): the MPC's contact point and the
                 // arm's hold point follow it on the wall's face.
                 if let Some(b) = self.brace.as_mut() {
@@ -219,10 +266,13 @@ impl Recovery {
                 let settled_since_s = if settled { settled_since_s.or(Some(t)) } else { None };
                 let held = t - since_s;
                 let calm = settled_since_s.is_some_and(|s0| t - s0 >= p.settle_s);
-                if (held >= p.min_hold_s && calm) || held >= p.max_hold_s {
+                let side = self.brace.map(|b| b.side).unwrap_or(0);
+                let touched_s = if inp.hand_forces_n[side] > p.contact_force_n { t } else { touched_s };
+                let left_the_wall = t - touched_s >= p.contact_lost_s;
+                if (held >= p.min_hold_s && calm) || held >= p.max_hold_s || left_the_wall {
                     Mode::Releasing { since_s: t }
                 } else {
-                    Mode::Bracing { since_s, settled_since_s }
+                    Mode::Bracing { since_s, settled_since_s, touched_s }
                 }
             }
             Mode::Releasing { since_s } => {
@@ -235,11 +285,22 @@ impl Recovery {
             }
         };
         let in_contact = matches!(self.mode, Mode::Bracing { .. });
+        let margin = self.params.foothold_wall_margin_m;
+        let foothold_clearances = if margin > 0.0 && !matches!(self.mode, Mode::Walking) {
+            inp.walls
+                .iter()
+                .filter_map(|w| Some((w.start_world_m?.to_vector(), wall_normal_world(w, inp.heading_rad)?, margin)))
+                .collect()
+        } else {
+            Vec::new()
+        };
         Output {
             mode: self.mode,
             brace: self.brace.filter(|_| matches!(self.mode, Mode::Reaching { .. } | Mode::Bracing { .. })),
             in_contact,
-            fast_steps: !matches!(self.mode, Mode::Walking),
+            fast_steps: self.params.fast_steps && !matches!(self.mode, Mode::Walking),
+            hold_still: self.params.hold_still && matches!(self.mode, Mode::Reaching { .. } | Mode::Bracing { .. }),
+            foothold_clearances,
         }
     }
 }
@@ -329,6 +390,53 @@ mod tests {
         assert!((b.wall_point_world_m - Vector3::new(0.06, 0.5, 0.88)).norm() < 1e-9, "{b:?}");
         r.reset();
         assert_eq!((r.reaches, r.recoveries, r.mode()), (0, 0, Mode::Walking), "a new run");
+    }
+
+    #[test]
+    fn the_gait_holds_still_while_the_hand_reaches_and_braces_and_walks_during_the_release() {
+        let walls = [left_wall(0.5)];
+        let mut r = Recovery::new(RecoveryParams::default());
+        assert!(!r.step(&inputs(0.0, 0.1, 0.2, &walls, 0.0)).hold_still, "walking");
+        let o = r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
+        assert!(o.hold_still && o.fast_steps, "reaching");
+        assert!(r.step(&inputs(1.1, 0.9, 0.3, &walls, 12.0)).hold_still, "bracing");
+        let o = r.step(&inputs(1.7, 0.05, 0.0, &walls, 12.0));
+        assert!(matches!(o.mode, Mode::Bracing { .. }) && o.hold_still, "calm, not yet for settle_s");
+        let o = r.step(&inputs(2.01, 0.05, 0.0, &walls, 12.0));
+        assert!(matches!(o.mode, Mode::Releasing { .. }) && !o.hold_still && o.fast_steps, "{o:?}");
+        assert!(o.foothold_clearances.is_empty(), "no margin configured");
+        // Both strategies can be switched off.
+        let mut r = Recovery::new(RecoveryParams { hold_still: false, fast_steps: false, ..RecoveryParams::default() });
+        let o = r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Reaching { .. }) && !o.hold_still && !o.fast_steps);
+    }
+
+    #[test]
+    fn with_a_margin_the_walls_bound_the_footholds_from_the_push_until_walking_again() {
+        let walls = [left_wall(0.5)];
+        let mut r = Recovery::new(RecoveryParams { foothold_wall_margin_m: 0.15, ..RecoveryParams::default() });
+        assert!(r.step(&inputs(0.0, 0.1, 0.2, &walls, 0.0)).foothold_clearances.is_empty(), "walking");
+        let o = r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
+        let [(point, normal, margin)] = o.foothold_clearances[..] else { panic!("{o:?}") };
+        assert!((point.y - 0.5).abs() < 1e-12 && (normal - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-12);
+        assert_eq!(margin, 0.15);
+    }
+
+    #[test]
+    fn a_hand_that_feels_no_wall_for_a_while_lets_go_before_the_minimum_hold() {
+        let walls = [left_wall(0.5)];
+        let mut r = Recovery::new(RecoveryParams::default());
+        r.step(&inputs(0.0, 0.9, 0.5, &walls, 0.0));
+        assert!(r.step(&inputs(0.1, 0.9, 0.5, &walls, 10.0)).in_contact);
+        // A contact that flickers (under 0.1 s without force) is still a brace.
+        assert!(r.step(&inputs(0.15, 0.9, 0.5, &walls, 0.0)).in_contact);
+        assert!(r.step(&inputs(0.19, 0.9, 0.5, &walls, 0.0)).in_contact);
+        assert!(r.step(&inputs(0.2, 0.9, 0.5, &walls, 10.0)).in_contact);
+        // The body moved off the wall: 0.1 s without force ends the brace although still pushed.
+        assert!(r.step(&inputs(0.25, 0.9, -0.3, &walls, 0.0)).in_contact);
+        let o = r.step(&inputs(0.31, 0.9, -0.3, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Releasing { .. }) && !o.in_contact, "{o:?}");
+        assert_eq!(r.recoveries, 1);
     }
 
     #[test]

@@ -82,17 +82,43 @@ pub struct RecoveryConfig {
     /// While bracing, the arm's PD holds the contact point at this fraction of its stiffness and
     /// damping: the hand's force is then mostly the MPC's (τ = −Jᵀ F_h), not the PD's.
     pub brace_arm_gain_scale: f64,
+    /// Step at 1/5 s from the push until walking again (the paper's stepping strategy).
+    pub fast_steps: bool,
+    /// Stand still while the hand reaches and braces, walk on after it lets go.
+    pub hold_still: bool,
+    /// From the push until walking again, footholds keep this far from the walls' faces, m (0: off).
+    pub foothold_wall_margin_m: f64,
+    /// A hand that touches nothing this long after the push gives up, s.
+    pub reach_timeout_s: f64,
+    /// Bracing lasts at least min_hold_s, at most max_hold_s, and ends once the MPC's deviations
+    /// stay under the settle thresholds for settle_s; the hand then lets go over release_s.
+    pub min_hold_s: f64,
+    pub max_hold_s: f64,
+    pub settle_velocity_m_s: f64,
+    pub settle_angular_rad_s: f64,
+    pub settle_s: f64,
+    pub release_s: f64,
 }
 
 impl Default for RecoveryConfig {
     fn default() -> Self {
         RecoveryConfig {
-            enabled: false,
+            enabled: true,
             velocity_deviation_m_s: 0.7,
             angular_deviation_rad_s: 0.5,
             reach_m: 0.65,
             press_m: 0.03,
             brace_arm_gain_scale: 0.2,
+            fast_steps: true,
+            hold_still: true,
+            foothold_wall_margin_m: 0.0,
+            reach_timeout_s: 0.8,
+            min_hold_s: 0.5,
+            max_hold_s: 3.0,
+            settle_velocity_m_s: 0.15,
+            settle_angular_rad_s: 0.1,
+            settle_s: 0.3,
+            release_s: 0.4,
         }
     }
 }
@@ -105,11 +131,25 @@ impl RecoveryConfig {
             ("reach_m", self.reach_m, 0.0, 2.0),
             ("press_m", self.press_m, 0.0, 0.2),
             ("brace_arm_gain_scale", self.brace_arm_gain_scale, 0.0, 1.0),
+            ("foothold_wall_margin_m", self.foothold_wall_margin_m, 0.0, 1.0),
+            ("reach_timeout_s", self.reach_timeout_s, 0.0, 10.0),
+            ("min_hold_s", self.min_hold_s, 0.0, 60.0),
+            ("max_hold_s", self.max_hold_s, 0.0, 60.0),
+            ("settle_velocity_m_s", self.settle_velocity_m_s, 0.0, 10.0),
+            ("settle_angular_rad_s", self.settle_angular_rad_s, 0.0, 50.0),
+            ("settle_s", self.settle_s, 0.0, 60.0),
+            ("release_s", self.release_s, 0.0, 10.0),
         ];
         for (name, v, lo, hi) in checks {
             if !(v.is_finite() && (lo..=hi).contains(&v)) {
                 return Err(format!("control.recovery.{name} = {v} must be in [{lo}, {hi}]"));
             }
+        }
+        if self.min_hold_s > self.max_hold_s {
+            return Err(format!(
+                "control.recovery.min_hold_s = {} must not exceed max_hold_s = {}",
+                self.min_hold_s, self.max_hold_s
+            ));
         }
         Ok(())
     }
@@ -129,7 +169,7 @@ impl Default for StandConfig {
     fn default() -> Self {
         StandConfig {
             kp_leg: [800.0, 800.0, 800.0, 900.0, 250.0],
-            kd_leg: [8.0, 8.0, 8.0, 8.0, 2.0],
+            kd_leg: [30.0, 30.0, 30.0, 30.0, 4.0],
             kp_arm: [60.0, 60.0, 30.0, 40.0],
             kd_arm: [1.0, 1.0, 0.5, 0.8],
             gravity_compensation: true,
@@ -405,6 +445,7 @@ mod tests {
         assert_eq!(c.robot_id, d.robot_id);
         assert_eq!(c.zenoh.endpoint, d.zenoh.endpoint);
         assert_eq!(c.control.stand.kp_leg, d.control.stand.kp_leg);
+        assert_eq!(c.control.stand.kd_leg, d.control.stand.kd_leg);
         assert_eq!(c.run.max_abs_tilt_rad, d.run.max_abs_tilt_rad);
         assert_eq!(c.mpc, d.mpc, "config/brace.toml's [mpc] matches the built-in defaults");
         assert_eq!(c.gateway, d.gateway, "config/brace.toml's [gateway] matches the built-in defaults");
@@ -412,7 +453,20 @@ mod tests {
     }
 
     #[test]
+    fn the_no_hands_config_is_the_shipped_one_with_the_recovery_mode_off() {
+        let root = crate::repo_root();
+        let (c, _) = BraceConfig::load(Some(&root.join("config/no-hands.toml")), &root).unwrap();
+        let d = BraceConfig::default();
+        assert!(d.control.recovery.enabled && !c.control.recovery.enabled);
+        let on = RecoveryConfig { enabled: true, ..c.control.recovery.clone() };
+        assert_eq!(on, d.control.recovery);
+        assert_eq!((c.mpc, c.control.stand.kd_leg), (d.mpc, d.control.stand.kd_leg));
+    }
+
+    #[test]
     fn recovery_values_out_of_range_are_errors() {
+        let short = RecoveryConfig { min_hold_s: 4.0, max_hold_s: 3.0, ..RecoveryConfig::default() };
+        assert!(short.validate().unwrap_err().contains("min_hold_s"));
         assert!(RecoveryConfig::default().validate().is_ok());
         let bad = RecoveryConfig { brace_arm_gain_scale: 1.5, ..RecoveryConfig::default() };
         assert!(bad.validate().unwrap_err().contains("brace_arm_gain_scale"));

@@ -37,7 +37,7 @@ pub async fn run(
 ) -> Result<()> {
     let planner = StepPlanner::new(model, StepParams::default())?;
     let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
-    let fast_steps = Arc::new(Mutex::new(false));
+    let gait = Arc::new(Mutex::new(GaitCommand::default()));
     let publisher = Arc::new(tick_publisher(&session, &keys.step_plan).await?);
     let state = Arc::new(Mutex::new(TickState {
         planner,
@@ -46,7 +46,7 @@ pub async fn run(
         rejected_states: 0,
     }));
     let key = keys.estimator_state.clone();
-    let (cb_commands, cb_fast) = (commands.clone(), fast_steps.clone());
+    let (cb_commands, cb_gait) = (commands.clone(), gait.clone());
     let subscriber = session
         .declare_subscriber(keys.estimator_state.clone())
         .callback(move |sample| {
@@ -70,7 +70,14 @@ pub async fn run(
                     let t = estimate.header.map(|h| h.sim_time_s).unwrap_or(0.0);
                     let (command, rejected) =
                         cb_commands.lock().map(|c| (c.at(t), c.rejected)).unwrap_or(([0.0; 3], 0));
-                    s.planner.fast_steps = cb_fast.lock().map(|f| *f).unwrap_or(false);
+                    let g = cb_gait.lock().map(|g| g.clone()).unwrap_or_default();
+                    (s.planner.fast_steps, s.planner.hold_still) = (g.fast_steps, g.hold_still);
+                    s.planner.clearances = g
+                        .clearances
+                        .iter()
+                        .filter_map(|c| Some((c.point_world_m?.to_vector(), c.normal_world?.to_vector(), c.margin_m)))
+                        .filter(|(p, n, m)| p.iter().chain(n.iter()).all(|v| v.is_finite()) && m.is_finite())
+                        .collect();
                     let TickState { planner, plan, .. } = &mut *s;
                     if let Err(e) = planner.step(&estimate, command, plan) {
                         s.rejected_states += 1;
@@ -120,10 +127,10 @@ pub async fn run(
         .declare_subscriber(keys.cmd_gait.clone())
         .callback(move |sample| match decode::<GaitCommand>(&sample) {
             Ok(g) => {
-                if let Ok(mut f) = fast_steps.lock() {
-                    *f = g.fast_steps;
+                tracing::debug!(key = %gait_key, fast_steps = g.fast_steps, hold_still = g.hold_still, clearances = g.clearances.len(), "gait command");
+                if let Ok(mut current) = gait.lock() {
+                    *current = g;
                 }
-                tracing::info!(key = %gait_key, fast_steps = g.fast_steps, "gait command");
             }
             Err(e) => tracing::warn!(key = %gait_key, "rejected gait command: {e:#}"),
         })

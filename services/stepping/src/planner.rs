@@ -8,7 +8,9 @@
 //! (eqs. 24-25). A swing foot that lands before its step's end (in its last 30 %; the estimator's
 //! contact flag) ends the step there, and HLIP's step time follows how long the steps have lately
 //! lasted (walking, the foot meets the ground at about 94 % of the swing; planned for the full
-//! period, the steps overshoot and the robot walks 14 % slower than commanded at 0.5 m/s).
+//! period, the steps overshoot and the robot walks 14 % slower than commanded at 0.5 m/s). A swing
+//! foot still in the air at its step's end is waited for (up to a quarter of the period) and driven
+//! down. While holding still (the recovery mode's brace) the gait follows a zero command.
 
 use std::sync::Arc;
 
@@ -41,6 +43,15 @@ pub struct StepParams {
     /// (the stance switches at touchdown, not at the clock): a foot that lands early and is still
     /// driven along its swing path shoves the body back. > 1 disables it.
     pub early_touchdown_phase: f64,
+    /// A swing foot still in the air at its step's end keeps the old stance up to this fraction of
+    /// the period longer while its reference sinks at `late_touchdown_descent_m_s` below the
+    /// foothold: switching onto a foot in the air leaves the robot on no foot at all (a flight, the
+    /// new stance leg's feed-forward flinging that foot back). 0 disables it.
+    pub late_touchdown_max_fraction: f64,
+    pub late_touchdown_descent_m_s: f64,
+    /// While holding still (the recovery mode's brace) the command the gait follows goes to zero
+    /// this fast: m/s² for vx and vy, rad/s² for wz.
+    pub hold_still_decel: [f64; 3],
 }
 
 impl Default for StepParams {
@@ -55,6 +66,9 @@ impl Default for StepParams {
             min_step_lateral_m: 0.12,
             max_accel: [0.4, 0.4, 1.0],
             early_touchdown_phase: 0.7,
+            late_touchdown_max_fraction: 0.25,
+            late_touchdown_descent_m_s: 0.5,
+            hold_still_decel: [1.5, 1.5, 2.0],
         }
     }
 }
@@ -87,6 +101,11 @@ pub struct StepPlanner {
     last_time_s: Option<f64>,
     /// Step fast (1/5 s) from the next step on.
     pub fast_steps: bool,
+    /// Follow a zero command (at `hold_still_decel`) instead of the given one.
+    pub hold_still: bool,
+    /// Wall faces the footholds keep clear of: a point, the unit normal toward the robot (world,
+    /// horizontal) and the margin, m.
+    pub clearances: Vec<(Vector3<f64>, Vector3<f64>, f64)>,
     /// The rate-limited command the gait follows.
     pub command_followed: Velocity,
     /// Last step lengths (heading frame), m.
@@ -108,6 +127,8 @@ impl StepPlanner {
             heading_rad: 0.0,
             last_time_s: None,
             fast_steps: false,
+            hold_still: false,
+            clearances: Vec::new(),
             command_followed: [0.0; 3],
             last_step_m: [0.0; 2],
         })
@@ -154,7 +175,9 @@ impl StepPlanner {
             Some(last) => (t - last).max(0.0),
         };
         self.last_time_s = Some(t);
-        for ((followed, wanted), accel) in self.command_followed.iter_mut().zip(command).zip(self.params.max_accel) {
+        let (command, accel) =
+            if self.hold_still { ([0.0; 3], self.params.hold_still_decel) } else { (command, self.params.max_accel) };
+        for ((followed, wanted), accel) in self.command_followed.iter_mut().zip(command).zip(accel) {
             *followed += (wanted - *followed).clamp(-accel * dt, accel * dt);
         }
         let command = self.command_followed;
@@ -164,8 +187,11 @@ impl StepPlanner {
         let swing_contact = if self.stance == 0 { state.right_foot_contact } else { state.left_foot_contact };
         let elapsed = t - self.step_start_s;
         let early_touchdown = swing_contact && elapsed >= self.params.early_touchdown_phase * self.step_period_s;
-        if elapsed >= self.step_period_s - 1e-9 || early_touchdown {
-            let fraction = (elapsed / self.step_period_s).clamp(self.params.early_touchdown_phase, 1.0);
+        let late_wait =
+            !swing_contact && elapsed < self.step_period_s * (1.0 + self.params.late_touchdown_max_fraction);
+        if (elapsed >= self.step_period_s - 1e-9 && !late_wait) || early_touchdown {
+            let longest = 1.0 + self.params.late_touchdown_max_fraction;
+            let fraction = (elapsed / self.step_period_s).clamp(self.params.early_touchdown_phase, longest);
             self.touchdown_fraction += TOUCHDOWN_AVERAGING * (fraction - self.touchdown_fraction);
             self.stance = 1 - self.stance;
             self.step_start_s = t;
@@ -206,15 +232,24 @@ impl StepPlanner {
         };
         self.last_step_m = [u_x, u_y];
         tracing::trace!(t, stance = self.stance, tau, rel_x = rel.x, rel_y = rel.y, vx = vel.x, vy = vel.y, u_x, u_y);
-        let foothold = feet[self.stance] + heading * Vector3::new(u_x, u_y, 0.0);
+        let mut foothold = feet[self.stance] + heading * Vector3::new(u_x, u_y, 0.0);
+        for (point, normal, margin) in &self.clearances {
+            let short = margin - (foothold - point).dot(normal);
+            if short > 0.0 {
+                foothold += normal * short;
+            }
+        }
 
         // Swing foot: horizontal Bézier from the current foot, vertical 7-point profile.
         let b = bezier::bezier(&bezier::HORIZONTAL_BLEND, tau);
         let mut swing_reference = feet[swing] * (1.0 - b) + foothold * b;
-        swing_reference.z = bezier::swing_height_m(p.swing_apex_m, tau);
+        // A late foot (past its step's end, no contact yet) is driven down onto the ground.
+        let overdue_s = (t - self.step_start_s - t_ssp).max(0.0);
+        swing_reference.z = bezier::swing_height_m(p.swing_apex_m, tau) - p.late_touchdown_descent_m_s * overdue_s;
 
         let v3 = |p: &Vector3<f64>| Vec3 { x: p.x, y: p.y, z: p.z };
-        let touchdown = self.step_start_s + t_ssp;
+        // A late foot is expected at once.
+        let touchdown = (self.step_start_s + t_ssp).max(t);
         // Steps after this one take the period in force when they start.
         let later_period = if self.fast_steps { p.t_ssp_fast_s } else { p.t_ssp_s };
         plan.header = state.header;
@@ -371,6 +406,83 @@ mod tests {
         // HLIP expects the next steps to end early too: the fraction moved from 1 toward 0.8.
         let expected = 1.0 - TOUCHDOWN_AVERAGING * (1.0 - 0.266 / (1.0 / 3.0));
         assert!((p.touchdown_fraction - expected).abs() < 1e-9, "{}", p.touchdown_fraction);
+    }
+
+    /// The first step (right stance, left swing) with the left foot touching down at `t_land` (never
+    /// with None); returns the switch times and the swing reference's height and the plan's
+    /// touchdown time at `probe_s`.
+    fn late_first_step(t_land: Option<f64>, probe_s: f64) -> (Vec<f64>, f64, f64) {
+        let (model, mut p) = planner();
+        let mut plan = StepPlan::default();
+        let (mut switches, mut last, mut probe) = (Vec::new(), None, (f64::NAN, f64::NAN));
+        for k in 0..250 {
+            let t = k as f64 * 0.002;
+            let mut s = nominal_state(&model, t);
+            s.left_foot_contact = t_land.is_some_and(|t_land| t >= t_land - 1e-9);
+            s.right_foot_contact = true;
+            p.step(&s, [0.0; 3], &mut plan).unwrap();
+            note_switch(&mut last, &plan, t, &mut switches);
+            if (t - probe_s).abs() < 1e-9 {
+                probe = (plan.swing_reference_world_m.unwrap().z, plan.touchdown_time_s);
+            }
+        }
+        (switches, probe.0, probe.1)
+    }
+
+    #[test]
+    fn a_swing_foot_still_in_the_air_at_its_steps_end_is_waited_for_and_driven_down() {
+        let period = 1.0 / 3.0;
+        // Lands 28 ms late: the stance switches then, not at the clock's end.
+        let (switches, z, touchdown) = late_first_step(Some(0.362), 0.35);
+        assert!((switches[0] - 0.362).abs() < 1e-9, "{switches:?}");
+        // Meanwhile its reference sinks below the ground at 0.5 m/s and the plan expects it now.
+        assert!((z + 0.5 * (0.35 - period)).abs() < 1e-9, "{z}");
+        assert!((touchdown - 0.35).abs() < 1e-9, "{touchdown}");
+        // A foot that never lands is waited for a quarter of the step at most.
+        let (switches, _, _) = late_first_step(None, 0.35);
+        assert!((switches[0] - 0.418).abs() < 1e-9, "{switches:?} (limit {})", 1.25 * period);
+        // On time, nothing changes: the switch at the clock's end.
+        let (switches, _, _) = late_first_step(Some(0.334), 0.2);
+        assert!((switches[0] - 0.334).abs() < 1e-9, "{switches:?}");
+    }
+
+    #[test]
+    fn footholds_keep_clear_of_the_walls_they_are_given() {
+        let (model, mut p) = planner();
+        let mut plan = StepPlan::default();
+        // The first step: the left foot swings toward +y, about 0.2 m from the right foot at -0.1.
+        p.step(&nominal_state(&model, 0.0), [0.0; 3], &mut plan).unwrap();
+        let free = plan.foothold_world_m.unwrap().to_vector();
+        assert!(free.y > 0.05, "{free:?}");
+        // A wall at y = 0.15 (normal toward the robot: -y) with a 0.12 m margin: the foothold moves
+        // to y = 0.03, nothing else changes; a wall far away changes nothing.
+        let wall = (Vector3::new(-1.0, 0.15, 0.86), Vector3::new(0.0, -1.0, 0.0), 0.12);
+        let far = (Vector3::new(-1.0, -2.0, 0.86), Vector3::new(0.0, 1.0, 0.0), 0.12);
+        p.reset();
+        p.clearances = vec![wall, far];
+        p.step(&nominal_state(&model, 0.0), [0.0; 3], &mut plan).unwrap();
+        let limited = plan.foothold_world_m.unwrap().to_vector();
+        assert!((limited.y - 0.03).abs() < 1e-9 && (limited.x - free.x).abs() < 1e-12, "{limited:?}");
+    }
+
+    #[test]
+    fn holding_still_brakes_the_followed_command_fast_and_walking_on_ramps_it_back() {
+        let (model, mut p) = planner();
+        let mut plan = StepPlan::default();
+        let mut followed_at = |p: &mut StepPlanner, from: usize, to: usize| {
+            for k in from..to {
+                let t = k as f64 * 0.002;
+                p.step(&on_stance_foot(nominal_state(&model, t), &plan), [0.5, 0.0, 0.0], &mut plan).unwrap();
+            }
+            p.command_followed[0]
+        };
+        assert!((followed_at(&mut p, 0, 1500) - 0.5).abs() < 1e-9, "3 s at 0.4 m/s² reach 0.5 m/s");
+        p.hold_still = true;
+        // 0.2 s at 1.5 m/s²: 0.2 m/s (one tick's step at 0.002 s is 0.003 m/s), then zero.
+        assert!((followed_at(&mut p, 1500, 1600) - 0.2).abs() < 1e-6);
+        assert_eq!(followed_at(&mut p, 1600, 1800), 0.0);
+        p.hold_still = false;
+        assert!((followed_at(&mut p, 1800, 2050) - 0.2).abs() < 1e-6, "back at the walking rate");
     }
 
     #[test]
