@@ -50,26 +50,9 @@ pub struct RecoveryParams {
 }
 
 impl Default for RecoveryParams {
+    /// The shipped configuration's values (`RecoveryConfig::default()`).
     fn default() -> Self {
-        RecoveryParams {
-            velocity_deviation_m_s: 0.7,
-            angular_deviation_rad_s: 0.5,
-            reach_m: 0.65,
-            press_m: 0.03,
-            target_ahead_m: 0.05,
-            contact_force_n: 5.0,
-            contact_lost_s: 0.1,
-            reach_timeout_s: 0.8,
-            min_hold_s: 0.5,
-            max_hold_s: 3.0,
-            settle_velocity_m_s: 0.15,
-            settle_angular_rad_s: 0.1,
-            settle_s: 0.3,
-            release_s: 0.4,
-            fast_steps: true,
-            hold_still: true,
-            foothold_wall_margin_m: 0.0,
-        }
+        RecoveryParams::from_config(&brace_core::config::RecoveryConfig::default())
     }
 }
 
@@ -82,6 +65,9 @@ impl RecoveryParams {
             angular_deviation_rad_s: c.angular_deviation_rad_s,
             reach_m: c.reach_m,
             press_m: c.press_m,
+            target_ahead_m: 0.05,
+            contact_force_n: 5.0,
+            contact_lost_s: 0.1,
             reach_timeout_s: c.reach_timeout_s,
             min_hold_s: c.min_hold_s,
             max_hold_s: c.max_hold_s,
@@ -92,7 +78,6 @@ impl RecoveryParams {
             fast_steps: c.fast_steps,
             hold_still: c.hold_still,
             foothold_wall_margin_m: c.foothold_wall_margin_m,
-            ..RecoveryParams::default()
         }
     }
 }

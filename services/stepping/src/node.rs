@@ -13,6 +13,7 @@ use brace_core::RobotModel;
 use brace_core::keys::Keys;
 use brace_core::msg::{BaseState, GaitCommand, ScheduledVelocity, StepPlan, VelocityCommand};
 use brace_core::node::{TickAction, TickReplay, decode, stay_alive_until_shutdown, tick_publisher};
+use nalgebra::Vector3;
 use prost::Message;
 use tokio::sync::watch;
 use zenoh::{Session, Wait};
@@ -37,7 +38,9 @@ pub async fn run(
 ) -> Result<()> {
     let planner = StepPlanner::new(model, StepParams::default())?;
     let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
-    let gait = Arc::new(Mutex::new(GaitCommand::default()));
+    // The newest gait command not yet handed to the planner: fast steps, hold still, clearances.
+    type Gait = (bool, bool, Vec<(Vector3<f64>, Vector3<f64>, f64)>);
+    let gait: Arc<Mutex<Option<Gait>>> = Arc::new(Mutex::new(None));
     let publisher = Arc::new(tick_publisher(&session, &keys.step_plan).await?);
     let state = Arc::new(Mutex::new(TickState {
         planner,
@@ -70,14 +73,11 @@ pub async fn run(
                     let t = estimate.header.map(|h| h.sim_time_s).unwrap_or(0.0);
                     let (command, rejected) =
                         cb_commands.lock().map(|c| (c.at(t), c.rejected)).unwrap_or(([0.0; 3], 0));
-                    let g = cb_gait.lock().map(|g| g.clone()).unwrap_or_default();
-                    (s.planner.fast_steps, s.planner.hold_still) = (g.fast_steps, g.hold_still);
-                    s.planner.clearances = g
-                        .clearances
-                        .iter()
-                        .filter_map(|c| Some((c.point_world_m?.to_vector(), c.normal_world?.to_vector(), c.margin_m)))
-                        .filter(|(p, n, m)| p.iter().chain(n.iter()).all(|v| v.is_finite()) && m.is_finite())
-                        .collect();
+                    if let Ok(mut g) = cb_gait.lock()
+                        && let Some(g) = g.take()
+                    {
+                        (s.planner.fast_steps, s.planner.hold_still, s.planner.clearances) = g;
+                    }
                     let TickState { planner, plan, .. } = &mut *s;
                     if let Err(e) = planner.step(&estimate, command, plan) {
                         s.rejected_states += 1;
@@ -128,8 +128,14 @@ pub async fn run(
         .callback(move |sample| match decode::<GaitCommand>(&sample) {
             Ok(g) => {
                 tracing::debug!(key = %gait_key, fast_steps = g.fast_steps, hold_still = g.hold_still, clearances = g.clearances.len(), "gait command");
-                if let Ok(mut current) = gait.lock() {
-                    *current = g;
+                let clearances = g
+                    .clearances
+                    .iter()
+                    .filter_map(|c| Some((c.point_world_m?.to_vector(), c.normal_world?.to_vector(), c.margin_m)))
+                    .filter(|(p, n, m)| p.iter().chain(n.iter()).all(|v| v.is_finite()) && m.is_finite())
+                    .collect();
+                if let Ok(mut pending) = gait.lock() {
+                    *pending = Some((g.fast_steps, g.hold_still, clearances));
                 }
             }
             Err(e) => tracing::warn!(key = %gait_key, "rejected gait command: {e:#}"),
