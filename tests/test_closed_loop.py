@@ -46,6 +46,8 @@ REQUIRED_KEYS = {
     "max_com_drop_m",
     "roll_rate_min_rad_s",
     "roll_rate_max_rad_s",
+    "roll_rate_settled_min_rad_s",
+    "roll_rate_settled_max_rad_s",
     "vx_rmse_m_s",
     "vy_rmse_m_s",
     "wz_rmse_rad_s",

@@ -25,6 +25,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robot-id", default=None)
     ap.add_argument("--endpoint", default=None, help="zenoh endpoint to connect to")
     ap.add_argument("--log-level", default=os.environ.get("BRACE_SIM_LOG", "INFO"))
+    ap.add_argument(
+        "--lockstep-spin-us",
+        type=float,
+        default=None,
+        help="overrides [sim] lockstep_spin_us (brace sweep passes 0 where its trials outnumber the cores)",
+    )
     args = ap.parse_args(argv)
     logging.basicConfig(
         level=args.log_level.upper(), stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -34,7 +40,10 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.config, "rb") as f:
             doc = tomllib.load(f)
     try:
-        cfg = SimConfig.from_table(doc.get("sim", {}))
+        table = dict(doc.get("sim", {}))
+        if args.lockstep_spin_us is not None:
+            table["lockstep_spin_us"] = args.lockstep_spin_us
+        cfg = SimConfig.from_table(table)
     except ValueError as e:
         print(f"brace_sim: config {args.config}: {e}", file=sys.stderr)
         return 2

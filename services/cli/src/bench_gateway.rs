@@ -204,7 +204,7 @@ pub async fn run(opts: GatewayBenchOptions) -> Result<Value> {
         stop_rx,
     )
     .await?;
-    let sim = SimProcess::spawn(&root, opts.config_path.as_deref(), &keys.robot_id, &config_z.endpoint, true)?;
+    let sim = SimProcess::spawn(&root, opts.config_path.as_deref(), &keys.robot_id, &config_z.endpoint, true, None)?;
     let phase = Arc::new(Mutex::new(Phase::Warmup));
     let spans = Arc::new(Mutex::new([Span::default(), Span::default(), Span::default()]));
     let result: Result<Value> = async {

@@ -137,7 +137,7 @@ async fn run_case(
         StartFor { scenario: &scenario, realtime: false },
         stop_rx,
     );
-    let sim = SimProcess::spawn(root, Some(cfg_file), &keys.robot_id, &config.zenoh.endpoint, true)?;
+    let sim = SimProcess::spawn(root, Some(cfg_file), &keys.robot_id, &config.zenoh.endpoint, true, None)?;
     let result: Result<(Vec<WallList>, Vec<GroundTruth>)> = async {
         let mut members = launcher::stack_members("stand", false);
         members.push("perception");

@@ -32,6 +32,9 @@ pub struct Evaluator {
     pub max_com_drop_m: f64,
     pub roll_rate_min_rad_s: f64,
     pub roll_rate_max_rad_s: f64,
+    /// The same band after `tracking_settle_s` (the paper's figure is the band while tracking a
+    /// command, not the start's transient): (min, max), rad/s.
+    pub roll_rate_settled_rad_s: Option<(f64, f64)>,
     tracking: [f64; 3],
     tracking_samples: u64,
     pub hand_contact_s: f64,
@@ -61,6 +64,7 @@ impl Evaluator {
             max_com_drop_m: f64::NEG_INFINITY,
             roll_rate_min_rad_s: f64::INFINITY,
             roll_rate_max_rad_s: f64::NEG_INFINITY,
+            roll_rate_settled_rad_s: None,
             tracking: [0.0; 3],
             tracking_samples: 0,
             hand_contact_s: 0.0,
@@ -98,6 +102,8 @@ impl Evaluator {
         self.roll_rate_min_rad_s = self.roll_rate_min_rad_s.min(w_heading.x);
         self.roll_rate_max_rad_s = self.roll_rate_max_rad_s.max(w_heading.x);
         if t >= self.cfg.tracking_settle_s {
+            let (lo, hi) = self.roll_rate_settled_rad_s.unwrap_or((f64::INFINITY, f64::NEG_INFINITY));
+            self.roll_rate_settled_rad_s = Some((lo.min(w_heading.x), hi.max(w_heading.x)));
             let v = truth.com_velocity_world_m_s.unwrap_or_default().to_vector();
             let v_heading = heading * v;
             let c = self.command_at(t);

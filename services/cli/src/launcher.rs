@@ -92,8 +92,16 @@ pub struct SimProcess {
 }
 
 impl SimProcess {
-    /// Starts `python -m brace_sim` connected to `endpoint`.
-    pub fn spawn(root: &Path, config_path: Option<&Path>, robot_id: &str, endpoint: &str, quiet: bool) -> Result<Self> {
+    /// Starts `python -m brace_sim` connected to `endpoint`; `lockstep_spin_us` overrides the
+    /// config's `[sim] lockstep_spin_us`.
+    pub fn spawn(
+        root: &Path,
+        config_path: Option<&Path>,
+        robot_id: &str,
+        endpoint: &str,
+        quiet: bool,
+        lockstep_spin_us: Option<f64>,
+    ) -> Result<Self> {
         let py = python(root);
         if !py.exists() {
             anyhow::bail!("Python environment missing ({}): run ./scripts/setup.sh", py.display());
@@ -102,6 +110,9 @@ impl SimProcess {
         cmd.arg("-m").arg("brace_sim").arg("--robot-id").arg(robot_id).arg("--endpoint").arg(endpoint);
         if let Some(c) = config_path {
             cmd.arg("--config").arg(c);
+        }
+        if let Some(us) = lockstep_spin_us {
+            cmd.arg("--lockstep-spin-us").arg(us.to_string());
         }
         cmd.env("PYTHONPATH", root.join("sim"))
             .stdin(Stdio::null())
@@ -261,7 +272,7 @@ pub fn spawn_service(
         "estimator" => tokio::spawn(brace_estimator::node::run(session, keys, model, shutdown)),
         "stepping" => {
             let schedule = scenario.commands.clone();
-            tokio::spawn(brace_stepping::node::run(session, keys, model, schedule, shutdown))
+            tokio::spawn(brace_stepping::node::run(session, keys, model, schedule, config.stepping.clone(), shutdown))
         }
         "mpc" => {
             // In lockstep the solver has no time bound: answers must not depend on the machine's load.

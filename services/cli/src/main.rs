@@ -264,6 +264,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 quiet_sim: !args.verbose,
                 truth_csv: args.truth_csv,
                 record: args.record,
+                sim_lockstep_spin_us: None,
             })
             .await?;
             if args.json {
@@ -351,6 +352,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 quiet_sim: true,
                 truth_csv: None,
                 record: None,
+                sim_lockstep_spin_us: None,
             })
             .await?;
             let out = json!({

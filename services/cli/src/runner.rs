@@ -34,6 +34,9 @@ pub struct RunSummary {
     pub max_com_drop_m: f64,
     pub roll_rate_min_rad_s: f64,
     pub roll_rate_max_rad_s: f64,
+    /// The roll-rate band after `[run] tracking_settle_s` (null for a shorter run), rad/s.
+    pub roll_rate_settled_min_rad_s: Option<f64>,
+    pub roll_rate_settled_max_rad_s: Option<f64>,
     pub vx_rmse_m_s: Option<f64>,
     pub vy_rmse_m_s: Option<f64>,
     pub wz_rmse_rad_s: Option<f64>,
@@ -82,6 +85,8 @@ pub struct RunOptions {
     pub truth_csv: Option<PathBuf>,
     /// Write every tick's estimate and step plan here (length-delimited `RecordedTick` messages).
     pub record: Option<PathBuf>,
+    /// Overrides the simulator's `[sim] lockstep_spin_us` (see [`crate::sweep::lockstep_spin_us`]).
+    pub sim_lockstep_spin_us: Option<f64>,
 }
 
 /// Reads a file written by `brace run --record`.
@@ -130,7 +135,8 @@ impl Recorder {
 
 /// Runs one scenario in lockstep and evaluates it.
 pub async fn run(opts: RunOptions) -> Result<RunSummary> {
-    let RunOptions { root, mut config, config_path, scenario, quiet_sim, truth_csv, record } = opts;
+    let RunOptions { root, mut config, config_path, scenario, quiet_sim, truth_csv, record, sim_lockstep_spin_us } =
+        opts;
     let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
     let port = launcher::free_port()?;
     config.zenoh.endpoint = format!("tcp/127.0.0.1:{port}");
@@ -158,7 +164,14 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         false => (None, None),
     };
     let mut services = Services::start(&session, &keys, model, &config, &scenario, false);
-    let sim = SimProcess::spawn(&root, config_path.as_deref(), &robot_id, &config.zenoh.endpoint, quiet_sim)?;
+    let sim = SimProcess::spawn(
+        &root,
+        config_path.as_deref(),
+        &robot_id,
+        &config.zenoh.endpoint,
+        quiet_sim,
+        sim_lockstep_spin_us,
+    )?;
     let mut csv = match &truth_csv {
         Some(p) => Some(TruthCsv::create(p)?),
         None => None,
@@ -384,6 +397,8 @@ async fn drive(
         max_com_drop_m: ev.max_com_drop_m,
         roll_rate_min_rad_s: ev.roll_rate_min_rad_s,
         roll_rate_max_rad_s: ev.roll_rate_max_rad_s,
+        roll_rate_settled_min_rad_s: ev.roll_rate_settled_rad_s.map(|b| b.0),
+        roll_rate_settled_max_rad_s: ev.roll_rate_settled_rad_s.map(|b| b.1),
         vx_rmse_m_s: tracking.map(|t| t[0]),
         vy_rmse_m_s: tracking.map(|t| t[1]),
         wz_rmse_rad_s: tracking.map(|t| t[2]),

@@ -32,6 +32,16 @@ use crate::runner::{self, RunOptions};
 
 pub const TRIAL_DURATION_S: f64 = 6.0;
 pub const PUSH_DURATION_S: f64 = 0.2;
+/// The simulator's lockstep wait for a sweep with `jobs` trials at a time on `cores` cores: its own
+/// (it polls for up to `[sim] lockstep_spin_us` before it blocks, which cuts the round trip when the
+/// controllers have a core of their own), or no polling where the trials' simulators and controllers
+/// outnumber the cores, since a polling simulator then takes the core another trial's controller
+/// needs. Measured on 2 cores, two 8 s walks side by side beside a 2-job sweep: 9.1-9.4 s each
+/// without polling, 10.3-11.9 s with it, the same trajectories.
+pub fn lockstep_spin_us(jobs: usize, cores: usize) -> Option<f64> {
+    (2 * jobs > cores).then_some(0.0)
+}
+
 pub const GRIDS: &[&str] = &["paper", "in-place", "smoke", "corridor-push"];
 /// Step period of the default gait, s (the in-place grid's phases are fractions of it).
 const STEP_PERIOD_S: f64 = 1.0 / 3.0;
@@ -338,6 +348,8 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
     );
     let started = Instant::now();
     let mut mpc_totals: Option<(u64, u64)> = None;
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let spin_us = lockstep_spin_us(jobs, cores);
     let semaphore = Arc::new(Semaphore::new(jobs));
     let mut set = tokio::task::JoinSet::new();
     for trial in todo.iter().cloned() {
@@ -353,6 +365,7 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
             quiet_sim: true,
             truth_csv: None,
             record: None,
+            sim_lockstep_spin_us: spin_us,
         };
         set.spawn(async move {
             let t0 = Instant::now();
@@ -487,6 +500,14 @@ mod tests {
         let s = p[0].scenario("hlip");
         assert_eq!(s.walls.len(), 2);
         assert_eq!(s.pushes[0].push.clone().unwrap().duration_s, 0.2);
+    }
+
+    #[test]
+    fn the_simulator_polls_only_where_every_trial_has_two_cores() {
+        assert_eq!(lockstep_spin_us(1, 2), None);
+        assert_eq!(lockstep_spin_us(2, 2), Some(0.0));
+        assert_eq!(lockstep_spin_us(2, 4), None);
+        assert_eq!(lockstep_spin_us(3, 4), Some(0.0));
     }
 
     #[test]

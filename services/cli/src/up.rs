@@ -52,7 +52,7 @@ pub async fn up(root: PathBuf, config: BraceConfig, config_path: Option<PathBuf>
     )
     .await?;
     let mut sim =
-        Some(SimProcess::spawn(&root, config_path.as_deref(), &keys.robot_id, &config.zenoh.endpoint, false)?);
+        Some(SimProcess::spawn(&root, config_path.as_deref(), &keys.robot_id, &config.zenoh.endpoint, false, None)?);
     let mut viewer = if opts.no_viewer {
         None
     } else {

@@ -13,6 +13,7 @@ pub struct BraceConfig {
     /// The simulator's section, validated by the simulator itself (sim/brace_sim/config.py).
     pub sim: toml::Table,
     pub control: ControlConfig,
+    pub stepping: SteppingConfig,
     pub mpc: MpcConfig,
     pub run: RunConfig,
     pub gateway: GatewayConfig,
@@ -25,6 +26,7 @@ impl Default for BraceConfig {
             zenoh: ZenohConfig::default(),
             sim: toml::Table::new(),
             control: ControlConfig::default(),
+            stepping: SteppingConfig::default(),
             mpc: MpcConfig::default(),
             run: RunConfig::default(),
             gateway: GatewayConfig::default(),
@@ -56,6 +58,49 @@ impl Default for ZenohConfig {
             listen: vec![],
             config_file: String::new(),
         }
+    }
+}
+
+/// The stepping service's forward speed feedback (services/stepping/src/planner.rs, `StepParams`).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SteppingConfig {
+    /// Per step, the fraction of the step's relative forward speed error added to the correction of
+    /// HLIP's orbit speed (0, shipped = pure HLIP, which walks about a third slower than commanded).
+    pub speed_feedback_gain: f64,
+    /// The correction (orbit speed over the command, minus 1) stays within ± this.
+    pub speed_correction_max: f64,
+    /// Steps with a larger mean speed error (pushes), fast or held-still steps and commands slower
+    /// than `speed_feedback_min_command_m_s` leave the correction alone, m/s.
+    pub speed_feedback_max_error_m_s: f64,
+    pub speed_feedback_min_command_m_s: f64,
+}
+
+impl Default for SteppingConfig {
+    fn default() -> Self {
+        SteppingConfig {
+            speed_feedback_gain: 0.0,
+            speed_correction_max: 0.6,
+            speed_feedback_max_error_m_s: 0.25,
+            speed_feedback_min_command_m_s: 0.1,
+        }
+    }
+}
+
+impl SteppingConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let values = [
+            ("speed_feedback_gain", self.speed_feedback_gain, 0.0, 1.0),
+            ("speed_correction_max", self.speed_correction_max, 0.0, 1.0),
+            ("speed_feedback_max_error_m_s", self.speed_feedback_max_error_m_s, 0.0, 2.0),
+            ("speed_feedback_min_command_m_s", self.speed_feedback_min_command_m_s, 0.01, 2.0),
+        ];
+        for (name, v, lo, hi) in values {
+            if !(lo..=hi).contains(&v) {
+                return Err(format!("stepping.{name} = {v} must be in {lo}..={hi}"));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -217,6 +262,10 @@ pub struct MpcConfig {
     pub time_limit_s: f64,
     /// Solve every this many control ticks (2 at 500 Hz control: 250 Hz, the paper's rate).
     pub every_ticks: u32,
+    /// The first horizon step's contacts: the plan's current stance (true) or the schedule's at the
+    /// step's midpoint (false, shipped). At its midpoint the last 20 ms of each step hand the load to
+    /// the swing foot still in the air, and the torso rolls away unsupported (the roll-rate spikes).
+    pub first_step_current_stance: bool,
 }
 
 impl Default for MpcConfig {
@@ -240,6 +289,7 @@ impl Default for MpcConfig {
             max_iterations: 50,
             time_limit_s: 0.004,
             every_ticks: 2,
+            first_step_current_stance: false,
         }
     }
 }
@@ -426,6 +476,7 @@ impl BraceConfig {
         let config: BraceConfig =
             toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {}", path.display(), e.message()))?;
         config.mpc.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
+        config.stepping.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         config.control.recovery.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         config.gateway.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         Ok((config, Some(path)))
@@ -448,6 +499,7 @@ mod tests {
         assert_eq!(c.control.stand.kd_leg, d.control.stand.kd_leg);
         assert_eq!(c.run.max_abs_tilt_rad, d.run.max_abs_tilt_rad);
         assert_eq!(c.mpc, d.mpc, "config/brace.toml's [mpc] matches the built-in defaults");
+        assert_eq!(c.stepping, d.stepping, "config/brace.toml's [stepping] matches the built-in defaults");
         assert_eq!(c.gateway, d.gateway, "config/brace.toml's [gateway] matches the built-in defaults");
         assert_eq!(c.control.recovery, d.control.recovery, "[control.recovery] matches the defaults");
     }
@@ -464,6 +516,19 @@ mod tests {
     }
 
     #[test]
+    fn the_speed_tracking_config_turns_on_only_the_two_gait_fixes() {
+        let root = crate::repo_root();
+        let (c, _) = BraceConfig::load(Some(&root.join("config/speed-tracking.toml")), &root).unwrap();
+        let d = BraceConfig::default();
+        assert!(c.mpc.first_step_current_stance && !d.mpc.first_step_current_stance);
+        assert!(c.stepping.speed_feedback_gain > 0.0 && d.stepping.speed_feedback_gain == 0.0);
+        let mpc_off = MpcConfig { first_step_current_stance: false, ..c.mpc.clone() };
+        let stepping_off = SteppingConfig { speed_feedback_gain: 0.0, ..c.stepping.clone() };
+        assert_eq!((mpc_off, stepping_off), (d.mpc, d.stepping));
+        assert_eq!(c.control.recovery, d.control.recovery);
+    }
+
+    #[test]
     fn recovery_values_out_of_range_are_errors() {
         let short = RecoveryConfig { min_hold_s: 4.0, max_hold_s: 3.0, ..RecoveryConfig::default() };
         assert!(short.validate().unwrap_err().contains("min_hold_s"));
@@ -472,6 +537,17 @@ mod tests {
         assert!(bad.validate().unwrap_err().contains("brace_arm_gain_scale"));
         let nan = RecoveryConfig { velocity_deviation_m_s: f64::NAN, ..RecoveryConfig::default() };
         assert!(nan.validate().unwrap_err().contains("velocity_deviation_m_s"));
+    }
+
+    #[test]
+    fn stepping_values_out_of_range_are_errors() {
+        assert!(SteppingConfig::default().validate().is_ok());
+        let on = SteppingConfig { speed_feedback_gain: 0.3, ..SteppingConfig::default() };
+        assert!(on.validate().is_ok());
+        let bad = SteppingConfig { speed_feedback_gain: 1.5, ..SteppingConfig::default() };
+        assert!(bad.validate().unwrap_err().contains("speed_feedback_gain"));
+        let nan = SteppingConfig { speed_correction_max: f64::NAN, ..SteppingConfig::default() };
+        assert!(nan.validate().unwrap_err().contains("speed_correction_max"));
     }
 
     #[test]

@@ -109,7 +109,9 @@ impl ProblemBuilder {
             })
             .collect();
 
-        // Contacts of each horizon step from the plan's schedule (at the step's midpoint).
+        // Contacts of each horizon step from the plan's schedule at the step's midpoint; with
+        // `first_step_current_stance` the first step, whose input is the one applied now, gets the
+        // plan's current stance (window 0, which a late touchdown extends) instead.
         let t_now = state.header.map(|h| h.sim_time_s).unwrap_or(0.0);
         let stance_left = plan.stance_foot == brace_core::msg::Foot::Left as i32;
         let stance_now = if stance_left { feet[0] } else { feet[1] };
@@ -121,7 +123,11 @@ impl ProblemBuilder {
         let steps = (0..n)
             .map(|k| {
                 let t_mid = t_now + (k as f64 + 0.5) * dt;
-                let window = plan.schedule.iter().position(|w| t_mid < w.t_end_s);
+                let window = if k == 0 && self.config.first_step_current_stance {
+                    (!plan.schedule.is_empty()).then_some(0)
+                } else {
+                    plan.schedule.iter().position(|w| t_mid < w.t_end_s)
+                };
                 let mut step = StepContacts { feet: [None, None], hands: hand_contacts.clone() };
                 match window {
                     Some(i) if !plan.schedule.is_empty() => {
@@ -215,6 +221,30 @@ mod tests {
         assert!((p.reference[9][3] - (0.03 + 0.3 * 0.4)).abs() < 1e-12);
         assert!((p.reference[0][5] - 0.697).abs() < 0.01);
         assert!((p.body.mass_kg - 20.0).abs() < 0.5);
+    }
+
+    #[test]
+    fn the_first_horizon_step_keeps_the_current_stance_foot_to_the_end_of_its_step() {
+        let model = model();
+        let config = MpcConfig { first_step_current_stance: true, ..MpcConfig::default() };
+        let mut b = ProblemBuilder::new(model.clone(), config).unwrap();
+        let stance = |p: &MpcProblem, k: usize| [p.steps[k].feet[0].is_some(), p.steps[k].feet[1].is_some()];
+        // 10 ms before the switch at 0.3 s the first step's midpoint (0.31 s) lies in the left step,
+        // but its input is applied now, while the right foot carries the robot.
+        let mut s = state(&model);
+        s.header = Some(Header { tick: 145, sim_time_s: 0.29 });
+        let p = b.build(&s, &plan(), &[]).unwrap();
+        assert_eq!(stance(&p, 0), [false, true]);
+        assert_eq!(stance(&p, 1), [true, false]);
+        // A late touchdown: the step's end (window 0) is now; the right foot still carries the robot.
+        s.header = Some(Header { tick: 150, sim_time_s: 0.3 });
+        let p = b.build(&s, &plan(), &[]).unwrap();
+        assert_eq!(stance(&p, 0), [false, true]);
+        assert_eq!(stance(&p, 1), [true, false]);
+        // Off (shipped): the first step is the left foot's from 20 ms before the switch on.
+        let mut midpoint = ProblemBuilder::new(model.clone(), MpcConfig::default()).unwrap();
+        s.header = Some(Header { tick: 145, sim_time_s: 0.29 });
+        assert_eq!(stance(&midpoint.build(&s, &plan(), &[]).unwrap(), 0), [true, false]);
     }
 
     #[test]

@@ -10,6 +10,7 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::Result;
 use brace_core::RobotModel;
+use brace_core::config::SteppingConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{BaseState, GaitCommand, ScheduledVelocity, StepPlan, VelocityCommand};
 use brace_core::node::{TickAction, TickReplay, decode, stay_alive_until_shutdown, tick_publisher};
@@ -34,9 +35,17 @@ pub async fn run(
     keys: Keys,
     model: Arc<RobotModel>,
     schedule: Vec<ScheduledVelocity>,
+    config: SteppingConfig,
     shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
-    let planner = StepPlanner::new(model, StepParams::default())?;
+    let params = StepParams {
+        speed_feedback_gain: config.speed_feedback_gain,
+        speed_correction_max: config.speed_correction_max,
+        speed_feedback_max_error_m_s: config.speed_feedback_max_error_m_s,
+        speed_feedback_min_command_m_s: config.speed_feedback_min_command_m_s,
+        ..StepParams::default()
+    };
+    let planner = StepPlanner::new(model, params)?;
     let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
     // The newest gait command not yet handed to the planner: fast steps, hold still, clearances.
     type Gait = (bool, bool, Vec<(Vector3<f64>, Vector3<f64>, f64)>);

@@ -52,6 +52,20 @@ pub struct StepParams {
     /// While holding still (the recovery mode's brace) the command the gait follows goes to zero
     /// this fast: m/s² for vx and vy, rad/s² for wz.
     pub hold_still_decel: [f64; 3],
+    /// Forward speed feedback: HLIP's orbit is planned for the followed forward command times
+    /// (1 + `speed_correction`), and after each step `speed_correction` grows by this fraction of
+    /// the step's relative speed error (command minus the torso CoM's mean forward velocity, over
+    /// the command). The robot loses speed over a step that the LIP does not, so pure HLIP settles
+    /// below the command (0.2 m/s at 0.3). Relative, so the correction fades with the command (a
+    /// brace's standstill plans for zero). 0 (the default) disables it.
+    pub speed_feedback_gain: f64,
+    /// `speed_correction` stays within ± this.
+    pub speed_correction_max: f64,
+    /// A step whose mean speed error exceeds this (a push), a fast or held-still step, a step in
+    /// which the followed command ramps, or a command under `speed_feedback_min_command_m_s` leaves
+    /// the correction alone: it corrects the gait's steady error, not the recovery's.
+    pub speed_feedback_max_error_m_s: f64,
+    pub speed_feedback_min_command_m_s: f64,
 }
 
 impl Default for StepParams {
@@ -69,6 +83,10 @@ impl Default for StepParams {
             late_touchdown_max_fraction: 0.25,
             late_touchdown_descent_m_s: 0.5,
             hold_still_decel: [1.5, 1.5, 2.0],
+            speed_feedback_gain: 0.0,
+            speed_correction_max: 0.6,
+            speed_feedback_max_error_m_s: 0.25,
+            speed_feedback_min_command_m_s: 0.1,
         }
     }
 }
@@ -110,6 +128,12 @@ pub struct StepPlanner {
     pub command_followed: Velocity,
     /// Last step lengths (heading frame), m.
     pub last_step_m: [f64; 2],
+    /// HLIP's orbit speed over the followed forward command, minus 1 (`speed_feedback_gain`).
+    pub speed_correction: f64,
+    /// The current step's sum of the torso CoM's forward velocity (heading frame) and its samples.
+    step_speed_sum: (f64, u32),
+    /// The followed command changed during the current step (a ramp is no steady error).
+    step_command_changed: bool,
 }
 
 impl StepPlanner {
@@ -131,6 +155,9 @@ impl StepPlanner {
             clearances: Vec::new(),
             command_followed: [0.0; 3],
             last_step_m: [0.0; 2],
+            speed_correction: 0.0,
+            step_speed_sum: (0.0, 0),
+            step_command_changed: false,
         })
     }
 
@@ -142,6 +169,9 @@ impl StepPlanner {
         self.step_start_s = 0.0;
         self.step_period_s = self.params.t_ssp_s;
         self.touchdown_fraction = 1.0;
+        self.speed_correction = 0.0;
+        self.step_speed_sum = (0.0, 0);
+        self.step_command_changed = false;
     }
 
     /// The current stance foot (0 left, 1 right) and the phase of the step in [0, 1].
@@ -178,7 +208,9 @@ impl StepPlanner {
         let (command, accel) =
             if self.hold_still { ([0.0; 3], self.params.hold_still_decel) } else { (command, self.params.max_accel) };
         for ((followed, wanted), accel) in self.command_followed.iter_mut().zip(command).zip(accel) {
-            *followed += (wanted - *followed).clamp(-accel * dt, accel * dt);
+            let change = (wanted - *followed).clamp(-accel * dt, accel * dt);
+            *followed += change;
+            self.step_command_changed |= change != 0.0;
         }
         let command = self.command_followed;
         self.heading_rad += command[2] * dt;
@@ -193,6 +225,22 @@ impl StepPlanner {
             let longest = 1.0 + self.params.late_touchdown_max_fraction;
             let fraction = (elapsed / self.step_period_s).clamp(self.params.early_touchdown_phase, longest);
             self.touchdown_fraction += TOUCHDOWN_AVERAGING * (fraction - self.touchdown_fraction);
+            let steady = !self.fast_steps
+                && !self.hold_still
+                && !self.step_command_changed
+                && self.step_period_s == self.params.t_ssp_s;
+            if let (true, (sum, n @ 1..)) = (steady, self.step_speed_sum) {
+                let p = &self.params;
+                let error = command[0] - sum / f64::from(n);
+                if error.abs() <= p.speed_feedback_max_error_m_s && command[0].abs() >= p.speed_feedback_min_command_m_s
+                {
+                    let max = p.speed_correction_max;
+                    self.speed_correction =
+                        (self.speed_correction + p.speed_feedback_gain * error / command[0]).clamp(-max, max);
+                }
+            }
+            self.step_speed_sum = (0.0, 0);
+            self.step_command_changed = false;
             self.stance = 1 - self.stance;
             self.step_start_s = t;
             self.step_period_s = if self.fast_steps { self.params.t_ssp_fast_s } else { self.params.t_ssp_s };
@@ -212,10 +260,12 @@ impl StepPlanner {
         // origin's either: it sits 0.16 m above the torso's CoM and sways with every step's roll.
         let torso_com_v = base_v + omega.cross(&(orientation * self.model.bodies[0].com_in_body_m)); // body 0: the torso
         let vel = heading.inverse() * torso_com_v;
+        self.step_speed_sum.0 += vel.x;
+        self.step_speed_sum.1 += 1;
         let hlip = Hlip::new(self.z0_m, -self.model.gravity_m_s2.z, t_hlip, 0.0).expect("valid HLIP parameters");
         let gain = hlip.deadbeat_gain();
         let x_pre = hlip.predict_pre_impact(Vector2::new(rel.x, vel.x), remaining);
-        let sagittal = hlip.period1_orbit(command[0]);
+        let sagittal = hlip.period1_orbit(command[0] * (1.0 + self.speed_correction));
         let mut u_x = hlip.step_length(x_pre, &sagittal, &gain);
         let y_pre = hlip.predict_pre_impact(Vector2::new(rel.y, vel.y), remaining);
         // Left swing (right stance) steps to +y: u_L = w + vy T; right swing: u_R = −w + vy T.
@@ -359,6 +409,49 @@ mod tests {
         let (fh, st) = (plan.foothold_world_m.unwrap(), plan.stance_foot_world_m.unwrap());
         assert_eq!(fh.y > st.y, left_swing);
         assert!(plan.command.unwrap().vx_m_s > 0.0 && plan.command.unwrap().vx_m_s <= 0.3);
+    }
+
+    /// Walks the planner for `seconds` on a state whose torso moves forward at `speed_m_s` (the
+    /// planner's own feet), and returns the last plan's forward step length.
+    fn walk_at(model: &RobotModel, p: &mut StepPlanner, command: f64, speed_m_s: f64, seconds: f64) -> f64 {
+        let mut plan = StepPlan::default();
+        for k in 0..(seconds / 0.002) as usize {
+            let t = k as f64 * 0.002;
+            let mut s = on_stance_foot(nominal_state(model, t), &plan);
+            s.base_velocity_world_m_s = Some(Vec3 { x: speed_m_s, y: 0.0, z: 0.0 });
+            p.step(&s, [command, 0.0, 0.0], &mut plan).unwrap();
+        }
+        p.last_step_m[0]
+    }
+
+    #[test]
+    fn speed_feedback_corrects_a_slow_gait_but_not_a_push_or_a_brace() {
+        let (model, _) = planner();
+        let feedback = StepParams { speed_feedback_gain: 0.3, ..StepParams::default() };
+        // The robot keeps walking at 0.2 m/s under a 0.3 m/s command: the orbit's speed grows, step
+        // by step, to its limit (the state never speeds up here), and HLIP speeds the robot up the
+        // way it does: with a shorter step, the CoM then further ahead of the new stance foot.
+        let mut slow = StepPlanner::new(model.clone(), feedback.clone()).unwrap();
+        let mut pure = StepPlanner::new(model.clone(), StepParams::default()).unwrap();
+        let corrected = walk_at(&model, &mut slow, 0.3, 0.2, 6.0);
+        let uncorrected = walk_at(&model, &mut pure, 0.3, 0.2, 6.0);
+        assert!((slow.speed_correction - 0.6).abs() < 1e-9, "{}", slow.speed_correction);
+        assert_eq!(pure.speed_correction, 0.0);
+        assert!(corrected < uncorrected - 0.02, "{corrected} vs {uncorrected}");
+        // At the command: no correction.
+        let mut on = StepPlanner::new(model.clone(), feedback.clone()).unwrap();
+        walk_at(&model, &mut on, 0.3, 0.3, 6.0);
+        assert!(on.speed_correction.abs() < 0.02, "{}", on.speed_correction);
+        // A push's error (0.5 m/s off), a brace's standstill or fast steps leave it alone.
+        let mut pushed = StepPlanner::new(model.clone(), feedback.clone()).unwrap();
+        walk_at(&model, &mut pushed, 0.3, -0.2, 6.0);
+        assert_eq!(pushed.speed_correction, 0.0);
+        for hold in [true, false] {
+            let mut p = StepPlanner::new(model.clone(), feedback.clone()).unwrap();
+            (p.hold_still, p.fast_steps) = (hold, !hold);
+            walk_at(&model, &mut p, 0.3, 0.2, 6.0);
+            assert_eq!(p.speed_correction, 0.0);
+        }
     }
 
     #[test]
