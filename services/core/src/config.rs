@@ -95,13 +95,18 @@ impl SteppingConfig {
             ("speed_feedback_max_error_m_s", self.speed_feedback_max_error_m_s, 0.0, 2.0),
             ("speed_feedback_min_command_m_s", self.speed_feedback_min_command_m_s, 0.01, 2.0),
         ];
-        for (name, v, lo, hi) in values {
-            if !(lo..=hi).contains(&v) {
-                return Err(format!("stepping.{name} = {v} must be in {lo}..={hi}"));
-            }
-        }
-        Ok(())
+        check_ranges("stepping", &values)
     }
+}
+
+/// Each (key, value, lo, hi) of `section` must be finite and within [lo, hi].
+fn check_ranges(section: &str, checks: &[(&str, f64, f64, f64)]) -> Result<(), String> {
+    for &(name, v, lo, hi) in checks {
+        if !(v.is_finite() && (lo..=hi).contains(&v)) {
+            return Err(format!("{section}.{name} = {v} must be in [{lo}, {hi}]"));
+        }
+    }
+    Ok(())
 }
 
 #[derive(Debug, Clone, Deserialize, Default)]
@@ -185,11 +190,7 @@ impl RecoveryConfig {
             ("settle_s", self.settle_s, 0.0, 60.0),
             ("release_s", self.release_s, 0.0, 10.0),
         ];
-        for (name, v, lo, hi) in checks {
-            if !(v.is_finite() && (lo..=hi).contains(&v)) {
-                return Err(format!("control.recovery.{name} = {v} must be in [{lo}, {hi}]"));
-            }
-        }
+        check_ranges("control.recovery", &checks)?;
         if self.min_hold_s > self.max_hold_s {
             return Err(format!(
                 "control.recovery.min_hold_s = {} must not exceed max_hold_s = {}",

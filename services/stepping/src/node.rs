@@ -38,14 +38,7 @@ pub async fn run(
     config: SteppingConfig,
     shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
-    let params = StepParams {
-        speed_feedback_gain: config.speed_feedback_gain,
-        speed_correction_max: config.speed_correction_max,
-        speed_feedback_max_error_m_s: config.speed_feedback_max_error_m_s,
-        speed_feedback_min_command_m_s: config.speed_feedback_min_command_m_s,
-        ..StepParams::default()
-    };
-    let planner = StepPlanner::new(model, params)?;
+    let planner = StepPlanner::new(model, StepParams::with_config(&config))?;
     let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
     // The newest gait command not yet handed to the planner: fast steps, hold still, clearances.
     type Gait = (bool, bool, Vec<(Vector3<f64>, Vector3<f64>, f64)>);

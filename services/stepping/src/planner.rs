@@ -15,6 +15,7 @@
 use std::sync::Arc;
 
 use brace_core::RobotModel;
+use brace_core::config::SteppingConfig;
 use brace_core::msg::{BaseState, ContactWindow, Foot, StepPlan, Vec3, VelocityCommand};
 use nalgebra::{Quaternion, Rotation3, UnitQuaternion, Vector2, Vector3};
 
@@ -69,7 +70,15 @@ pub struct StepParams {
 }
 
 impl Default for StepParams {
+    /// The speed feedback's values are the shipped `[stepping]` section's (one set, not two).
     fn default() -> Self {
+        StepParams::with_config(&SteppingConfig::default())
+    }
+}
+
+impl StepParams {
+    /// The built-in gait with the speed feedback of `[stepping]`.
+    pub fn with_config(feedback: &SteppingConfig) -> Self {
         StepParams {
             t_ssp_s: 1.0 / 3.0,
             t_ssp_fast_s: 1.0 / 5.0,
@@ -83,10 +92,10 @@ impl Default for StepParams {
             late_touchdown_max_fraction: 0.25,
             late_touchdown_descent_m_s: 0.5,
             hold_still_decel: [1.5, 1.5, 2.0],
-            speed_feedback_gain: 0.0,
-            speed_correction_max: 0.6,
-            speed_feedback_max_error_m_s: 0.25,
-            speed_feedback_min_command_m_s: 0.1,
+            speed_feedback_gain: feedback.speed_feedback_gain,
+            speed_correction_max: feedback.speed_correction_max,
+            speed_feedback_max_error_m_s: feedback.speed_feedback_max_error_m_s,
+            speed_feedback_min_command_m_s: feedback.speed_feedback_min_command_m_s,
         }
     }
 }
