@@ -61,10 +61,19 @@ impl Default for ZenohConfig {
     }
 }
 
-/// The stepping service's forward speed feedback (services/stepping/src/planner.rs, `StepParams`).
+/// The stepping service's step limits and forward speed feedback (services/stepping/src/planner.rs,
+/// `StepParams`). Lateral distances are between the feet, in the heading frame.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SteppingConfig {
+    /// Nominal lateral distance between the feet, m.
+    pub step_width_m: f64,
+    /// A step's lateral distance from the stance foot at least (the swing foot never crosses in
+    /// front of the stance foot's leg) and at most, m.
+    pub min_step_lateral_m: f64,
+    pub max_step_lateral_m: f64,
+    /// A step's forward (or backward) distance from the stance foot at most, m.
+    pub max_step_forward_m: f64,
     /// Per step, the fraction of the step's relative forward speed error added to the correction of
     /// HLIP's orbit speed (0, shipped = pure HLIP, which walks about a third slower than commanded).
     pub speed_feedback_gain: f64,
@@ -79,6 +88,10 @@ pub struct SteppingConfig {
 impl Default for SteppingConfig {
     fn default() -> Self {
         SteppingConfig {
+            step_width_m: 0.20,
+            min_step_lateral_m: 0.08,
+            max_step_lateral_m: 0.4,
+            max_step_forward_m: 0.5,
             speed_feedback_gain: 0.0,
             speed_correction_max: 0.6,
             speed_feedback_max_error_m_s: 0.25,
@@ -90,12 +103,23 @@ impl Default for SteppingConfig {
 impl SteppingConfig {
     pub fn validate(&self) -> Result<(), String> {
         let values = [
+            ("step_width_m", self.step_width_m, 0.05, 0.5),
+            ("min_step_lateral_m", self.min_step_lateral_m, 0.0, 0.5),
+            ("max_step_lateral_m", self.max_step_lateral_m, 0.05, 0.8),
+            ("max_step_forward_m", self.max_step_forward_m, 0.05, 1.0),
             ("speed_feedback_gain", self.speed_feedback_gain, 0.0, 1.0),
             ("speed_correction_max", self.speed_correction_max, 0.0, 1.0),
             ("speed_feedback_max_error_m_s", self.speed_feedback_max_error_m_s, 0.0, 2.0),
             ("speed_feedback_min_command_m_s", self.speed_feedback_min_command_m_s, 0.01, 2.0),
         ];
-        check_ranges("stepping", &values)
+        check_ranges("stepping", &values)?;
+        if !(self.min_step_lateral_m <= self.step_width_m && self.step_width_m <= self.max_step_lateral_m) {
+            return Err(format!(
+                "stepping: min_step_lateral_m ({}) <= step_width_m ({}) <= max_step_lateral_m ({}) does not hold",
+                self.min_step_lateral_m, self.step_width_m, self.max_step_lateral_m
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -549,6 +573,10 @@ mod tests {
         assert!(bad.validate().unwrap_err().contains("speed_feedback_gain"));
         let nan = SteppingConfig { speed_correction_max: f64::NAN, ..SteppingConfig::default() };
         assert!(nan.validate().unwrap_err().contains("speed_correction_max"));
+        let narrow = SteppingConfig { min_step_lateral_m: 0.25, ..SteppingConfig::default() };
+        assert!(narrow.validate().unwrap_err().contains("min_step_lateral_m (0.25) <= step_width_m"));
+        let short = SteppingConfig { max_step_lateral_m: 0.15, ..SteppingConfig::default() };
+        assert!(short.validate().unwrap_err().contains("<= max_step_lateral_m (0.15)"));
     }
 
     #[test]

@@ -277,8 +277,10 @@ impl Mpc {
             // Clarabel's default tolerances (1e-8): at 1e-6 a force resting on a bound (the hand's
             // minimum push) came out 2 % off the optimum, more than the cross-check allows.
             .max_threads(1)
-            .iterative_refinement_reltol(1e-10)
-            .iterative_refinement_max_iter(3)
+            // No iterative refinement of the KKT solves: on these small, well-scaled problems it
+            // took a fifth of the solve time (its KKT products) and did not make the optima closer
+            // to quadprog's (`brace bench mpc --dump-qp`, 360 QPs of a pushed walk).
+            .iterative_refinement_enable(false)
             .build()
             .expect("valid Clarabel settings")
     }
@@ -368,12 +370,13 @@ impl Mpc {
             if s.slot < 2 {
                 let (fx, fy, fz, my, mz) = (base, base + 1, base + 2, base + 3, base + 4);
                 let mu = c.mu_foot;
-                let rows: [(&[(usize, f64)], f64); 10] = [
+                // No F_z ≥ 0 row: the pyramid's ±F_x rows already imply it (μ > 0), and a redundant
+                // row costs the interior-point solver as much as any other.
+                let rows: [(&[(usize, f64)], f64); 9] = [
                     (&[(fx, 1.0), (fz, -mu)], 0.0),
                     (&[(fx, -1.0), (fz, -mu)], 0.0),
                     (&[(fy, 1.0), (fz, -mu)], 0.0),
                     (&[(fy, -1.0), (fz, -mu)], 0.0),
-                    (&[(fz, -1.0)], 0.0),
                     (&[(fz, 1.0)], c.foot_force_max_n),
                     (&[(my, 1.0), (fz, -c.cop_heel_m)], 0.0),
                     (&[(my, -1.0), (fz, -c.cop_toe_m)], 0.0),
@@ -888,11 +891,11 @@ mod tests {
         let blocked = MpcConfig { input_blocks: vec![1, 1, 2, 3, 3], ..config() };
         let mut mpc = Mpc::new(blocked.clone(), Formulation::Sparse, 0).unwrap();
         mpc.solve(&at_rest(10, [true, true], false)).unwrap();
-        assert_eq!(mpc.size(), (5 * 10 + 10 * 12, 10 * 12 + 5 * 20), "five input groups on two feet");
+        assert_eq!(mpc.size(), (5 * 10 + 10 * 12, 10 * 12 + 5 * 18), "five input groups on two feet");
         // The stance switches inside the block of steps 4..=6: it splits into {4} and {5, 6}.
         mpc.solve(&stance_switch_at(5)).unwrap();
         assert_eq!(mpc.group_len, vec![1, 1, 2, 1, 2, 3]);
-        assert_eq!(mpc.size(), (6 * 5 + 10 * 12, 10 * 12 + 6 * 10));
+        assert_eq!(mpc.size(), (6 * 5 + 10 * 12, 10 * 12 + 6 * 9));
         // A held input is one vector: replaying the sparse solution's inputs through the dynamics,
         // each group's inputs at each of its steps, gives its predicted states.
         let problem = stance_switch_at(5);
@@ -949,9 +952,9 @@ mod tests {
         mpc.solve(&at_rest(10, [true, true], false)).unwrap();
         assert_eq!(mpc.setups, 2, "double support is another pattern");
         let (vars, rows) = mpc.size();
-        assert_eq!((vars, rows), (10 * (10 + 12), 10 * 12 + 10 * 20), "double support: both feet at every step");
+        assert_eq!((vars, rows), (10 * (10 + 12), 10 * 12 + 10 * 18), "double support: both feet at every step");
         mpc.solve(&harder).unwrap();
-        assert_eq!(mpc.size(), (10 * (5 + 12), 10 * 12 + 10 * 10), "single support: the swing foot is not in the QP");
+        assert_eq!(mpc.size(), (10 * (5 + 12), 10 * 12 + 10 * 9), "single support: the swing foot is not in the QP");
         let tight = MpcConfig { max_iterations: 1, ..config() };
         let err = Mpc::new(tight, Formulation::Sparse, 0).unwrap().solve(&pushed(10, false)).unwrap_err();
         assert!(matches!(err, MpcError::Failed { .. }), "{err}");

@@ -70,32 +70,32 @@ pub struct StepParams {
 }
 
 impl Default for StepParams {
-    /// The speed feedback's values are the shipped `[stepping]` section's (one set, not two).
+    /// The step limits and speed feedback are the shipped `[stepping]` section's (one set, not two).
     fn default() -> Self {
         StepParams::with_config(&SteppingConfig::default())
     }
 }
 
 impl StepParams {
-    /// The built-in gait with the speed feedback of `[stepping]`.
-    pub fn with_config(feedback: &SteppingConfig) -> Self {
+    /// The built-in gait with the step limits and speed feedback of `[stepping]`.
+    pub fn with_config(stepping: &SteppingConfig) -> Self {
         StepParams {
             t_ssp_s: 1.0 / 3.0,
             t_ssp_fast_s: 1.0 / 5.0,
             swing_apex_m: 0.07,
-            step_width_m: 0.20,
-            max_step_forward_m: 0.5,
-            max_step_lateral_m: 0.4,
-            min_step_lateral_m: 0.12,
+            step_width_m: stepping.step_width_m,
+            max_step_forward_m: stepping.max_step_forward_m,
+            max_step_lateral_m: stepping.max_step_lateral_m,
+            min_step_lateral_m: stepping.min_step_lateral_m,
             max_accel: [0.4, 0.4, 1.0],
             early_touchdown_phase: 0.7,
             late_touchdown_max_fraction: 0.25,
             late_touchdown_descent_m_s: 0.5,
             hold_still_decel: [1.5, 1.5, 2.0],
-            speed_feedback_gain: feedback.speed_feedback_gain,
-            speed_correction_max: feedback.speed_correction_max,
-            speed_feedback_max_error_m_s: feedback.speed_feedback_max_error_m_s,
-            speed_feedback_min_command_m_s: feedback.speed_feedback_min_command_m_s,
+            speed_feedback_gain: stepping.speed_feedback_gain,
+            speed_correction_max: stepping.speed_correction_max,
+            speed_feedback_max_error_m_s: stepping.speed_feedback_max_error_m_s,
+            speed_feedback_min_command_m_s: stepping.speed_feedback_min_command_m_s,
         }
     }
 }
@@ -565,6 +565,29 @@ mod tests {
         p.step(&nominal_state(&model, 0.0), [0.0; 3], &mut plan).unwrap();
         let limited = plan.foothold_world_m.unwrap().to_vector();
         assert!((limited.y - 0.03).abs() < 1e-9 && (limited.x - free.x).abs() < 1e-12, "{limited:?}");
+    }
+
+    #[test]
+    fn sideways_steps_stay_within_the_configured_lateral_limits() {
+        let (model, _) = planner();
+        // The first step swings the left foot (right stance). The torso moving at `vy_m_s`: fast
+        // toward the stance side, HLIP wants the left foot under or past the right one, and it lands
+        // at the configured minimum; fast away from it, at the maximum.
+        let lateral_step = |stepping: &SteppingConfig, vy_m_s: f64| {
+            let mut p = StepPlanner::new(model.clone(), StepParams::with_config(stepping)).unwrap();
+            let mut plan = StepPlan::default();
+            let mut s = nominal_state(&model, 0.0);
+            s.base_velocity_world_m_s = Some(Vec3 { x: 0.0, y: vy_m_s, z: 0.0 });
+            p.step(&s, [0.0; 3], &mut plan).unwrap();
+            plan.foothold_world_m.unwrap().y - plan.stance_foot_world_m.unwrap().y
+        };
+        let shipped = SteppingConfig::default();
+        let old = SteppingConfig { min_step_lateral_m: 0.12, ..SteppingConfig::default() };
+        assert!((lateral_step(&shipped, -0.8) - 0.08).abs() < 1e-9, "{}", lateral_step(&shipped, -0.8));
+        assert!((lateral_step(&old, -0.8) - 0.12).abs() < 1e-9);
+        assert!((lateral_step(&shipped, 1.5) - 0.4).abs() < 1e-9, "{}", lateral_step(&shipped, 1.5));
+        let nominal = lateral_step(&shipped, 0.0);
+        assert!(nominal > 0.12 && nominal < 0.4, "at rest the step is neither limit: {nominal}");
     }
 
     #[test]
