@@ -89,7 +89,7 @@ impl Default for SteppingConfig {
     fn default() -> Self {
         SteppingConfig {
             step_width_m: 0.20,
-            min_step_lateral_m: 0.08,
+            min_step_lateral_m: 0.10,
             max_step_lateral_m: 0.4,
             max_step_forward_m: 0.5,
             speed_feedback_gain: 0.0,

@@ -583,7 +583,7 @@ mod tests {
         };
         let shipped = SteppingConfig::default();
         let old = SteppingConfig { min_step_lateral_m: 0.12, ..SteppingConfig::default() };
-        assert!((lateral_step(&shipped, -0.8) - 0.08).abs() < 1e-9, "{}", lateral_step(&shipped, -0.8));
+        assert!((lateral_step(&shipped, -0.8) - 0.10).abs() < 1e-9, "{}", lateral_step(&shipped, -0.8));
         assert!((lateral_step(&old, -0.8) - 0.12).abs() < 1e-9);
         assert!((lateral_step(&shipped, 1.5) - 0.4).abs() < 1e-9, "{}", lateral_step(&shipped, 1.5));
         let nominal = lateral_step(&shipped, 0.0);
