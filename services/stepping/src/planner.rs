@@ -33,11 +33,6 @@ pub struct StepParams {
     pub t_ssp_s: f64,
     pub t_ssp_fast_s: f64,
     pub swing_apex_m: f64,
-    /// Nominal lateral distance between the feet, m.
-    pub step_width_m: f64,
-    pub max_step_forward_m: f64,
-    pub max_step_lateral_m: f64,
-    pub min_step_lateral_m: f64,
     /// The command the gait follows changes at most this fast: m/s² for vx and vy, rad/s² for wz.
     pub max_accel: [f64; 3],
     /// A swing foot that touches the ground after this fraction of its step ends the step there
@@ -53,20 +48,12 @@ pub struct StepParams {
     /// While holding still (the recovery mode's brace) the command the gait follows goes to zero
     /// this fast: m/s² for vx and vy, rad/s² for wz.
     pub hold_still_decel: [f64; 3],
-    /// Forward speed feedback: HLIP's orbit is planned for the followed forward command times
-    /// (1 + `speed_correction`), and after each step `speed_correction` grows by this fraction of
-    /// the step's relative speed error (command minus the torso CoM's mean forward velocity, over
-    /// the command). The robot loses speed over a step that the LIP does not, so pure HLIP settles
-    /// below the command (0.2 m/s at 0.3). Relative, so the correction fades with the command (a
-    /// brace's standstill plans for zero). 0 (the default) disables it.
-    pub speed_feedback_gain: f64,
-    /// `speed_correction` stays within ± this.
-    pub speed_correction_max: f64,
-    /// A step whose mean speed error exceeds this (a push), a fast or held-still step, a step in
-    /// which the followed command ramps, or a command under `speed_feedback_min_command_m_s` leaves
-    /// the correction alone: it corrects the gait's steady error, not the recovery's.
-    pub speed_feedback_max_error_m_s: f64,
-    pub speed_feedback_min_command_m_s: f64,
+    /// The step limits and the forward speed feedback: config/brace.toml's `[stepping]`. With the
+    /// feedback on, HLIP's orbit is planned for the followed forward command times
+    /// (1 + `speed_correction`), and after each steady step `speed_correction` grows by
+    /// `speed_feedback_gain` times the step's relative speed error (command minus the torso CoM's
+    /// mean forward velocity, over the command): relative, so a brace's standstill plans for zero.
+    pub stepping: SteppingConfig,
 }
 
 impl Default for StepParams {
@@ -83,19 +70,12 @@ impl StepParams {
             t_ssp_s: 1.0 / 3.0,
             t_ssp_fast_s: 1.0 / 5.0,
             swing_apex_m: 0.07,
-            step_width_m: stepping.step_width_m,
-            max_step_forward_m: stepping.max_step_forward_m,
-            max_step_lateral_m: stepping.max_step_lateral_m,
-            min_step_lateral_m: stepping.min_step_lateral_m,
             max_accel: [0.4, 0.4, 1.0],
             early_touchdown_phase: 0.7,
             late_touchdown_max_fraction: 0.25,
             late_touchdown_descent_m_s: 0.5,
             hold_still_decel: [1.5, 1.5, 2.0],
-            speed_feedback_gain: stepping.speed_feedback_gain,
-            speed_correction_max: stepping.speed_correction_max,
-            speed_feedback_max_error_m_s: stepping.speed_feedback_max_error_m_s,
-            speed_feedback_min_command_m_s: stepping.speed_feedback_min_command_m_s,
+            stepping: stepping.clone(),
         }
     }
 }
@@ -239,7 +219,7 @@ impl StepPlanner {
                 && !self.step_command_changed
                 && self.step_period_s == self.params.t_ssp_s;
             if let (true, (sum, n @ 1..)) = (steady, self.step_speed_sum) {
-                let p = &self.params;
+                let p = &self.params.stepping;
                 let error = command[0] - sum / f64::from(n);
                 if error.abs() <= p.speed_feedback_max_error_m_s && command[0].abs() >= p.speed_feedback_min_command_m_s
                 {
@@ -279,15 +259,16 @@ impl StepPlanner {
         let y_pre = hlip.predict_pre_impact(Vector2::new(rel.y, vel.y), remaining);
         // Left swing (right stance) steps to +y: u_L = w + vy T; right swing: u_R = −w + vy T.
         let p = &self.params;
-        let u_left = p.step_width_m + command[1] * hlip.period_s();
+        let limits = &p.stepping;
+        let u_left = limits.step_width_m + command[1] * hlip.period_s();
         let (before_left, before_right) = hlip.period2_orbit(command[1], u_left);
         let lateral = if swing == 0 { before_left } else { before_right };
         let mut u_y = hlip.step_length(y_pre, &lateral, &gain);
-        u_x = u_x.clamp(-p.max_step_forward_m, p.max_step_forward_m);
+        u_x = u_x.clamp(-limits.max_step_forward_m, limits.max_step_forward_m);
         u_y = if swing == 0 {
-            u_y.clamp(p.min_step_lateral_m, p.max_step_lateral_m)
+            u_y.clamp(limits.min_step_lateral_m, limits.max_step_lateral_m)
         } else {
-            u_y.clamp(-p.max_step_lateral_m, -p.min_step_lateral_m)
+            u_y.clamp(-limits.max_step_lateral_m, -limits.min_step_lateral_m)
         };
         self.last_step_m = [u_x, u_y];
         tracing::trace!(t, stance = self.stance, tau, rel_x = rel.x, rel_y = rel.y, vx = vel.x, vy = vel.y, u_x, u_y);
@@ -436,7 +417,8 @@ mod tests {
     #[test]
     fn speed_feedback_corrects_a_slow_gait_but_not_a_push_or_a_brace() {
         let (model, _) = planner();
-        let feedback = StepParams { speed_feedback_gain: 0.3, ..StepParams::default() };
+        let feedback =
+            StepParams::with_config(&SteppingConfig { speed_feedback_gain: 0.3, ..SteppingConfig::default() });
         // The robot keeps walking at 0.2 m/s under a 0.3 m/s command: the orbit's speed grows, step
         // by step, to its limit (the state never speeds up here), and HLIP speeds the robot up the
         // way it does: with a shorter step, the CoM then further ahead of the new stance foot.
