@@ -19,7 +19,7 @@ use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{self, SimStatus};
-use brace_core::node::{Role, decode, open_session, wait_alive};
+use brace_core::node::{decode, wait_alive};
 use futures_util::StreamExt;
 use serde_json::{Value, json};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -185,10 +185,9 @@ pub async fn run(opts: GatewayBenchOptions) -> Result<Value> {
         scenario.controller = c.clone();
     }
     let mut config_z = config.zenoh.clone();
-    config_z.endpoint = format!("tcp/127.0.0.1:{}", launcher::free_port()?);
     let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
     let keys = Keys::new(&config.robot_id)?;
-    let session = open_session(&config_z, Role::Hub).await?;
+    let (session, _) = launcher::open_private_hub(&mut config_z).await?;
     let services = Services::start(&session, &keys, model, &config, &scenario, true);
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let expected = launcher::health_watch_list(false);

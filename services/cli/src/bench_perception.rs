@@ -16,7 +16,7 @@ use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{self, GroundTruth, WallList, WallSide};
-use brace_core::node::{Role, decode, open_session, wait_alive};
+use brace_core::node::{decode, wait_alive};
 use nalgebra::{Quaternion, UnitQuaternion, Vector2, Vector3};
 use serde_json::{Value, json};
 
@@ -112,10 +112,8 @@ async fn run_case(
     lidar: Vector3<f64>,
 ) -> Result<(Value, f64, f64)> {
     let mut config = config.clone();
-    let port = launcher::free_port()?;
-    config.zenoh.endpoint = format!("tcp/127.0.0.1:{port}");
+    let (session, port) = launcher::open_private_hub(&mut config.zenoh).await?;
     let keys = Keys::new(&format!("{}-perc{}-{port}", config.robot_id, std::process::id()))?;
-    let session = open_session(&config.zenoh, Role::Hub).await?;
     let walls_sub = launcher::fifo_subscriber(&session, &keys.perception_walls, 4096).await?;
     let truth_sub = launcher::fifo_subscriber(&session, &keys.sim_truth, 1 << 16).await?;
     let scenario = msg::Scenario {

@@ -82,9 +82,39 @@ pub fn python(root: &Path) -> PathBuf {
     std::env::var_os("BRACE_PYTHON").map(PathBuf::from).unwrap_or_else(|| root.join(".venv/bin/python"))
 }
 
-/// A free loopback TCP port (bound and released; a tiny race is acceptable for local runs).
+/// A free loopback TCP port (bound and released: another process may take it before it is bound
+/// again; `open_private_hub` retries).
 pub fn free_port() -> Result<u16> {
     Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// Attempts of `open_private_hub` before it gives up.
+const PRIVATE_HUB_ATTEMPTS: usize = 5;
+
+/// Opens the hub of a private stack on a free loopback port, sets `zenoh.endpoint` to it and
+/// returns the session and the port. Between `free_port` releasing a port and zenoh binding it,
+/// another process (a second sweep beside this one) can take it: a bind that fails with "address
+/// already in use" is retried on a fresh port; any other error is returned at once.
+pub async fn open_private_hub(zenoh: &mut brace_core::config::ZenohConfig) -> Result<(zenoh::Session, u16)> {
+    let mut last = None;
+    for _ in 0..PRIVATE_HUB_ATTEMPTS {
+        let port = free_port()?;
+        zenoh.endpoint = format!("tcp/127.0.0.1:{port}");
+        match brace_core::node::open_session(zenoh, brace_core::node::Role::Hub).await {
+            Ok(session) => return Ok((session, port)),
+            Err(e) if is_address_in_use(&e) => {
+                tracing::debug!(port, "private hub port taken meanwhile; trying another");
+                last = Some(e);
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Err(last.expect("at least one attempt").context(format!("no free port after {PRIVATE_HUB_ATTEMPTS} attempts")))
+}
+
+fn is_address_in_use(e: &anyhow::Error) -> bool {
+    let text = format!("{e:#}");
+    text.contains("Address already in use") || text.contains("os error 98")
 }
 
 pub struct SimProcess {
@@ -294,9 +324,32 @@ pub fn spawn_service(
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
     #[test]
     fn the_mpc_service_knows_the_controllers_control_has() {
         assert_eq!(brace_mpc::CONTROLLERS_KNOWN, brace_control::CONTROLLERS);
         assert_eq!(brace_mpc::MPC_CONTROLLERS, brace_control::MPC_CONTROLLERS);
+    }
+
+    /// What `open_private_hub` retries on: zenoh's error for a port another process holds (a
+    /// second sweep beside this one took it between `free_port` and the bind).
+    #[tokio::test(flavor = "multi_thread")]
+    async fn a_hub_on_a_taken_port_fails_as_address_in_use_and_the_private_hub_opens_elsewhere() {
+        let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = taken.local_addr().unwrap().port();
+        let mut zenoh = BraceConfig::default().zenoh;
+        zenoh.endpoint = format!("tcp/127.0.0.1:{port}");
+        let err = match brace_core::node::open_session(&zenoh, brace_core::node::Role::Hub).await {
+            Ok(_) => panic!("a hub opened on a port another socket listens on"),
+            Err(e) => e,
+        };
+        assert!(is_address_in_use(&err), "not recognised as a taken port: {err:#}");
+        assert!(!is_address_in_use(&anyhow::anyhow!("cannot open zenoh session: invalid endpoint")));
+
+        let (session, opened) = open_private_hub(&mut zenoh).await.unwrap();
+        assert_ne!(opened, port);
+        assert_eq!(zenoh.endpoint, format!("tcp/127.0.0.1:{opened}"));
+        session.close().await.unwrap();
     }
 }

@@ -10,7 +10,7 @@ use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{self, BaseState, GroundTruth, SimState, SimStatus};
-use brace_core::node::{Role, decode, open_session, wait_alive};
+use brace_core::node::{decode, wait_alive};
 use serde::Serialize;
 
 use crate::evaluate::{EstimateErrors, Evaluator, Failure};
@@ -138,12 +138,10 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     let RunOptions { root, mut config, config_path, scenario, quiet_sim, truth_csv, record, sim_lockstep_spin_us } =
         opts;
     let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
-    let port = launcher::free_port()?;
-    config.zenoh.endpoint = format!("tcp/127.0.0.1:{port}");
+    let (session, port) = launcher::open_private_hub(&mut config.zenoh).await?;
     // A private robot id as well: two runs side by side share no key even if their networks met.
     let robot_id = format!("{}-run{}-{port}", config.robot_id, std::process::id());
     let keys = Keys::new(&robot_id)?;
-    let session = open_session(&config.zenoh, Role::Hub).await?;
     let truth_sub = launcher::fifo_subscriber(&session, &keys.sim_truth, 1 << 16).await?;
     let estimate_sub = launcher::fifo_subscriber(&session, &keys.estimator_state, 1 << 16).await?;
     let status_sub = launcher::fifo_subscriber(&session, &keys.sim_status, 1024).await?;
