@@ -149,3 +149,50 @@ def test_bench_loop_prints_its_figures():
     out = json.loads(brace("bench", "loop", "--json", "--duration", "2").stdout)
     assert {"rtf", "rtt_p50_us", "rtt_p99_us", "ticks"} <= set(out)
     assert out["ticks"] == 1001 and out["rtf"] > 0 and 0 < out["rtt_p50_us"] <= out["rtt_p99_us"]
+
+
+def children_running(pid: int, needle: str) -> list[int]:
+    """The processes whose parent is `pid` and whose command line contains `needle`."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == pid and needle in cmdline:
+            found.append(int(entry.name))
+    return found
+
+
+def test_a_simulator_that_dies_mid_run_ends_the_run_at_once_with_its_exit_status():
+    # A 60 s lockstep run whose simulator is killed a few seconds in: the run must end within
+    # seconds, naming how the simulator ended (it used to wait 120 s for truth that never came).
+    run = subprocess.Popen(
+        [str(BRACE), "run", "--scenario", "stand", "--duration", "60", "--json"],
+        env=env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        sims: list[int] = []
+        while not sims and time.monotonic() < deadline and run.poll() is None:
+            time.sleep(0.2)
+            sims = children_running(run.pid, "brace_sim")
+        assert sims, "the run's simulator never started"
+        time.sleep(3.0)
+        assert run.poll() is None, "the 60 s run ended early"
+        os.kill(sims[0], 9)
+        killed_at = time.monotonic()
+        _, stderr = run.communicate(timeout=60)
+        assert time.monotonic() - killed_at < 20, "the run went on waiting for a dead simulator"
+        assert run.returncode != 0
+        assert "the simulator exited during the run" in stderr and "signal: 9" in stderr, stderr
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()

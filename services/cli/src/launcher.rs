@@ -65,9 +65,26 @@ pub fn stack_members(controller: &str, braces: bool) -> Vec<&'static str> {
     std::iter::once("sim").chain(services_for(controller, braces)).collect()
 }
 
-/// Makes a child process get SIGTERM when this process dies, however it dies (kill_on_drop covers
-/// only orderly exits): a killed `brace up` must not leave a simulator running.
-fn die_with_parent(cmd: &mut Command) {
+/// Starts `cmd` as a child that gets SIGTERM when this process dies, however it dies (kill_on_drop
+/// covers only orderly exits): a killed `brace up` must not leave a simulator running.
+///
+/// Linux sends the parent-death signal when the *thread* that forked the child ends, not the
+/// process. Tokio ends threads while the process runs: `block_in_place` (zenoh calls it) turns a
+/// worker into a blocking-pool thread, and those end after 10 s idle. Forked there, a sweep trial's
+/// simulator got SIGTERM 10 s into its run and the trial errored with "no truth or status from the
+/// simulator for 120 s". So the fork happens on one thread that lasts as long as the process.
+pub fn spawn_tied_to_process(mut cmd: Command) -> std::io::Result<Child> {
+    die_with_forking_thread(&mut cmd);
+    // The child's reaper belongs to the caller's runtime.
+    let runtime = tokio::runtime::Handle::current();
+    on_lasting_thread(move || {
+        let _entered = runtime.enter();
+        cmd.spawn()
+    })
+}
+
+/// SIGTERM to the child when the thread that forks it ends (see `spawn_tied_to_process`).
+fn die_with_forking_thread(cmd: &mut Command) {
     #[cfg(target_os = "linux")]
     unsafe {
         cmd.pre_exec(|| {
@@ -75,6 +92,33 @@ fn die_with_parent(cmd: &mut Command) {
             Ok(())
         });
     }
+}
+
+type LastingJob = Box<dyn FnOnce() + Send>;
+
+/// Runs `job` on a thread that is started once and never ends, and returns its result (blocking
+/// the caller for as long as the job takes: a fork, here).
+fn on_lasting_thread<T: Send + 'static>(job: impl FnOnce() -> T + Send + 'static) -> T {
+    static JOBS: std::sync::OnceLock<std::sync::Mutex<std::sync::mpsc::Sender<LastingJob>>> =
+        std::sync::OnceLock::new();
+    let jobs = JOBS.get_or_init(|| {
+        let (tx, rx) = std::sync::mpsc::channel::<LastingJob>();
+        std::thread::Builder::new()
+            .name("brace-spawner".into())
+            .spawn(move || {
+                for job in rx {
+                    job();
+                }
+            })
+            .expect("cannot start the thread that forks child processes");
+        std::sync::Mutex::new(tx)
+    });
+    let (reply_tx, reply_rx) = std::sync::mpsc::sync_channel(1);
+    let job: LastingJob = Box::new(move || {
+        let _ = reply_tx.send(job());
+    });
+    jobs.lock().expect("spawner queue").send(job).expect("the spawner thread never ends");
+    reply_rx.recv().expect("the spawner thread answers every job")
 }
 
 /// The Python interpreter of the project's environment (BRACE_PYTHON overrides).
@@ -152,8 +196,8 @@ impl SimProcess {
         if quiet {
             cmd.env("BRACE_SIM_LOG", "WARNING");
         }
-        die_with_parent(&mut cmd);
-        let child = cmd.spawn().with_context(|| format!("cannot start the simulator with {}", py.display()))?;
+        let child =
+            spawn_tied_to_process(cmd).with_context(|| format!("cannot start the simulator with {}", py.display()))?;
         Ok(SimProcess { child })
     }
 
@@ -170,7 +214,6 @@ impl SimProcess {
 pub fn spawn_viewer(root: &Path, robot_id: &str, endpoint: &str, port: u16) -> Result<Child> {
     let py = python(root);
     let mut cmd = Command::new(&py);
-    die_with_parent(&mut cmd);
     cmd.args(["-m", "brace_sim.viewer", "--robot-id", robot_id, "--endpoint", endpoint, "--port"])
         .arg(port.to_string())
         .arg("--log-level")
@@ -179,9 +222,8 @@ pub fn spawn_viewer(root: &Path, robot_id: &str, endpoint: &str, port: u16) -> R
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::null())
-        .kill_on_drop(true)
-        .spawn()
-        .with_context(|| format!("cannot start the 3D view with {}", py.display()))
+        .kill_on_drop(true);
+    spawn_tied_to_process(cmd).with_context(|| format!("cannot start the 3D view with {}", py.display()))
 }
 
 pub async fn sim_control(session: &Session, keys: &Keys, action: msg::sim_control_request::Action) -> Result<()> {
@@ -351,5 +393,41 @@ mod tests {
         assert_ne!(opened, port);
         assert_eq!(zenoh.endpoint, format!("tcp/127.0.0.1:{opened}"));
         session.close().await.unwrap();
+    }
+
+    /// What killed sweep trials' simulators: the parent-death signal follows the thread that
+    /// forked the child. Forked on a thread that then ends, a child gets SIGTERM; started by
+    /// `spawn_tied_to_process` from such a thread, it lives on.
+    #[cfg(target_os = "linux")]
+    #[tokio::test(flavor = "multi_thread")]
+    async fn a_child_outlives_the_thread_that_started_it_where_a_bare_fork_does_not() {
+        use std::os::unix::process::ExitStatusExt;
+        let start_on_a_passing_thread = |tied: bool| {
+            let runtime = tokio::runtime::Handle::current();
+            std::thread::spawn(move || {
+                let _entered = runtime.enter();
+                let mut cmd = Command::new("sleep");
+                cmd.arg("30").kill_on_drop(true);
+                if tied {
+                    spawn_tied_to_process(cmd)
+                } else {
+                    die_with_forking_thread(&mut cmd);
+                    cmd.spawn()
+                }
+            })
+            .join()
+            .expect("the starting thread")
+            .expect("sleep starts")
+        };
+        let mut bare = start_on_a_passing_thread(false);
+        let mut tied = start_on_a_passing_thread(true);
+        let bare_exit = tokio::time::timeout(Duration::from_secs(10), bare.wait())
+            .await
+            .expect("the bare fork ends with its thread")
+            .unwrap();
+        assert_eq!(bare_exit.signal(), Some(libc::SIGTERM));
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(tied.try_wait().unwrap().is_none(), "the tied child was ended with its starting thread");
+        tied.kill().await.unwrap();
     }
 }

@@ -162,7 +162,7 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         false => (None, None),
     };
     let mut services = Services::start(&session, &keys, model, &config, &scenario, false);
-    let sim = SimProcess::spawn(
+    let mut sim = SimProcess::spawn(
         &root,
         config_path.as_deref(),
         &robot_id,
@@ -175,6 +175,7 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         None => None,
     };
     let feeds = Feeds {
+        sim: &mut sim.child,
         truth: &truth_sub,
         status: &status_sub,
         estimate: &estimate_sub,
@@ -219,6 +220,8 @@ type SampleSubscriber = launcher::FifoSubscriber;
 
 /// The simulator's outputs the runner listens to.
 struct Feeds<'a> {
+    /// The simulator's process: its exit ends the run at once, with its status.
+    sim: &'a mut tokio::process::Child,
     truth: &'a SampleSubscriber,
     status: &'a SampleSubscriber,
     estimate: &'a SampleSubscriber,
@@ -360,6 +363,10 @@ async fn drive(
                     SimState::Finished | SimState::Stopped => { final_status = Some(status); }
                     _ => {}
                 }
+            }
+            exit = feeds.sim.wait() => {
+                let how = exit.map(|s| s.to_string()).unwrap_or_else(|e| e.to_string());
+                anyhow::bail!("the simulator exited during the run ({how})");
             }
             _ = tokio::time::sleep(Duration::from_secs(120)) => {
                 anyhow::bail!("no truth or status from the simulator for 120 s");
