@@ -152,7 +152,23 @@ pub struct Recovery {
     pub reaches: u64,
 }
 
+/// The wall's unit normal toward the robot, world frame, as perception gives it (else, from an
+/// older perception, the heading-frame normal turned back with `heading_rad`).
 fn wall_normal_world(w: &WallEstimate, heading_rad: f64) -> Option<Vector3<f64>> {
+    if let Some(n) = w.normal_toward_robot_world {
+        let n = Vector3::new(n.x, n.y, 0.0);
+        return (n.norm() > 0.5).then(|| n.normalize());
+    }
+    wall_normal_turned_by_gait_heading(w, heading_rad)
+}
+
+/// Perception's heading-frame normal turned back with the gait's heading. That frame is the
+/// estimated yaw's, so this is skewed by the yaw between the two: up to 0.57 rad late in a pushed
+/// run, when it moved foothold clearances (through the wall's start point, metres along the wall)
+/// through the wall. The brace still plans with it: there it is taken once, at the push, when the
+/// skew is small, and the world normal there flipped the recovery test's 100 N push into a fall
+/// (README, "Recovery mode").
+fn wall_normal_turned_by_gait_heading(w: &WallEstimate, heading_rad: f64) -> Option<Vector3<f64>> {
     let n = w.normal_toward_robot_heading?;
     let (s, c) = heading_rad.sin_cos();
     Some(Vector3::new(c * n.x - s * n.y, s * n.x + c * n.y, 0.0))
@@ -183,7 +199,7 @@ impl Recovery {
             .iter()
             .filter(|w| w.side == want)
             .filter_map(|w| {
-                let n = wall_normal_world(w, inp.heading_rad)?;
+                let n = wall_normal_turned_by_gait_heading(w, inp.heading_rad)?;
                 // The wall's face through its start point; the shoulder's distance to it.
                 let a = w.start_world_m?.to_vector();
                 let d = (shoulder - a).dot(&n);
@@ -300,6 +316,7 @@ mod tests {
             side: WallSide::Left as i32,
             distance_m: distance,
             normal_toward_robot_heading: Some(Vec3 { x: 0.0, y: -1.0, z: 0.0 }),
+            normal_toward_robot_world: Some(Vec3 { x: 0.0, y: -1.0, z: 0.0 }),
             start_world_m: Some(Vec3 { x: -1.0, y: distance, z: 0.86 }),
             end_world_m: Some(Vec3 { x: 3.0, y: distance, z: 0.86 }),
             ..Default::default()
@@ -405,6 +422,23 @@ mod tests {
         let [(point, normal, margin)] = o.foothold_clearances[..] else { panic!("{o:?}") };
         assert!((point.y - 0.5).abs() < 1e-12 && (normal - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-12);
         assert_eq!(margin, 0.15);
+    }
+
+    #[test]
+    fn foothold_clearances_stay_in_the_world_frame_when_the_body_yaws_off_the_gait_heading() {
+        // Perception's heading frame is the estimated yaw (0.5 rad, after a push), the gait's
+        // heading stays 0: the clearance takes the wall's world normal, not one turned by 0.5 rad.
+        let (s, c) = 0.5f64.sin_cos();
+        let mut yawed = left_wall(0.5);
+        yawed.normal_toward_robot_heading = Some(Vec3 { x: -s, y: -c, z: 0.0 });
+        let mut r = Recovery::new(RecoveryParams { foothold_wall_margin_m: 0.05, ..RecoveryParams::default() });
+        r.step(&inputs(1.0, 0.9, 0.5, &[left_wall(0.5)], 0.0));
+        let o = r.step(&inputs(1.1, 0.9, 0.5, std::slice::from_ref(&yawed), 0.0));
+        let [(_, normal, _)] = o.foothold_clearances[..] else { panic!("{o:?}") };
+        assert!((normal - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-12, "{normal:?}");
+        // Without the world normal (an older perception) the heading normal is turned back as before.
+        yawed.normal_toward_robot_world = None;
+        assert!((wall_normal_world(&yawed, 0.0).unwrap() - Vector3::new(-s, -c, 0.0)).norm() < 1e-12);
     }
 
     #[test]

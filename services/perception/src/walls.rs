@@ -84,6 +84,7 @@ pub fn wall_of(line: &Line, pose: &BaseState, height_m: f64) -> WallEstimate {
         length_m: line.length_m(),
         distance_m: beyond.abs(),
         normal_toward_robot_heading: Some(Vec3 { x: toward_heading.x, y: toward_heading.y, z: 0.0 }),
+        normal_toward_robot_world: Some(Vec3 { x: toward.x, y: toward.y, z: 0.0 }),
         side: side as i32,
         points: line.points as u32,
         rms_residual_m: line.rms_residual_m,
@@ -170,6 +171,10 @@ mod tests {
         // Seen from a heading turned by 0.2 rad, the left wall's normal toward the robot is turned too.
         let n = left.normal_toward_robot_heading.unwrap();
         assert!((n.x - (-(0.2f64).sin())).abs() < 1e-6 && (n.y - (-(0.2f64).cos())).abs() < 1e-6, "{n:?}");
+        // In the world frame the normals are the walls' own, whatever the heading.
+        let (nl, nr) = (left.normal_toward_robot_world.unwrap(), right.normal_toward_robot_world.unwrap());
+        assert!(nl.x.abs() < 1e-6 && (nl.y + 1.0).abs() < 1e-6 && nl.z == 0.0, "{nl:?}");
+        assert!(nr.x.abs() < 1e-6 && (nr.y - 1.0).abs() < 1e-6 && nr.z == 0.0, "{nr:?}");
         assert_eq!(list.walls[0].side, WallSide::Left as i32, "nearest first");
         assert!((left.offset_world_m - 0.5).abs() < 1e-6);
         assert_eq!(list.pose_tick, 5);
