@@ -554,6 +554,17 @@ mod tests {
     }
 
     #[test]
+    fn the_foothold_margin_config_changes_only_the_margin() {
+        let root = crate::repo_root();
+        let (c, _) = BraceConfig::load(Some(&root.join("config/foothold-margin.toml")), &root).unwrap();
+        let d = BraceConfig::default();
+        assert!(c.control.recovery.foothold_wall_margin_m == 0.05 && d.control.recovery.foothold_wall_margin_m == 0.0);
+        let off = RecoveryConfig { foothold_wall_margin_m: 0.0, ..c.control.recovery.clone() };
+        assert_eq!(off, d.control.recovery);
+        assert_eq!((c.mpc, c.stepping, c.control.stand.kd_leg), (d.mpc, d.stepping, d.control.stand.kd_leg));
+    }
+
+    #[test]
     fn recovery_values_out_of_range_are_errors() {
         let short = RecoveryConfig { min_hold_s: 4.0, max_hold_s: 3.0, ..RecoveryConfig::default() };
         assert!(short.validate().unwrap_err().contains("min_hold_s"));
