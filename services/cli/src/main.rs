@@ -52,7 +52,7 @@ enum Cmd {
     Run(RunArgs),
     /// Many lockstep trials (a push grid) in parallel private stacks: trials.csv, summary.json, figures.
     Sweep {
-        /// paper (1440 trials) | in-place (384) | smoke (12) | corridor-push (18).
+        /// paper (1440 trials) | in-place (384) | smoke (12) | corridor-push (18) | corridor-late (18, 8 s trials).
         #[arg(long)]
         grid: String,
         #[arg(long, default_value = "hlip")]

@@ -13,8 +13,11 @@
 //! - `corridor-push`: the recovery issue's test, walking at 0.5 m/s in the default corridor, pushed
 //!   0.1 m above the CoM for 0.2 s with 40, 60 and 100 N from either side at 2.0 / 2.1 / 2.2 s
 //!   (three phases of the 1/3 s step): 18 trials.
+//! - `corridor-late`: the same pushes a step later in the walk, at 3.0 / 3.1 / 3.2 s, in 8 s trials
+//!   (the pushed runs of README "Recovery mode"; 100 N from the left at 3.1 and 3.2 s fell there).
 //!
-//! Every trial runs 6 s unless it fails first (at least 2.8 s after its push ends).
+//! Every trial runs 6 s (`corridor-late`: 8 s) unless it fails first (at least 2.8 s after its push
+//! ends).
 
 use std::collections::HashSet;
 use std::io::Write;
@@ -31,6 +34,8 @@ use tokio::sync::Semaphore;
 use crate::runner::{self, RunOptions};
 
 pub const TRIAL_DURATION_S: f64 = 6.0;
+/// Trial length of the `corridor-late` grid, s.
+pub const LATE_TRIAL_DURATION_S: f64 = 8.0;
 pub const PUSH_DURATION_S: f64 = 0.2;
 /// The simulator's lockstep wait for a sweep with `jobs` trials at a time on `cores` cores: its own
 /// (it polls for up to `[sim] lockstep_spin_us` before it blocks, which cuts the round trip when the
@@ -42,7 +47,7 @@ pub fn lockstep_spin_us(jobs: usize, cores: usize) -> Option<f64> {
     (2 * jobs > cores).then_some(0.0)
 }
 
-pub const GRIDS: &[&str] = &["paper", "in-place", "smoke", "corridor-push"];
+pub const GRIDS: &[&str] = &["paper", "in-place", "smoke", "corridor-push", "corridor-late"];
 /// Step period of the default gait, s (the in-place grid's phases are fractions of it).
 const STEP_PERIOD_S: f64 = 1.0 / 3.0;
 
@@ -60,6 +65,8 @@ pub struct Trial {
     /// In-place grid: 0, 1, 2 for the push at 0, 1/3, 2/3 of a step; paper grid: index of push_t_s.
     pub phase: u32,
     pub walls: bool,
+    /// Simulated length of the trial, s.
+    pub duration_s: f64,
 }
 
 impl Trial {
@@ -83,7 +90,7 @@ impl Trial {
         };
         msg::Scenario {
             name: self.id.clone(),
-            duration_s: TRIAL_DURATION_S,
+            duration_s: self.duration_s,
             controller: controller.to_string(),
             seed: 1,
             walls,
@@ -130,6 +137,7 @@ pub fn paper_grid() -> Vec<Trial> {
                             push_t_s: push_t,
                             phase: phase as u32,
                             walls: true,
+                            duration_s: TRIAL_DURATION_S,
                         });
                     }
                 }
@@ -157,6 +165,7 @@ pub fn in_place_grid() -> Vec<Trial> {
                     push_t_s: push_t,
                     phase,
                     walls: false,
+                    duration_s: TRIAL_DURATION_S,
                 });
             }
         }
@@ -194,12 +203,21 @@ pub fn smoke_grid() -> Vec<Trial> {
 /// 18 trials: 40, 60, 100 N from either side while walking at 0.5 m/s between walls, at three
 /// phases of the step (push at 2.0, 2.1, 2.2 s), 0.1 m above the CoM.
 pub fn corridor_push_grid() -> Vec<Trial> {
+    corridor_pushes("corridor", [2.0, 2.1, 2.2], TRIAL_DURATION_S)
+}
+
+/// The corridor pushes a step later (3.0, 3.1, 3.2 s), in 8 s trials: 18 trials.
+pub fn corridor_late_grid() -> Vec<Trial> {
+    corridor_pushes("corridor-late", [3.0, 3.1, 3.2], LATE_TRIAL_DURATION_S)
+}
+
+fn corridor_pushes(prefix: &str, push_times_s: [f64; 3], duration_s: f64) -> Vec<Trial> {
     let mut out = Vec::new();
     for force in [40.0, 60.0, 100.0] {
         for side in ["left", "right"] {
-            for (phase, push_t) in [2.0, 2.1, 2.2].into_iter().enumerate() {
+            for (phase, push_t) in push_times_s.into_iter().enumerate() {
                 out.push(Trial {
-                    id: format!("corridor-f{force:.0}-{side}-t{push_t:.1}"),
+                    id: format!("{prefix}-f{force:.0}-{side}-t{push_t:.1}"),
                     force_n: force,
                     side: side.into(),
                     direction_deg: if side == "left" { -90.0 } else { 90.0 },
@@ -208,6 +226,7 @@ pub fn corridor_push_grid() -> Vec<Trial> {
                     push_t_s: push_t,
                     phase: phase as u32,
                     walls: true,
+                    duration_s,
                 });
             }
         }
@@ -221,6 +240,7 @@ pub fn grid(name: &str) -> Result<Vec<Trial>> {
         "in-place" => Ok(in_place_grid()),
         "smoke" => Ok(smoke_grid()),
         "corridor-push" => Ok(corridor_push_grid()),
+        "corridor-late" => Ok(corridor_late_grid()),
         other => anyhow::bail!("unknown grid {other:?}; grids: {}", GRIDS.join(", ")),
     }
 }
@@ -491,11 +511,16 @@ mod tests {
         assert_eq!(in_place_grid().len(), 384);
         assert!(smoke_grid().len() <= 16);
         assert_eq!(corridor_push_grid().len(), 18);
-        for g in [paper_grid(), in_place_grid(), corridor_push_grid()] {
+        assert_eq!(corridor_late_grid().len(), 18);
+        for g in [paper_grid(), in_place_grid(), corridor_push_grid(), corridor_late_grid()] {
             let ids: HashSet<_> = g.iter().map(|t| t.id.clone()).collect();
             assert_eq!(ids.len(), g.len());
-            assert!(g.iter().all(|t| t.push_t_s + PUSH_DURATION_S + 2.8 <= TRIAL_DURATION_S + 1e-9));
+            assert!(g.iter().all(|t| t.push_t_s + PUSH_DURATION_S + 2.8 <= t.duration_s + 1e-9));
         }
+        let late = corridor_late_grid();
+        assert!(late.iter().all(|t| t.duration_s == LATE_TRIAL_DURATION_S && t.walls && t.vx_m_s == 0.5));
+        assert_eq!(late[0].scenario("srb-mpc-hlip").duration_s, LATE_TRIAL_DURATION_S);
+        assert!(corridor_push_grid().iter().all(|t| t.duration_s == TRIAL_DURATION_S));
         let p = paper_grid();
         let s = p[0].scenario("hlip");
         assert_eq!(s.walls.len(), 2);
