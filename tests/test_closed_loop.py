@@ -31,6 +31,11 @@ def run_json(*args: str) -> dict:
     return json.loads(out.stdout)
 
 
+def children_of(pid: int) -> list[int]:
+    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
+    return [int(p) for p in out.stdout.split()]
+
+
 REQUIRED_KEYS = {
     "scenario",
     "controller",
@@ -151,22 +156,6 @@ def test_bench_loop_prints_its_figures():
     assert out["ticks"] == 1001 and out["rtf"] > 0 and 0 < out["rtt_p50_us"] <= out["rtt_p99_us"]
 
 
-def children_running(pid: int, needle: str) -> list[int]:
-    """The processes whose parent is `pid` and whose command line contains `needle`."""
-    found = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except (OSError, IndexError, ValueError):
-            continue
-        if ppid == pid and needle in cmdline:
-            found.append(int(entry.name))
-    return found
-
-
 def test_a_simulator_that_dies_mid_run_ends_the_run_at_once_with_its_exit_status():
     # A 60 s lockstep run whose simulator is killed a few seconds in: the run must end within
     # seconds, naming how the simulator ended (it used to wait 120 s for truth that never came).
@@ -182,7 +171,7 @@ def test_a_simulator_that_dies_mid_run_ends_the_run_at_once_with_its_exit_status
         sims: list[int] = []
         while not sims and time.monotonic() < deadline and run.poll() is None:
             time.sleep(0.2)
-            sims = children_running(run.pid, "brace_sim")
+            sims = children_of(run.pid)  # `brace run` starts one process: the simulator
         assert sims, "the run's simulator never started"
         time.sleep(3.0)
         assert run.poll() is None, "the 60 s run ended early"

@@ -16,18 +16,13 @@ from brace_sim.keys import Keys
 from brace_sim.proto import brace_pb2 as pb
 from brace_sim.service import zenoh_config
 
-from .test_closed_loop import BRACE, env
+from .test_closed_loop import BRACE, children_of, env
 
 
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def children_of(pid: int) -> list[int]:
-    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True)
-    return [int(p) for p in out.stdout.split()]
 
 
 @dataclasses.dataclass

@@ -99,8 +99,7 @@ type LastingJob = Box<dyn FnOnce() + Send>;
 /// Runs `job` on a thread that is started once and never ends, and returns its result (blocking
 /// the caller for as long as the job takes: a fork, here).
 fn on_lasting_thread<T: Send + 'static>(job: impl FnOnce() -> T + Send + 'static) -> T {
-    static JOBS: std::sync::OnceLock<std::sync::Mutex<std::sync::mpsc::Sender<LastingJob>>> =
-        std::sync::OnceLock::new();
+    static JOBS: std::sync::OnceLock<std::sync::mpsc::Sender<LastingJob>> = std::sync::OnceLock::new();
     let jobs = JOBS.get_or_init(|| {
         let (tx, rx) = std::sync::mpsc::channel::<LastingJob>();
         std::thread::Builder::new()
@@ -111,13 +110,13 @@ fn on_lasting_thread<T: Send + 'static>(job: impl FnOnce() -> T + Send + 'static
                 }
             })
             .expect("cannot start the thread that forks child processes");
-        std::sync::Mutex::new(tx)
+        tx
     });
     let (reply_tx, reply_rx) = std::sync::mpsc::sync_channel(1);
     let job: LastingJob = Box::new(move || {
         let _ = reply_tx.send(job());
     });
-    jobs.lock().expect("spawner queue").send(job).expect("the spawner thread never ends");
+    jobs.send(job).expect("the spawner thread never ends");
     reply_rx.recv().expect("the spawner thread answers every job")
 }
 
