@@ -239,11 +239,17 @@ run_then_exit(main)
     [("return 3", 3), ("raise SystemExit(2)", 2), ("raise RuntimeError('boom')", 1), ("return 0", 0)],
 )
 def test_an_entry_point_exits_with_its_code_even_with_a_thread_left_running(body, code):
+    import os
     import subprocess
     import sys
+    from pathlib import Path
+
+    import brace_sim
 
     script = _STUCK_THREAD_THEN.format(body=body)
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30)
+    sim_dir = str(Path(brace_sim.__file__).resolve().parent.parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [sim_dir, os.environ.get("PYTHONPATH")]))}
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30, env=env)
     assert done.returncode == code, done.stderr
     assert done.stdout == "cleaned up\n"
     if code == 1:

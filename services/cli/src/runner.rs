@@ -500,7 +500,7 @@ impl TruthCsv {
              push_fx_n,push_fy_n,push_fz_n,torso_ground,left_hand_wall,right_hand_wall,\
              cmd_vx_m_s,cmd_vy_m_s,cmd_wz_rad_s,wz_rad_s,base_vx_m_s,base_vy_m_s,\
              est_com_vx_m_s,est_com_vy_m_s,est_com_vz_m_s,est_roll_rad,est_pitch_rad,est_yaw_rad,est_wz_rad_s,\
-             est_base_vx_m_s,est_base_vy_m_s"
+             est_base_vx_m_s,est_base_vy_m_s,roll_rate_rad_s"
         )?;
         for (t, cmd) in &self.rows {
             let h = t.header.unwrap_or_default();
@@ -545,10 +545,12 @@ impl TruthCsv {
                     let r = e.rpy_rad.unwrap_or_default();
                     let ew = e.angular_velocity_world_rad_s.unwrap_or_default();
                     let eb = e.base_velocity_world_m_s.unwrap_or_default();
-                    writeln!(out, ",{},{},{},{},{},{},{},{},{}", ev.x, ev.y, ev.z, r.x, r.y, r.z, ew.z, eb.x, eb.y)?;
+                    write!(out, ",{},{},{},{},{},{},{},{},{}", ev.x, ev.y, ev.z, r.x, r.y, r.z, ew.z, eb.x, eb.y)?;
                 }
-                None => writeln!(out, ",,,,,,,,,")?,
+                None => write!(out, ",,,,,,,,,")?,
             }
+            // The truth's roll rate in the heading frame, as `roll_rate_*` of the evaluation.
+            writeln!(out, ",{}", yaw.cos() * w.x + yaw.sin() * w.y)?;
         }
         out.flush()?;
         Ok(())

@@ -13,16 +13,36 @@ use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use crate::ik::{Leg, solve_leg};
 use crate::{ControlError, contact_feedforward, gravity_feedforward};
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HlipParams {
     /// Torso damping through the stance hip (roll, pitch, yaw), N m s/rad: τ_hip += D (ω_torso − ω_cmd)
     /// (the hip's reaction on the torso opposes its rotation; yaw relative to the commanded turn).
     pub torso_damping: [f64; 3],
+    /// Stance joint velocity targets that keep the foot still under the moving base
+    /// ([`crate::ik::stance_joint_velocities`]) instead of zero.
+    pub stance_joint_velocity_targets: bool,
+    /// The stance hip's roll torque takes the swing hip's roll torque off the torso.
+    pub cancel_swing_hip_roll: bool,
 }
 
 impl Default for HlipParams {
     fn default() -> Self {
-        HlipParams { torso_damping: [25.0, 25.0, 5.0] }
+        HlipParams {
+            torso_damping: [25.0, 25.0, 5.0],
+            stance_joint_velocity_targets: false,
+            cancel_swing_hip_roll: false,
+        }
+    }
+}
+
+impl HlipParams {
+    /// srb-mpc-hlip's stance leg from `[control.srb_stance]`.
+    pub fn from_srb_stance(cfg: &brace_core::config::SrbStanceConfig) -> Self {
+        HlipParams {
+            torso_damping: cfg.torso_damping_nm_s_per_rad,
+            stance_joint_velocity_targets: cfg.stance_joint_velocity_targets,
+            cancel_swing_hip_roll: cfg.cancel_swing_hip_roll,
+        }
     }
 }
 
@@ -46,7 +66,9 @@ fn wrap_angle(a: f64) -> f64 {
 
 pub struct HlipController {
     model: Arc<RobotModel>,
+    /// The stance leg's law under hlip (the baseline) and under srb-mpc-hlip.
     params: HlipParams,
+    srb_params: HlipParams,
     legs: [Leg; 2],
     nominal_q: Vec<f64>,
     kp: Vec<f64>,
@@ -61,6 +83,7 @@ pub struct HlipController {
 }
 
 impl HlipController {
+    /// `params` is the stance leg's law under both controllers until [`Self::with_srb_params`].
     pub fn new(model: Arc<RobotModel>, kp: Vec<f64>, kd: Vec<f64>, params: HlipParams) -> anyhow::Result<Self> {
         let key = model.keyframe("nominal")?;
         let nominal_q: Vec<f64> = model.joints.iter().map(|j| key.qpos[j.qpos_index]).collect();
@@ -70,6 +93,7 @@ impl HlipController {
         Ok(HlipController {
             model,
             params,
+            srb_params: params,
             legs,
             nominal_q,
             kp,
@@ -79,6 +103,12 @@ impl HlipController {
             kin_measured: None,
             lift_off_yaw: None,
         })
+    }
+
+    /// The stance leg's law under srb-mpc-hlip (`hlip` keeps the one given to [`Self::new`]).
+    pub fn with_srb_params(mut self, srb_params: HlipParams) -> Self {
+        self.srb_params = srb_params;
+        self
     }
 
     /// The measured configuration and its kinematics of the last successful command.
@@ -114,6 +144,7 @@ impl HlipController {
     ) -> Result<(), ControlError> {
         let model = self.model.clone();
         let model = &*model;
+        let params = if name == "srb-mpc-hlip" { self.srb_params } else { self.params };
         let n = model.joints.len();
         let joints = state.joints.as_ref().ok_or(ControlError::Missing("joints"))?;
         crate::check_len("joints.position_rad", &joints.position_rad, n)?;
@@ -179,6 +210,18 @@ impl HlipController {
         for &j in &self.legs[stance].joints {
             out.q_des_rad[j] = q_stance[model.joints[j].qpos_index];
         }
+        if params.stance_joint_velocity_targets
+            && let Some(v) = state.base_velocity_world_m_s
+        {
+            // The base as the stance IK wants it: level at its height, at the estimated horizontal
+            // velocity, turning at the commanded rate.
+            let v = Vector3::new(v.x, v.y, 0.0);
+            let w = Vector3::new(0.0, 0.0, wz_command);
+            let qd = crate::ik::stance_joint_velocities(model, &q_stance, &self.legs[stance], &v, &w);
+            for (c, &j) in self.legs[stance].joints.iter().enumerate() {
+                out.qd_des_rad_s[j] = qd[c];
+            }
+        }
         let legs = [&self.legs[0], &self.legs[1]];
         match stance_wrench {
             Some(w) => {
@@ -192,16 +235,28 @@ impl HlipController {
                 gravity_feedforward(model, &kin_measured, legs, loads, &mut out.tau_ff_nm);
             }
         }
+        // Both hips' roll torques act on the torso (their reactions): with cancel_swing_hip_roll
+        // the stance hip takes the swing hip's off it. The swing hip's torque is the simulator's PD
+        // law on this command.
+        let (hip_swing, hip_roll_slot) = (self.legs[swing].joints[1], 1);
+        let swing_hip_roll_nm = if params.cancel_swing_hip_roll {
+            out.tau_ff_nm[hip_swing]
+                + out.kp_nm_per_rad[hip_swing] * (out.q_des_rad[hip_swing] - joints.position_rad[hip_swing])
+                + out.kd_nm_s_per_rad[hip_swing] * (out.qd_des_rad_s[hip_swing] - joints.velocity_rad_s[hip_swing])
+        } else {
+            0.0
+        };
         if let Some(w) = state.angular_velocity_world_rad_s {
             let w_heading = heading.inverse() * w.to_vector();
             let stance_joints = &self.legs[stance].joints;
             // Leg joints are hip yaw, hip roll, hip pitch, knee, ankle.
-            let d = self.params.torso_damping;
+            let d = params.torso_damping;
             let rates = [(1, w_heading.x, d[0]), (2, w_heading.y, d[1]), (0, w_heading.z - wz_command, d[2])];
             for (slot, rate, gain) in rates {
                 let j = stance_joints[slot];
                 let limit = model.joints[j].torque_limit_nm;
-                out.tau_ff_nm[j] = (out.tau_ff_nm[j] + gain * rate).clamp(-limit, limit);
+                let cancel = if slot == hip_roll_slot { swing_hip_roll_nm } else { 0.0 };
+                out.tau_ff_nm[j] = (out.tau_ff_nm[j] + gain * rate - cancel).clamp(-limit, limit);
             }
         }
         self.kin_measured = Some(kin_measured);
@@ -293,6 +348,53 @@ mod tests {
         // −3 and 3 rad are 2π − 6 = 0.28 rad apart (across ±π), not 6.
         let across = swing_yaw_target_rad(-3.0, 3.0, 0.0);
         assert!((across - (3.0 + std::f64::consts::TAU - 6.0 - SWING_YAW_JUMP_RAD)).abs() < 1e-9, "{across}");
+    }
+
+    #[test]
+    fn the_srb_stance_law_changes_only_srb_mpc_hlip_commands_by_what_it_names() {
+        let (model, mut planner, _) = controller();
+        let n = model.joints.len();
+        let on = HlipParams {
+            torso_damping: [150.0, 25.0, 5.0],
+            stance_joint_velocity_targets: true,
+            cancel_swing_hip_roll: true,
+        };
+        let build = |srb| {
+            HlipController::new(model.clone(), vec![100.0; n], vec![1.0; n], HlipParams::default())
+                .unwrap()
+                .with_srb_params(srb)
+        };
+        let mut state = nominal_state(&model, 0.5);
+        state.base_velocity_world_m_s = Some(Vec3 { x: 0.3, y: 0.05, z: 0.0 });
+        state.angular_velocity_world_rad_s = Some(Vec3 { x: 0.02, y: 0.0, z: 0.0 });
+        let mut plan = StepPlan::default();
+        for k in 0..=250 {
+            planner.step(&nominal_state(&model, k as f64 * 0.002), [0.3, 0.0, 0.0], &mut plan).unwrap();
+        }
+        let stance = if plan.stance_foot == Foot::Left as i32 { 0 } else { 1 };
+        let (mut default, mut changed) = (build(HlipParams::default()), build(on));
+        let command = |c: &mut HlipController, srb: bool| {
+            let mut out = JointCommand::default();
+            if srb { c.step_with_wrench(&state, &plan, None, &mut out) } else { c.step(&state, &plan, &mut out) }
+                .unwrap();
+            out
+        };
+        // hlip, the baseline, ignores the srb law.
+        assert_eq!(command(&mut default, false), command(&mut changed, false));
+        let (a, b) = (command(&mut default, true), command(&mut changed, true));
+        let (stance_legs, swing_legs) = (&changed.legs[stance].joints, &changed.legs[1 - stance].joints);
+        assert!(a.qd_des_rad_s.iter().all(|&v| v == 0.0));
+        assert!(stance_legs.iter().any(|&j| b.qd_des_rad_s[j].abs() > 0.1), "stance targets follow the base");
+        assert!(swing_legs.iter().all(|&j| b.qd_des_rad_s[j] == 0.0));
+        // The stance hip roll: the extra damping on the roll rate, less the swing hip's roll torque.
+        let (hip_stance, hip_swing) = (stance_legs[1], swing_legs[1]);
+        let q = &state.joints.as_ref().unwrap();
+        let tau_swing = b.tau_ff_nm[hip_swing]
+            + b.kp_nm_per_rad[hip_swing] * (b.q_des_rad[hip_swing] - q.position_rad[hip_swing])
+            - b.kd_nm_s_per_rad[hip_swing] * q.velocity_rad_s[hip_swing];
+        let expected = a.tau_ff_nm[hip_stance] + (150.0 - 25.0) * 0.02 - tau_swing;
+        assert!((b.tau_ff_nm[hip_stance] - expected).abs() < 1e-9, "{} vs {expected}", b.tau_ff_nm[hip_stance]);
+        assert!(tau_swing.abs() > 1e-3, "the test exercises the cancellation");
     }
 
     #[test]

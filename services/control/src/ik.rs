@@ -79,6 +79,43 @@ pub fn solve_leg(
     (target_world_m - kin.site_pos_world_m(model, leg.site)).norm().min(error)
 }
 
+/// The leg's joint velocities, rad/s, that keep its foot site still on the ground (and its x axis
+/// fixed; roll about it is free) while the base, at the configuration `qpos`, moves at
+/// `base_velocity_world_m_s` and turns at `base_angular_velocity_world_rad_s`: the stance leg's
+/// velocity targets, so that its joint damping does not resist the body riding over the foot.
+pub fn stance_joint_velocities(
+    model: &RobotModel,
+    qpos: &[f64],
+    leg: &Leg,
+    base_velocity_world_m_s: &Vector3<f64>,
+    base_angular_velocity_world_rad_s: &Vector3<f64>,
+) -> SVector<f64, 5> {
+    const DAMPING: f64 = 1e-3;
+    let kin = Kinematics::new(model, qpos);
+    let site = &model.sites[leg.site];
+    let p = kin.site_pos_world_m(model, leg.site);
+    let a = kin.body_rot_world[site.body].column(0).into_owned();
+    let base = Vector3::new(qpos[0], qpos[1], qpos[2]);
+    let jac = kin.site_jacobian(model, leg.site);
+    let perpendicular = nalgebra::Matrix3::identity() - a * a.transpose();
+    let mut j = SMatrix::<f64, 6, 5>::zeros();
+    for (c, &ji) in leg.joints.iter().enumerate() {
+        let dof = model.joints[ji].dof_index;
+        let w = perpendicular * Vector3::new(jac.jacr[(0, dof)], jac.jacr[(1, dof)], jac.jacr[(2, dof)]);
+        for r in 0..3 {
+            j[(r, c)] = jac.jacp[(r, dof)];
+            j[(3 + r, c)] = w[r];
+        }
+    }
+    // The base's motion carries the foot at v + ω × (p − base) and turns its axis at ω; the leg's
+    // joints must cancel both.
+    let carried = base_velocity_world_m_s + base_angular_velocity_world_rad_s.cross(&(p - base));
+    let turned = perpendicular * base_angular_velocity_world_rad_s;
+    let e = -SVector::<f64, 6>::new(carried.x, carried.y, carried.z, turned.x, turned.y, turned.z);
+    let jtj = j.transpose() * j + SMatrix::<f64, 5, 5>::identity() * (DAMPING * DAMPING);
+    jtj.cholesky().map(|c| c.solve(&(j.transpose() * e))).unwrap_or_else(SVector::zeros)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -96,6 +133,40 @@ mod tests {
         let kin = Kinematics::new(&model, &q);
         let a = kin.body_rot_world[model.sites[leg.site].body].column(0).into_owned();
         assert!((a - Vector3::x()).norm() < 1e-4, "foot stays flat and straight: {a:?}");
+    }
+
+    #[test]
+    fn stance_joint_velocities_keep_the_foot_still_under_a_moving_turning_base() {
+        let model = RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap();
+        let leg = Leg::new(&model, "right_foot").unwrap();
+        let q0 = model.keyframe("nominal").unwrap().qpos.clone();
+        let (v, w) = (Vector3::new(0.4, -0.15, 0.0), Vector3::new(0.0, 0.0, 0.3));
+        let qd = stance_joint_velocities(&model, &q0, &leg, &v, &w);
+        let foot = |q: &[f64]| {
+            let kin = Kinematics::new(&model, q);
+            let site = &model.sites[leg.site];
+            (kin.site_pos_world_m(&model, leg.site), kin.body_rot_world[site.body].column(0).into_owned())
+        };
+        // One small step of the base (translation, yaw) and of the joints at qd.
+        let dt = 1e-5;
+        let mut q1 = q0.clone();
+        for i in 0..3 {
+            q1[i] += v[i] * dt;
+        }
+        let turn = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), w.z * dt);
+        let base = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q0[3], q0[4], q0[5], q0[6]));
+        let turned = turn * base;
+        q1[3..7].copy_from_slice(&[turned.w, turned.i, turned.j, turned.k]);
+        for (c, &ji) in leg.joints.iter().enumerate() {
+            q1[model.joints[ji].qpos_index] += qd[c] * dt;
+        }
+        let ((p0, a0), (p1, a1)) = (foot(&q0), foot(&q1));
+        let foot_speed = (p1 - p0).norm() / dt;
+        let axis_rate = (a1 - a0).norm() / dt;
+        assert!(foot_speed < 1e-3, "the foot moves at {foot_speed} m/s (the base at {})", v.norm());
+        assert!(axis_rate < 1e-3, "the foot's axis turns at {axis_rate} rad/s");
+        // Without the joints' motion the base would carry the foot along.
+        assert!(qd.norm() > 0.3, "{qd:?}");
     }
 }
 

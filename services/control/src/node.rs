@@ -421,7 +421,8 @@ pub async fn run(
     })?;
     let stand = StandController::new(model.clone(), &config.control.stand)?;
     let (kp, kd) = stand.gains();
-    let hlip = Box::new(HlipController::new(model.clone(), kp, kd, HlipParams::default())?);
+    let srb_params = HlipParams::from_srb_stance(&config.control.srb_stance);
+    let hlip = Box::new(HlipController::new(model.clone(), kp, kd, HlipParams::default())?.with_srb_params(srb_params));
     let arms = [Arm::new(&model, "left_hand", "left_shoulder")?, Arm::new(&model, "right_hand", "right_shoulder")?];
     let bracing = Bracing {
         model: model.clone(),

@@ -138,6 +138,44 @@ fn check_ranges(section: &str, checks: &[(&str, f64, f64, f64)]) -> Result<(), S
 pub struct ControlConfig {
     pub stand: StandConfig,
     pub recovery: RecoveryConfig,
+    pub srb_stance: SrbStanceConfig,
+}
+
+/// The stance leg's joint level under srb-mpc-hlip (services/control/src/hlip.rs). `hlip`, the
+/// paper's baseline, keeps the defaults whatever this says.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SrbStanceConfig {
+    /// Torso damping through the stance hip (roll, pitch, yaw), N m s/rad.
+    pub torso_damping_nm_s_per_rad: [f64; 3],
+    /// The stance leg's joint velocity targets are those that keep the foot still while the base
+    /// moves at its estimated velocity, level (false: zero, so the joint damping resists the body
+    /// riding over the foot).
+    pub stance_joint_velocity_targets: bool,
+    /// The stance hip's roll torque also cancels the swing hip's (its reaction on the torso).
+    pub cancel_swing_hip_roll: bool,
+}
+
+impl Default for SrbStanceConfig {
+    fn default() -> Self {
+        SrbStanceConfig {
+            torso_damping_nm_s_per_rad: [25.0, 25.0, 5.0],
+            stance_joint_velocity_targets: false,
+            cancel_swing_hip_roll: false,
+        }
+    }
+}
+
+impl SrbStanceConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let [roll, pitch, yaw] = self.torso_damping_nm_s_per_rad;
+        let checks = [
+            ("torso_damping_nm_s_per_rad[0]", roll, 0.0, 1000.0),
+            ("torso_damping_nm_s_per_rad[1]", pitch, 0.0, 1000.0),
+            ("torso_damping_nm_s_per_rad[2]", yaw, 0.0, 1000.0),
+        ];
+        check_ranges("control.srb_stance", &checks)
+    }
 }
 
 /// The recovery mode under srb-mpc-hlip (services/control/src/recovery.rs).
@@ -503,6 +541,7 @@ impl BraceConfig {
         config.mpc.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         config.stepping.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         config.control.recovery.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
+        config.control.srb_stance.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         config.gateway.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         Ok((config, Some(path)))
     }
@@ -527,6 +566,27 @@ mod tests {
         assert_eq!(c.stepping, d.stepping, "config/brace.toml's [stepping] matches the built-in defaults");
         assert_eq!(c.gateway, d.gateway, "config/brace.toml's [gateway] matches the built-in defaults");
         assert_eq!(c.control.recovery, d.control.recovery, "[control.recovery] matches the defaults");
+        assert_eq!(c.control.srb_stance, d.control.srb_stance, "[control.srb_stance] matches the defaults");
+    }
+
+    #[test]
+    fn the_steady_torso_config_changes_only_the_srb_stance_leg() {
+        let root = crate::repo_root();
+        let (c, _) = BraceConfig::load(Some(&root.join("config/steady-torso.toml")), &root).unwrap();
+        let d = BraceConfig::default();
+        assert_ne!(c.control.srb_stance, d.control.srb_stance);
+        assert!(c.control.srb_stance.stance_joint_velocity_targets && c.control.srb_stance.cancel_swing_hip_roll);
+        assert_eq!((c.mpc, c.stepping, c.control.recovery), (d.mpc, d.stepping, d.control.recovery));
+        assert_eq!((c.control.stand.kp_leg, c.control.stand.kd_leg), (d.control.stand.kp_leg, d.control.stand.kd_leg));
+    }
+
+    #[test]
+    fn srb_stance_damping_out_of_range_is_an_error() {
+        assert!(SrbStanceConfig::default().validate().is_ok());
+        let negative = SrbStanceConfig { torso_damping_nm_s_per_rad: [-1.0, 25.0, 5.0], ..Default::default() };
+        assert!(negative.validate().unwrap_err().contains("torso_damping_nm_s_per_rad[0]"));
+        let nan = SrbStanceConfig { torso_damping_nm_s_per_rad: [25.0, 25.0, f64::NAN], ..Default::default() };
+        assert!(nan.validate().unwrap_err().contains("torso_damping_nm_s_per_rad[2]"));
     }
 
     #[test]
