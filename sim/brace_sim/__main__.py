@@ -16,7 +16,7 @@ import zenoh
 
 from brace_sim.config import SimConfig
 from brace_sim.keys import Keys
-from brace_sim.service import SimNode, run_then_exit, zenoh_config
+from brace_sim.service import SimNode, zenoh_config
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -71,4 +71,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    run_then_exit(main)
+    sys.exit(main())

@@ -11,10 +11,8 @@ a command older than `realtime_command_deadline_s` gives damping only and counts
 import logging
 import os
 import queue
-import sys
 import threading
 import time
-import traceback
 
 import numpy as np
 import zenoh
@@ -35,41 +33,6 @@ class RunEnded(Exception):
         super().__init__(error)
         self.state = state
         self.error = error
-
-
-def exit_process(code: int) -> None:
-    """Ends the process with `code` once its own cleanup is done, without waiting for other threads.
-
-    zenoh runs Python callbacks on threads of its own that are not daemons. After a session close
-    that could not reach its peer (the launcher that held the hub was killed), they can outlive the
-    close, and the interpreter's exit then waits for them forever: a simulator killed with its sweep
-    stayed alive in `threading._shutdown` (seen with py-spy). Logs are flushed first.
-    """
-    logging.shutdown()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):  # a closed pipe: nothing left to say
-            pass
-    os._exit(code)
-
-
-def run_then_exit(main) -> None:
-    """Runs an entry point's `main()` and ends the process with its code through `exit_process`
-    (a `SystemExit`, such as argparse's, keeps its code; an exception prints its traceback, code 1).
-    """
-    try:
-        code = main()
-    except SystemExit as e:
-        if e.code is None or isinstance(e.code, int):
-            code = e.code or 0
-        else:  # sys.exit("message")
-            print(e.code, file=sys.stderr)
-            code = 1
-    except BaseException:  # KeyboardInterrupt too: the process ends either way
-        traceback.print_exc()
-        code = 1
-    exit_process(code if isinstance(code, int) else 0)
 
 
 def zenoh_config(endpoint: str, mode: str = "peer", connect: list[str] | None = None) -> zenoh.Config:

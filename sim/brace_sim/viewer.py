@@ -27,7 +27,7 @@ import zenoh
 from brace_sim import world
 from brace_sim.keys import Keys
 from brace_sim.proto import brace_pb2 as pb
-from brace_sim.service import run_then_exit, zenoh_config
+from brace_sim.service import zenoh_config
 
 log = logging.getLogger("brace.viewer")
 
@@ -164,4 +164,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    run_then_exit(main)
+    sys.exit(main())

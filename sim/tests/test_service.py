@@ -219,38 +219,3 @@ def test_real_time_statuses_carry_every_round_trip_since_the_previous_one(stack)
     # Every answered tick is timed once (a few may still be in flight or beyond the last status).
     assert 0.8 * answered <= len(samples) <= answered, (len(samples), answered)
     assert all(0 < s < 200_000 for s in samples)
-
-
-_STUCK_THREAD_THEN = """
-import sys, threading
-from brace_sim.service import run_then_exit
-# A non-daemon thread that never ends, as zenoh's callback threads can after a close that could not
-# reach the hub: a plain return from main() would wait for it forever.
-threading.Thread(target=threading.Event().wait).start()
-def main():
-    print("cleaned up", flush=True)
-    {body}
-run_then_exit(main)
-"""
-
-
-@pytest.mark.parametrize(
-    ("body", "code"),
-    [("return 3", 3), ("raise SystemExit(2)", 2), ("raise RuntimeError('boom')", 1), ("return 0", 0)],
-)
-def test_an_entry_point_exits_with_its_code_even_with_a_thread_left_running(body, code):
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    import brace_sim
-
-    script = _STUCK_THREAD_THEN.format(body=body)
-    sim_dir = str(Path(brace_sim.__file__).resolve().parent.parent)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [sim_dir, os.environ.get("PYTHONPATH")]))}
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30, env=env)
-    assert done.returncode == code, done.stderr
-    assert done.stdout == "cleaned up\n"
-    if code == 1:
-        assert "RuntimeError: boom" in done.stderr
