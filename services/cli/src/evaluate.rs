@@ -48,6 +48,11 @@ pub fn euler_zyx(q: [f64; 4]) -> (f64, f64, f64) {
     uq.euler_angles()
 }
 
+/// The rotation from the world frame to the heading frame of a body at `yaw_rad` (about z by −yaw).
+pub fn world_to_heading(yaw_rad: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -yaw_rad)
+}
+
 impl Evaluator {
     pub fn new(cfg: RunConfig, scenario: Scenario, nominal_com_height_m: f64, control_dt_s: f64) -> Self {
         Evaluator {
@@ -97,7 +102,7 @@ impl Evaluator {
         self.max_com_drop_m = self.max_com_drop_m.max(drop);
         // Roll rate in the heading frame: world angular velocity rotated by -yaw.
         let w = truth.base_angular_velocity_world_rad_s.unwrap_or_default().to_vector();
-        let heading = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -yaw);
+        let heading = world_to_heading(yaw);
         let w_heading = heading * w;
         self.roll_rate_min_rad_s = self.roll_rate_min_rad_s.min(w_heading.x);
         self.roll_rate_max_rad_s = self.roll_rate_max_rad_s.max(w_heading.x);

@@ -550,7 +550,7 @@ impl TruthCsv {
                 None => write!(out, ",,,,,,,,,")?,
             }
             // The truth's roll rate in the heading frame, as `roll_rate_*` of the evaluation.
-            writeln!(out, ",{}", yaw.cos() * w.x + yaw.sin() * w.y)?;
+            writeln!(out, ",{}", (crate::evaluate::world_to_heading(yaw) * w.to_vector()).x)?;
         }
         out.flush()?;
         Ok(())

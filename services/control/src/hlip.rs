@@ -6,6 +6,7 @@
 
 use std::sync::Arc;
 
+use brace_core::config::SrbStanceConfig;
 use brace_core::msg::{BaseState, Foot, JointCommand, StepPlan};
 use brace_core::{Kinematics, RobotModel};
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
@@ -13,38 +14,11 @@ use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use crate::ik::{Leg, solve_leg};
 use crate::{ControlError, contact_feedforward, gravity_feedforward};
 
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct HlipParams {
-    /// Torso damping through the stance hip (roll, pitch, yaw), N m s/rad: τ_hip += D (ω_torso − ω_cmd)
-    /// (the hip's reaction on the torso opposes its rotation; yaw relative to the commanded turn).
-    pub torso_damping: [f64; 3],
-    /// Stance joint velocity targets that keep the foot still under the moving base
-    /// ([`crate::ik::stance_joint_velocities`]) instead of zero.
-    pub stance_joint_velocity_targets: bool,
-    /// The stance hip's roll torque takes the swing hip's roll torque off the torso.
-    pub cancel_swing_hip_roll: bool,
-}
-
-impl Default for HlipParams {
-    fn default() -> Self {
-        HlipParams {
-            torso_damping: [25.0, 25.0, 5.0],
-            stance_joint_velocity_targets: false,
-            cancel_swing_hip_roll: false,
-        }
-    }
-}
-
-impl HlipParams {
-    /// srb-mpc-hlip's stance leg from `[control.srb_stance]`.
-    pub fn from_srb_stance(cfg: &brace_core::config::SrbStanceConfig) -> Self {
-        HlipParams {
-            torso_damping: cfg.torso_damping_nm_s_per_rad,
-            stance_joint_velocity_targets: cfg.stance_joint_velocity_targets,
-            cancel_swing_hip_roll: cfg.cancel_swing_hip_roll,
-        }
-    }
-}
+/// The stance leg's law: torso damping through the stance hip, and the two srb-mpc-hlip options
+/// (see [`SrbStanceConfig`]). `hlip`, the baseline, runs with the defaults; srb-mpc-hlip with
+/// `[control.srb_stance]`. τ_hip += D (ω_torso − ω_cmd): the hip's reaction on the torso opposes its
+/// rotation (yaw relative to the commanded turn).
+pub type HlipParams = SrbStanceConfig;
 
 /// The most a lifting swing foot's yaw target jumps toward the heading, rad.
 const SWING_YAW_JUMP_RAD: f64 = 0.25;
@@ -250,7 +224,7 @@ impl HlipController {
             let w_heading = heading.inverse() * w.to_vector();
             let stance_joints = &self.legs[stance].joints;
             // Leg joints are hip yaw, hip roll, hip pitch, knee, ankle.
-            let d = params.torso_damping;
+            let d = params.torso_damping_nm_s_per_rad;
             let rates = [(1, w_heading.x, d[0]), (2, w_heading.y, d[1]), (0, w_heading.z - wz_command, d[2])];
             for (slot, rate, gain) in rates {
                 let j = stance_joints[slot];
@@ -355,7 +329,7 @@ mod tests {
         let (model, mut planner, _) = controller();
         let n = model.joints.len();
         let on = HlipParams {
-            torso_damping: [150.0, 25.0, 5.0],
+            torso_damping_nm_s_per_rad: [150.0, 25.0, 5.0],
             stance_joint_velocity_targets: true,
             cancel_swing_hip_roll: true,
         };

@@ -5,7 +5,7 @@
 //! Δq = (JᵀJ + μ² 1)⁻¹ Jᵀ e with e = [p* − p; a × a*] and J the site Jacobian's leg columns.
 
 use brace_core::{Kinematics, RobotModel};
-use nalgebra::{SMatrix, SVector, Vector3};
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 /// Joint indices (into `model.joints`) of one leg, hip yaw first, and its foot site.
 #[derive(Debug, Clone)]
@@ -35,10 +35,14 @@ impl Leg {
 /// The foot task's Jacobian over the leg's joints: the site's velocity (rows 0-2) and the angular
 /// velocity that turns the foot's x axis `a` (rows 3-5). Roll about a is free (a line foot): only
 /// the angular velocity perpendicular to a turns it, so the rotational rows are projected onto
-/// that plane.
-fn foot_task_jacobian(model: &RobotModel, kin: &Kinematics, leg: &Leg, a: &Vector3<f64>) -> SMatrix<f64, 6, 5> {
+/// that plane (`perpendicular`, 1 − a aᵀ).
+fn foot_task_jacobian(
+    model: &RobotModel,
+    kin: &Kinematics,
+    leg: &Leg,
+    perpendicular: &Matrix3<f64>,
+) -> SMatrix<f64, 6, 5> {
     let jac = kin.site_jacobian(model, leg.site);
-    let perpendicular = nalgebra::Matrix3::identity() - a * a.transpose();
     let mut j = SMatrix::<f64, 6, 5>::zeros();
     for (c, &ji) in leg.joints.iter().enumerate() {
         let dof = model.joints[ji].dof_index;
@@ -73,7 +77,7 @@ pub fn solve_leg(
         let e_p = target_world_m - p;
         error = e_p.norm();
         let e_r = a.cross(&axis_des);
-        let j = foot_task_jacobian(model, &kin, leg, &a);
+        let j = foot_task_jacobian(model, &kin, leg, &(Matrix3::identity() - a * a.transpose()));
         let e = SVector::<f64, 6>::new(e_p.x, e_p.y, e_p.z, e_r.x, e_r.y, e_r.z);
         if !damped_step(model, qpos, &leg.joints, &j, &e, DAMPING) {
             break;
@@ -103,8 +107,8 @@ pub fn stance_joint_velocities(
     let p = kin.site_pos_world_m(model, leg.site);
     let a = kin.body_rot_world[site.body].column(0).into_owned();
     let base = Vector3::new(qpos[0], qpos[1], qpos[2]);
-    let j = foot_task_jacobian(model, &kin, leg, &a);
-    let perpendicular = nalgebra::Matrix3::identity() - a * a.transpose();
+    let perpendicular = Matrix3::identity() - a * a.transpose();
+    let j = foot_task_jacobian(model, &kin, leg, &perpendicular);
     // The base's motion carries the foot at v + ω × (p − base) and turns its axis at ω; the leg's
     // joints must cancel both.
     let carried = base_velocity_world_m_s + base_angular_velocity_world_rad_s.cross(&(p - base));

@@ -421,8 +421,9 @@ pub async fn run(
     })?;
     let stand = StandController::new(model.clone(), &config.control.stand)?;
     let (kp, kd) = stand.gains();
-    let srb_params = HlipParams::from_srb_stance(&config.control.srb_stance);
-    let hlip = Box::new(HlipController::new(model.clone(), kp, kd, HlipParams::default())?.with_srb_params(srb_params));
+    let hlip = Box::new(
+        HlipController::new(model.clone(), kp, kd, HlipParams::default())?.with_srb_params(config.control.srb_stance),
+    );
     let arms = [Arm::new(&model, "left_hand", "left_shoulder")?, Arm::new(&model, "right_hand", "right_shoulder")?];
     let bracing = Bracing {
         model: model.clone(),

@@ -143,7 +143,7 @@ pub struct ControlConfig {
 
 /// The stance leg's joint level under srb-mpc-hlip (services/control/src/hlip.rs). `hlip`, the
 /// paper's baseline, keeps the defaults whatever this says.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SrbStanceConfig {
     /// Torso damping through the stance hip (roll, pitch, yaw), N m s/rad.
