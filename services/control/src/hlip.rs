@@ -196,6 +196,22 @@ impl HlipController {
                 out.qd_des_rad_s[j] = qd[c];
             }
         }
+        if params.swing_joint_velocity_targets
+            && let (Some(v), Some(w), Some(foot_v)) = (
+                state.base_velocity_world_m_s,
+                state.angular_velocity_world_rad_s,
+                plan.swing_reference_velocity_world_m_s,
+            )
+        {
+            // The swing IK's base is the estimated one, so its estimated motion carries the foot.
+            let (v, w, foot_v) = (v.to_vector(), w.to_vector(), foot_v.to_vector());
+            if finite(&v) && finite(&w) && finite(&foot_v) {
+                let qd = crate::ik::leg_joint_velocities(model, &q_swing, &self.legs[swing], &v, &w, &foot_v);
+                for (c, &j) in self.legs[swing].joints.iter().enumerate() {
+                    out.qd_des_rad_s[j] = qd[c];
+                }
+            }
+        }
         let legs = [&self.legs[0], &self.legs[1]];
         match stance_wrench {
             Some(w) => {
@@ -332,6 +348,7 @@ mod tests {
             torso_damping_nm_s_per_rad: [150.0, 25.0, 5.0],
             stance_joint_velocity_targets: true,
             cancel_swing_hip_roll: true,
+            swing_joint_velocity_targets: false,
         };
         let build = |srb| {
             HlipController::new(model.clone(), vec![100.0; n], vec![1.0; n], HlipParams::default())
@@ -345,6 +362,7 @@ mod tests {
         for k in 0..=250 {
             planner.step(&nominal_state(&model, k as f64 * 0.002), [0.3, 0.0, 0.0], &mut plan).unwrap();
         }
+        let plan = plan;
         let stance = if plan.stance_foot == Foot::Left as i32 { 0 } else { 1 };
         let (mut default, mut changed) = (build(HlipParams::default()), build(on));
         let command = |c: &mut HlipController, srb: bool| {
@@ -369,6 +387,21 @@ mod tests {
         let expected = a.tau_ff_nm[hip_stance] + (150.0 - 25.0) * 0.02 - tau_swing;
         assert!((b.tau_ff_nm[hip_stance] - expected).abs() < 1e-9, "{} vs {expected}", b.tau_ff_nm[hip_stance]);
         assert!(tau_swing.abs() > 1e-3, "the test exercises the cancellation");
+        // The swing leg's velocity targets follow its reference (mid-swing, so it moves), the
+        // stance leg's stay as they were; hlip still ignores it.
+        let swing_on = HlipParams { swing_joint_velocity_targets: true, ..on };
+        let mut swinging = build(swing_on);
+        let c = command(&mut swinging, true);
+        assert_eq!(command(&mut default, false), command(&mut swinging, false));
+        let v = plan.swing_reference_velocity_world_m_s.unwrap();
+        assert!(v.x.hypot(v.z) > 0.05, "mid-swing: {v:?}");
+        assert!(swing_legs.iter().any(|&j| c.qd_des_rad_s[j].abs() > 0.1), "{:?}", c.qd_des_rad_s);
+        assert!(stance_legs.iter().all(|&j| c.qd_des_rad_s[j] == b.qd_des_rad_s[j]));
+        // Without the plan's velocity (an older stepping service) the targets stay zero.
+        let older = StepPlan { swing_reference_velocity_world_m_s: None, ..plan.clone() };
+        let mut c = JointCommand::default();
+        swinging.step_with_wrench(&state, &older, None, &mut c).unwrap();
+        assert!(swing_legs.iter().all(|&j| c.qd_des_rad_s[j] == 0.0));
     }
 
     #[test]

@@ -101,6 +101,27 @@ pub fn stance_joint_velocities(
     base_velocity_world_m_s: &Vector3<f64>,
     base_angular_velocity_world_rad_s: &Vector3<f64>,
 ) -> SVector<f64, 5> {
+    leg_joint_velocities(
+        model,
+        qpos,
+        leg,
+        base_velocity_world_m_s,
+        base_angular_velocity_world_rad_s,
+        &Vector3::zeros(),
+    )
+}
+
+/// The leg's joint velocities, rad/s, that move its foot site at `foot_velocity_world_m_s` (its x
+/// axis not turning) while the base, at `qpos`, moves at `base_velocity_world_m_s` and turns at
+/// `base_angular_velocity_world_rad_s` (damped least squares: a stretched leg gets what it can).
+pub fn leg_joint_velocities(
+    model: &RobotModel,
+    qpos: &[f64],
+    leg: &Leg,
+    base_velocity_world_m_s: &Vector3<f64>,
+    base_angular_velocity_world_rad_s: &Vector3<f64>,
+    foot_velocity_world_m_s: &Vector3<f64>,
+) -> SVector<f64, 5> {
     const DAMPING: f64 = 1e-3;
     let kin = Kinematics::new(model, qpos);
     let site = &model.sites[leg.site];
@@ -110,10 +131,11 @@ pub fn stance_joint_velocities(
     let perpendicular = Matrix3::identity() - a * a.transpose();
     let j = foot_task_jacobian(model, &kin, leg, &perpendicular);
     // The base's motion carries the foot at v + ω × (p − base) and turns its axis at ω; the leg's
-    // joints must cancel both.
+    // joints make up the difference to the foot's own velocity and cancel the turn.
     let carried = base_velocity_world_m_s + base_angular_velocity_world_rad_s.cross(&(p - base));
+    let relative = foot_velocity_world_m_s - carried;
     let turned = perpendicular * base_angular_velocity_world_rad_s;
-    let e = -SVector::<f64, 6>::new(carried.x, carried.y, carried.z, turned.x, turned.y, turned.z);
+    let e = SVector::<f64, 6>::new(relative.x, relative.y, relative.z, -turned.x, -turned.y, -turned.z);
     let jtj = j.transpose() * j + SMatrix::<f64, 5, 5>::identity() * (DAMPING * DAMPING);
     jtj.cholesky().map(|c| c.solve(&(j.transpose() * e))).unwrap_or_else(SVector::zeros)
 }
@@ -137,21 +159,24 @@ mod tests {
         assert!((a - Vector3::x()).norm() < 1e-4, "foot stays flat and straight: {a:?}");
     }
 
-    #[test]
-    fn stance_joint_velocities_keep_the_foot_still_under_a_moving_turning_base() {
-        let model = RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap();
-        let leg = Leg::new(&model, "right_foot").unwrap();
-        let q0 = model.keyframe("nominal").unwrap().qpos.clone();
-        let (v, w) = (Vector3::new(0.4, -0.15, 0.0), Vector3::new(0.0, 0.0, 0.3));
-        let qd = stance_joint_velocities(&model, &q0, &leg, &v, &w);
+    /// The foot's velocity (world) and its axis' rate when the base at `q0` moves at `v` and turns
+    /// at `w` about z while the leg's joints move at `qd`, by a small finite step.
+    fn foot_motion(
+        model: &RobotModel,
+        leg: &Leg,
+        q0: &[f64],
+        v: &Vector3<f64>,
+        w: &Vector3<f64>,
+        qd: &SVector<f64, 5>,
+    ) -> (Vector3<f64>, f64) {
         let foot = |q: &[f64]| {
-            let kin = Kinematics::new(&model, q);
+            let kin = Kinematics::new(model, q);
             let site = &model.sites[leg.site];
-            (kin.site_pos_world_m(&model, leg.site), kin.body_rot_world[site.body].column(0).into_owned())
+            (kin.site_pos_world_m(model, leg.site), kin.body_rot_world[site.body].column(0).into_owned())
         };
         // One small step of the base (translation, yaw) and of the joints at qd.
         let dt = 1e-5;
-        let mut q1 = q0.clone();
+        let mut q1 = q0.to_vec();
         for i in 0..3 {
             q1[i] += v[i] * dt;
         }
@@ -162,13 +187,39 @@ mod tests {
         for (c, &ji) in leg.joints.iter().enumerate() {
             q1[model.joints[ji].qpos_index] += qd[c] * dt;
         }
-        let ((p0, a0), (p1, a1)) = (foot(&q0), foot(&q1));
-        let foot_speed = (p1 - p0).norm() / dt;
-        let axis_rate = (a1 - a0).norm() / dt;
-        assert!(foot_speed < 1e-3, "the foot moves at {foot_speed} m/s (the base at {})", v.norm());
+        let ((p0, a0), (p1, a1)) = (foot(q0), foot(&q1));
+        ((p1 - p0) / dt, (a1 - a0).norm() / dt)
+    }
+
+    #[test]
+    fn stance_joint_velocities_keep_the_foot_still_under_a_moving_turning_base() {
+        let model = RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap();
+        let leg = Leg::new(&model, "right_foot").unwrap();
+        let q0 = model.keyframe("nominal").unwrap().qpos.clone();
+        let (v, w) = (Vector3::new(0.4, -0.15, 0.0), Vector3::new(0.0, 0.0, 0.3));
+        let qd = stance_joint_velocities(&model, &q0, &leg, &v, &w);
+        let (foot_v, axis_rate) = foot_motion(&model, &leg, &q0, &v, &w, &qd);
+        assert!(foot_v.norm() < 1e-3, "the foot moves at {foot_v:?} m/s (the base at {})", v.norm());
         assert!(axis_rate < 1e-3, "the foot's axis turns at {axis_rate} rad/s");
         // Without the joints' motion the base would carry the foot along.
         assert!(qd.norm() > 0.3, "{qd:?}");
+    }
+
+    #[test]
+    fn leg_joint_velocities_move_a_lifted_foot_at_its_velocity_under_a_moving_base() {
+        let model = RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap();
+        let leg = Leg::new(&model, "left_foot").unwrap();
+        let mut q0 = model.keyframe("nominal").unwrap().qpos.clone();
+        // A swing leg: foot lifted and ahead, so no joint is near its singular straight pose.
+        let kin = Kinematics::new(&model, &q0);
+        let target = kin.site_pos_world_m(&model, leg.site) + Vector3::new(0.08, 0.0, 0.05);
+        solve_leg(&model, &mut q0, &leg, &target, &Vector3::x(), 20);
+        let (v, w) = (Vector3::new(0.5, 0.1, 0.02), Vector3::new(0.0, 0.0, -0.2));
+        let foot_v_wanted = Vector3::new(1.2, -0.1, -0.3);
+        let qd = leg_joint_velocities(&model, &q0, &leg, &v, &w, &foot_v_wanted);
+        let (foot_v, axis_rate) = foot_motion(&model, &leg, &q0, &v, &w, &qd);
+        assert!((foot_v - foot_v_wanted).norm() < 2e-3, "the foot moves at {foot_v:?}, not {foot_v_wanted:?}");
+        assert!(axis_rate < 2e-3, "the foot's axis turns at {axis_rate} rad/s");
     }
 }
 

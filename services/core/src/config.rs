@@ -154,6 +154,10 @@ pub struct SrbStanceConfig {
     pub stance_joint_velocity_targets: bool,
     /// The stance hip's roll torque also cancels the swing hip's (its reaction on the torso).
     pub cancel_swing_hip_roll: bool,
+    /// The swing leg's joint velocity targets are those that move the foot at the plan's swing
+    /// reference velocity while the base moves at its estimate (false: zero, so the joint damping
+    /// drags the foot behind its reference and it lands late, still reaching for the ground).
+    pub swing_joint_velocity_targets: bool,
 }
 
 impl Default for SrbStanceConfig {
@@ -162,6 +166,7 @@ impl Default for SrbStanceConfig {
             torso_damping_nm_s_per_rad: [25.0, 25.0, 5.0],
             stance_joint_velocity_targets: false,
             cancel_swing_hip_roll: false,
+            swing_joint_velocity_targets: false,
         }
     }
 }
@@ -329,6 +334,11 @@ pub struct MpcConfig {
     /// step's midpoint (false, shipped). At its midpoint the last 20 ms of each step hand the load to
     /// the swing foot still in the air, and the torso rolls away unsupported (the roll-rate spikes).
     pub first_step_current_stance: bool,
+    /// A later horizon step (k ≥ 1) in which the schedule switches stance gets both feet, each
+    /// acting for its share of the step (its wrench scaled by that fraction), instead of the contacts
+    /// at its midpoint: as the touchdown nears, the plan then changes smoothly rather than jumping
+    /// each time the switch crosses a step's midpoint (every 40 ms, a roll-rate step each time).
+    pub split_switching_steps: bool,
 }
 
 impl Default for MpcConfig {
@@ -353,6 +363,7 @@ impl Default for MpcConfig {
             time_limit_s: 0.004,
             every_ticks: 2,
             first_step_current_stance: false,
+            split_switching_steps: false,
         }
     }
 }
@@ -611,6 +622,19 @@ mod tests {
         let stepping_off = SteppingConfig { speed_feedback_gain: 0.0, ..c.stepping.clone() };
         assert_eq!((mpc_off, stepping_off), (d.mpc, d.stepping));
         assert_eq!(c.control.recovery, d.control.recovery);
+    }
+
+    #[test]
+    fn the_steady_gait_config_is_speed_tracking_and_steady_torso_plus_the_swing_and_split_keys() {
+        let root = crate::repo_root();
+        let load = |name: &str| BraceConfig::load(Some(&root.join("config").join(name)), &root).unwrap().0;
+        let (gait, speed, torso) = (load("steady-gait.toml"), load("speed-tracking.toml"), load("steady-torso.toml"));
+        assert!(gait.mpc.split_switching_steps && gait.control.srb_stance.swing_joint_velocity_targets);
+        assert_eq!(MpcConfig { split_switching_steps: false, ..gait.mpc.clone() }, speed.mpc);
+        assert_eq!(gait.stepping, speed.stepping);
+        let stance = SrbStanceConfig { swing_joint_velocity_targets: false, ..gait.control.srb_stance };
+        assert_eq!(stance, torso.control.srb_stance);
+        assert_eq!(gait.control.recovery, BraceConfig::default().control.recovery);
     }
 
     #[test]

@@ -120,6 +120,13 @@ impl ProblemBuilder {
         let two_steps = v_world * (2.0 * plan.step_period_s.max(0.0));
         let hand_contacts: Vec<Option<Contact>> =
             hands.iter().map(|h| h.map(|h| Contact::hand_on_wall(h.point_world_m, h.normal_world))).collect();
+        // Window i's stance foot: the current one (0), the foothold (1), then each two steps later
+        // at the command.
+        let window_point = |i: usize| match i {
+            0 => stance_now,
+            _ if i % 2 == 1 => foothold + two_steps * ((i / 2) as f64),
+            _ => stance_now + two_steps * ((i / 2) as f64),
+        };
         let steps = (0..n)
             .map(|k| {
                 let t_mid = t_now + (k as f64 + 0.5) * dt;
@@ -129,17 +136,32 @@ impl ProblemBuilder {
                     plan.schedule.iter().position(|w| t_mid < w.t_end_s)
                 };
                 let mut step = StepContacts { feet: [None, None], hands: hand_contacts.clone() };
-                match window {
-                    Some(i) if !plan.schedule.is_empty() => {
+                let yaw = heading + wz * (t_mid - t_now);
+                let (t_start, t_end) = (t_now + k as f64 * dt, t_now + (k + 1) as f64 * dt);
+                let first = plan.schedule.iter().position(|w| t_start < w.t_end_s);
+                match (window, first) {
+                    // A switch inside a later step: each window's feet for their share of it.
+                    (Some(_), Some(i))
+                        if k > 0
+                            && self.config.split_switching_steps
+                            && i + 1 < plan.schedule.len()
+                            && plan.schedule[i].t_end_s < t_end =>
+                    {
+                        let share = ((plan.schedule[i].t_end_s - t_start) / dt).clamp(0.0, 1.0);
+                        for (w, duty) in [(i, share), (i + 1, 1.0 - share)] {
+                            let window = &plan.schedule[w];
+                            let mut foot = Contact::line_foot(window_point(w), yaw);
+                            foot.wrench_map *= duty;
+                            for (slot, on) in [window.left_foot, window.right_foot].into_iter().enumerate() {
+                                if on && step.feet[slot].is_none() {
+                                    step.feet[slot] = Some(foot.clone());
+                                }
+                            }
+                        }
+                    }
+                    (Some(i), _) if !plan.schedule.is_empty() => {
                         let w = &plan.schedule[i];
-                        // Window i's stance foot: the current one (0), the foothold (1), then each
-                        // two steps later at the command.
-                        let point = match i {
-                            0 => stance_now,
-                            _ if i % 2 == 1 => foothold + two_steps * ((i / 2) as f64),
-                            _ => stance_now + two_steps * ((i / 2) as f64),
-                        };
-                        let foot = Contact::line_foot(point, heading + wz * (t_mid - t_now));
+                        let foot = Contact::line_foot(window_point(i), yaw);
                         if w.left_foot {
                             step.feet[0] = Some(foot.clone());
                         }
@@ -245,6 +267,32 @@ mod tests {
         let mut midpoint = ProblemBuilder::new(model.clone(), MpcConfig::default()).unwrap();
         s.header = Some(Header { tick: 145, sim_time_s: 0.29 });
         assert_eq!(stance(&midpoint.build(&s, &plan(), &[]).unwrap(), 0), [true, false]);
+    }
+
+    #[test]
+    fn a_later_step_with_a_switch_inside_gets_both_feet_for_their_shares_of_it() {
+        let model = model();
+        let config = MpcConfig { split_switching_steps: true, ..MpcConfig::default() };
+        let mut b = ProblemBuilder::new(model.clone(), config).unwrap();
+        // Now 0.2 s, switch at 0.3 s: step 2 covers 0.28..0.32 s, half right stance, half left.
+        let p = b.build(&state(&model), &plan(), &[]).unwrap();
+        let duty = |k: usize, slot: usize| p.steps[k].feet[slot].as_ref().map(|c| c.wrench_map[(2, 2)]);
+        assert_eq!((duty(1, 0), duty(1, 1)), (None, Some(1.0)));
+        let (left, right) = (duty(2, 0).unwrap(), duty(2, 1).unwrap());
+        assert!((left - 0.5).abs() < 1e-9 && (right - 0.5).abs() < 1e-9, "{left} {right}");
+        assert_eq!(p.steps[2].feet[0].as_ref().unwrap().point_world_m, Vector3::new(0.2, 0.1, 0.0));
+        assert_eq!(p.steps[2].feet[1].as_ref().unwrap().point_world_m, Vector3::new(0.03, -0.1, 0.0));
+        assert_eq!((duty(3, 0), duty(3, 1)), (Some(1.0), None));
+        // 10 ms later the share moves with the clock (no jump at the step's midpoint).
+        let mut s = state(&model);
+        s.header = Some(Header { tick: 105, sim_time_s: 0.21 });
+        let p = b.build(&s, &plan(), &[]).unwrap();
+        let right = p.steps[2].feet[1].as_ref().unwrap().wrench_map[(2, 2)];
+        assert!((right - 0.25).abs() < 1e-9, "{right}");
+        // The first step is never split: its input is the one applied now.
+        s.header = Some(Header { tick: 140, sim_time_s: 0.28 });
+        let p = b.build(&s, &plan(), &[]).unwrap();
+        assert!(p.steps[0].feet.iter().filter(|f| f.is_some()).count() == 1);
     }
 
     #[test]

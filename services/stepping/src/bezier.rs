@@ -35,6 +35,11 @@ pub fn swing_height_m(z_apex_m: f64, tau: f64) -> f64 {
     bezier(&[0.0, 0.0, 0.0, 16.0 / 5.0 * z_apex_m, 0.0, 0.0, 0.0], tau)
 }
 
+/// d/dτ of `swing_height_m`.
+pub fn swing_height_rate_m(z_apex_m: f64, tau: f64) -> f64 {
+    bezier_derivative(&[0.0, 0.0, 0.0, 16.0 / 5.0 * z_apex_m, 0.0, 0.0, 0.0], tau)
+}
+
 /// Horizontal swing position at phase τ, from `start` (current swing foot) to `target` (foothold).
 pub fn swing_horizontal(start: f64, target: f64, tau: f64) -> f64 {
     let b = bezier(&HORIZONTAL_BLEND, tau);

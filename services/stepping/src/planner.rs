@@ -286,6 +286,13 @@ impl StepPlanner {
         // A late foot (past its step's end, no contact yet) is driven down onto the ground.
         let overdue_s = (t - self.step_start_s - t_ssp).max(0.0);
         swing_reference.z = bezier::swing_height_m(p.swing_apex_m, tau) - p.late_touchdown_descent_m_s * overdue_s;
+        // Its rate with the blend's start (the swing foot itself) held: what the foot should move at.
+        // The phase stops at 1 for a late foot, which then only sinks.
+        let tau_rate = if tau < 1.0 { 1.0 / t_ssp } else { 0.0 };
+        let b_rate = bezier::bezier_derivative(&bezier::HORIZONTAL_BLEND, tau) * tau_rate;
+        let mut swing_velocity = (foothold - feet[swing]) * b_rate;
+        swing_velocity.z = bezier::swing_height_rate_m(p.swing_apex_m, tau) * tau_rate
+            - if overdue_s > 0.0 { p.late_touchdown_descent_m_s } else { 0.0 };
 
         let v3 = |p: &Vector3<f64>| Vec3 { x: p.x, y: p.y, z: p.z };
         // A late foot is expected at once.
@@ -299,6 +306,7 @@ impl StepPlanner {
         plan.touchdown_time_s = touchdown;
         plan.foothold_world_m = Some(v3(&foothold));
         plan.swing_reference_world_m = Some(v3(&swing_reference));
+        plan.swing_reference_velocity_world_m_s = Some(v3(&swing_velocity));
         plan.stance_foot_world_m = Some(v3(&feet[self.stance]));
         plan.command = Some(VelocityCommand { vx_m_s: command[0], vy_m_s: command[1], wz_rad_s: command[2] });
         plan.heading_rad = self.heading_rad;
@@ -511,6 +519,52 @@ mod tests {
             }
         }
         (switches, probe.0, probe.1)
+    }
+
+    #[test]
+    fn the_swing_references_velocity_is_its_rate_toward_the_foothold_and_a_late_foots_descent() {
+        let (model, mut p) = planner();
+        let mut plan = StepPlan::default();
+        let dt = 0.002;
+        let mut last: Option<(f64, f64)> = None;
+        let mut checked = 0;
+        // The first step, in place: the swing foot (the state's own) does not move, so the
+        // reference's height changes only with the phase.
+        for k in 0..160 {
+            let t = k as f64 * dt;
+            let mut s = nominal_state(&model, t);
+            (s.left_foot_contact, s.right_foot_contact) = (false, true);
+            p.step(&s, [0.0; 3], &mut plan).unwrap();
+            let (z, v) = (plan.swing_reference_world_m.unwrap(), plan.swing_reference_velocity_world_m_s.unwrap());
+            if let Some((z_before, vz_before)) = last {
+                let finite_difference = (z.z - z_before) / dt;
+                assert!(
+                    (finite_difference - 0.5 * (v.z + vz_before)).abs() < 1e-3,
+                    "t {t}: dz/dt {finite_difference}, velocity {} .. {}",
+                    vz_before,
+                    v.z
+                );
+                checked += 1;
+            }
+            last = Some((z.z, v.z));
+            // Horizontally toward the foothold, from the foot as it is now.
+            let (f, foot) = (plan.foothold_world_m.unwrap(), s.left_foot_world_m.unwrap());
+            let (to_foothold, vh) = (Vector3::new(f.x - foot.x, f.y - foot.y, 0.0), Vector3::new(v.x, v.y, 0.0));
+            let b_rate = bezier::bezier_derivative(&bezier::HORIZONTAL_BLEND, plan.phase) / plan.step_period_s;
+            assert!((vh - to_foothold * b_rate).norm() < 1e-9, "t {t}: {vh:?}");
+        }
+        assert!(checked > 150 && plan.phase > 0.9, "the whole swing was checked (phase {})", plan.phase);
+        // A late foot only sinks, at the configured rate.
+        let (model, mut p) = planner();
+        let mut plan = StepPlan::default();
+        for k in 0..=175 {
+            let mut s = nominal_state(&model, k as f64 * dt);
+            (s.left_foot_contact, s.right_foot_contact) = (false, true);
+            p.step(&s, [0.0; 3], &mut plan).unwrap();
+        }
+        let v = plan.swing_reference_velocity_world_m_s.unwrap();
+        assert_eq!(plan.phase, 1.0);
+        assert_eq!((v.x, v.y, v.z), (0.0, 0.0, -0.5));
     }
 
     #[test]
