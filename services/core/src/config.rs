@@ -625,10 +625,14 @@ mod tests {
     }
 
     #[test]
-    fn the_steady_gait_config_is_speed_tracking_and_steady_torso_plus_the_swing_and_split_keys() {
+    fn the_combined_configs_are_speed_tracking_and_steady_torso_and_the_swing_and_split_keys() {
         let root = crate::repo_root();
         let load = |name: &str| BraceConfig::load(Some(&root.join("config").join(name)), &root).unwrap().0;
         let (gait, speed, torso) = (load("steady-gait.toml"), load("speed-tracking.toml"), load("steady-torso.toml"));
+        let both = load("speed-and-steady-torso.toml");
+        assert_eq!((&both.mpc, &both.stepping), (&speed.mpc, &speed.stepping));
+        assert_eq!(both.control.srb_stance, torso.control.srb_stance);
+        assert_eq!(both.control.recovery, BraceConfig::default().control.recovery);
         assert!(gait.mpc.split_switching_steps && gait.control.srb_stance.swing_joint_velocity_targets);
         assert_eq!(MpcConfig { split_switching_steps: false, ..gait.mpc.clone() }, speed.mpc);
         assert_eq!(gait.stepping, speed.stepping);
