@@ -144,9 +144,13 @@ pub fn leg_joint_velocities(
 mod tests {
     use super::*;
 
+    fn shipped_model() -> RobotModel {
+        RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap()
+    }
+
     #[test]
     fn reaches_a_reachable_target_from_the_nominal_pose() {
-        let model = RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap();
+        let model = shipped_model();
         let leg = Leg::new(&model, "left_foot").unwrap();
         let mut q = model.keyframe("nominal").unwrap().qpos.clone();
         let kin = Kinematics::new(&model, &q);
@@ -193,7 +197,7 @@ mod tests {
 
     #[test]
     fn stance_joint_velocities_keep_the_foot_still_under_a_moving_turning_base() {
-        let model = RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap();
+        let model = shipped_model();
         let leg = Leg::new(&model, "right_foot").unwrap();
         let q0 = model.keyframe("nominal").unwrap().qpos.clone();
         let (v, w) = (Vector3::new(0.4, -0.15, 0.0), Vector3::new(0.0, 0.0, 0.3));
@@ -207,7 +211,7 @@ mod tests {
 
     #[test]
     fn leg_joint_velocities_move_a_lifted_foot_at_its_velocity_under_a_moving_base() {
-        let model = RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap();
+        let model = shipped_model();
         let leg = Leg::new(&model, "left_foot").unwrap();
         let mut q0 = model.keyframe("nominal").unwrap().qpos.clone();
         // A swing leg: foot lifted and ahead, so no joint is near its singular straight pose.

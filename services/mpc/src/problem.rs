@@ -127,6 +127,30 @@ impl ProblemBuilder {
             _ if i % 2 == 1 => foothold + two_steps * ((i / 2) as f64),
             _ => stance_now + two_steps * ((i / 2) as f64),
         };
+        // With `split_switching_steps`, a later step (k ≥ 1) in which the schedule switches stance:
+        // the window it starts in and that window's share of the step.
+        let switch_inside = |k: usize| -> Option<(usize, f64)> {
+            if k == 0 || !self.config.split_switching_steps {
+                return None;
+            }
+            let (t_start, t_end) = (t_now + k as f64 * dt, t_now + (k + 1) as f64 * dt);
+            let i = plan.schedule.iter().position(|w| t_start < w.t_end_s)?;
+            let end = plan.schedule[i].t_end_s;
+            (i + 1 < plan.schedule.len() && end < t_end).then(|| (i, ((end - t_start) / dt).clamp(0.0, 1.0)))
+        };
+        // Window i's feet into `step`, their wrenches scaled by `duty`, the window's share of the step.
+        let place = |step: &mut StepContacts, i: usize, yaw: f64, duty: f64| {
+            let w = &plan.schedule[i];
+            let mut foot = Contact::line_foot(window_point(i), yaw);
+            if duty != 1.0 {
+                foot.wrench_map *= duty;
+            }
+            for (slot, on) in [w.left_foot, w.right_foot].into_iter().enumerate() {
+                if on && step.feet[slot].is_none() {
+                    step.feet[slot] = Some(foot.clone());
+                }
+            }
+        };
         let steps = (0..n)
             .map(|k| {
                 let t_mid = t_now + (k as f64 + 0.5) * dt;
@@ -137,39 +161,13 @@ impl ProblemBuilder {
                 };
                 let mut step = StepContacts { feet: [None, None], hands: hand_contacts.clone() };
                 let yaw = heading + wz * (t_mid - t_now);
-                let (t_start, t_end) = (t_now + k as f64 * dt, t_now + (k + 1) as f64 * dt);
-                let first = plan.schedule.iter().position(|w| t_start < w.t_end_s);
-                match (window, first) {
-                    // A switch inside a later step: each window's feet for their share of it.
-                    (Some(_), Some(i))
-                        if k > 0
-                            && self.config.split_switching_steps
-                            && i + 1 < plan.schedule.len()
-                            && plan.schedule[i].t_end_s < t_end =>
-                    {
-                        let share = ((plan.schedule[i].t_end_s - t_start) / dt).clamp(0.0, 1.0);
-                        for (w, duty) in [(i, share), (i + 1, 1.0 - share)] {
-                            let window = &plan.schedule[w];
-                            let mut foot = Contact::line_foot(window_point(w), yaw);
-                            foot.wrench_map *= duty;
-                            for (slot, on) in [window.left_foot, window.right_foot].into_iter().enumerate() {
-                                if on && step.feet[slot].is_none() {
-                                    step.feet[slot] = Some(foot.clone());
-                                }
-                            }
-                        }
+                match (window, switch_inside(k)) {
+                    (Some(_), Some((i, share))) => {
+                        place(&mut step, i, yaw, share);
+                        place(&mut step, i + 1, yaw, 1.0 - share);
                     }
-                    (Some(i), _) if !plan.schedule.is_empty() => {
-                        let w = &plan.schedule[i];
-                        let foot = Contact::line_foot(window_point(i), yaw);
-                        if w.left_foot {
-                            step.feet[0] = Some(foot.clone());
-                        }
-                        if w.right_foot {
-                            step.feet[1] = Some(foot);
-                        }
-                    }
-                    _ => {
+                    (Some(i), None) => place(&mut step, i, yaw, 1.0),
+                    (None, _) => {
                         // No plan (standing) or past its end: both feet where they are.
                         step.feet =
                             [Some(Contact::line_foot(feet[0], heading)), Some(Contact::line_foot(feet[1], heading))];

@@ -30,14 +30,19 @@ pub fn bezier_derivative(control: &[f64], tau: f64) -> f64 {
 /// The horizontal blend b(τ): 0 → 1 with zero slope at both ends (control points [0, 0, 0, 1, 1, 1]).
 pub const HORIZONTAL_BLEND: [f64; 6] = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0];
 
+/// The vertical profile's control points for apex `z_apex_m`.
+fn swing_height_control(z_apex_m: f64) -> [f64; 7] {
+    [0.0, 0.0, 0.0, 16.0 / 5.0 * z_apex_m, 0.0, 0.0, 0.0]
+}
+
 /// Swing height above the ground at phase τ for apex `z_apex_m`, starting and ending at 0.
 pub fn swing_height_m(z_apex_m: f64, tau: f64) -> f64 {
-    bezier(&[0.0, 0.0, 0.0, 16.0 / 5.0 * z_apex_m, 0.0, 0.0, 0.0], tau)
+    bezier(&swing_height_control(z_apex_m), tau)
 }
 
 /// d/dτ of `swing_height_m`.
 pub fn swing_height_rate_m(z_apex_m: f64, tau: f64) -> f64 {
-    bezier_derivative(&[0.0, 0.0, 0.0, 16.0 / 5.0 * z_apex_m, 0.0, 0.0, 0.0], tau)
+    bezier_derivative(&swing_height_control(z_apex_m), tau)
 }
 
 /// Horizontal swing position at phase τ, from `start` (current swing foot) to `target` (foothold).
