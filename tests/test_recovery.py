@@ -70,6 +70,23 @@ def test_walking_between_walls_without_a_push_raises_no_hand(tmp_path):
     assert r["mpc_max_tilt_rate_deviation_rad_s"] < thresholds["angular_deviation_rad_s"], r
 
 
+def test_with_the_paper_thresholds_the_orbit_reference_keeps_walking_free_of_false_reaches(tmp_path):
+    """config/paper-detection.toml detects at the paper's 0.4 m/s and 0.2 rad/s: against the gait's
+    HLIP orbit, over two horizon steps. The same thresholds against the constant command read the
+    sway between the feet as a push."""
+    paper = REPO / "config" / "paper-detection.toml"
+    thresholds = tomllib.loads(paper.read_text())["control"]["recovery"]
+    assert (thresholds["velocity_deviation_m_s"], thresholds["angular_deviation_rad_s"]) == (0.4, 0.2)
+    r, _ = run(tmp_path, paper, "paper-detection-walk", CORRIDOR, "")
+    assert not r["fell"] and r["recovery_reaches"] == 0, r
+    assert r["mpc_max_horizontal_velocity_deviation_m_s"] < 0.4 and r["mpc_max_tilt_rate_deviation_rad_s"] < 0.2, r
+    command_reference = tmp_path / "command-reference.toml"
+    text = paper.read_text().replace("orbit_deviation_reference = true", "orbit_deviation_reference = false")
+    command_reference.write_text(text.replace("deviation_min_steps = 2", "deviation_min_steps = 1"))
+    r, _ = run(tmp_path, command_reference, "command-reference-walk", CORRIDOR, "")
+    assert r["mpc_max_horizontal_velocity_deviation_m_s"] > 0.4 and r["recovery_reaches"] >= 1, r
+
+
 def test_a_100_n_push_toward_a_wall_is_braced_on_that_side_and_the_robot_walks_on(tmp_path):
     config, _ = recovery_config(tmp_path)
     r, rows = run(tmp_path, config, "corridor-push", CORRIDOR, PUSH_FROM_LEFT, duration_s=8.0)

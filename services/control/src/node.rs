@@ -184,6 +184,7 @@ impl Bracing {
             t_s: h.sim_time_s,
             velocity_deviation_m_s: mpc.map(|m| m.max_horizontal_velocity_deviation_m_s).unwrap_or(0.0),
             angular_deviation_rad_s: mpc.map(|m| m.max_tilt_rate_deviation_rad_s).unwrap_or(0.0),
+            gait_starting: plan.starting_step,
             com_velocity_heading_m_s: Vector2::new(ch * v.x + sh * v.y, -sh * v.x + ch * v.y),
             heading_rad: plan.heading_rad,
             walls: walls.map(|w| &w.walls).unwrap_or(&empty),

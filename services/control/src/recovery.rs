@@ -12,7 +12,9 @@
 //!
 //! A push is detected when the predicted CoM velocity deviates from the reference by more than
 //! `velocity_deviation_m_s` or the angular velocity by more than `angular_deviation_rad_s` (the
-//! MPC publishes both). The fall side is the side the CoM moves toward (heading frame y velocity).
+//! MPC publishes both), except during the gait's first step from standing (the plan's
+//! `starting_step`: a transient off the walking orbit, not a push). The fall side is the side the
+//! CoM moves toward (heading frame y velocity).
 
 use brace_core::msg::{WallEstimate, WallSide};
 use nalgebra::{Vector2, Vector3};
@@ -109,6 +111,8 @@ pub struct Inputs<'a> {
     pub t_s: f64,
     pub velocity_deviation_m_s: f64,
     pub angular_deviation_rad_s: f64,
+    /// The gait's first step from standing (the plan's `starting_step`): no push detection.
+    pub gait_starting: bool,
     /// CoM velocity in the heading frame (x ahead, y left), m/s.
     pub com_velocity_heading_m_s: Vector2<f64>,
     pub heading_rad: f64,
@@ -225,8 +229,9 @@ impl Recovery {
         let t = inp.t_s;
         self.mode = match self.mode {
             Mode::Walking => {
-                let pushed = inp.velocity_deviation_m_s > p.velocity_deviation_m_s
-                    || inp.angular_deviation_rad_s > p.angular_deviation_rad_s;
+                let pushed = !inp.gait_starting
+                    && (inp.velocity_deviation_m_s > p.velocity_deviation_m_s
+                        || inp.angular_deviation_rad_s > p.angular_deviation_rad_s);
                 // The fall side: where the CoM is heading sideways.
                 let side = if inp.com_velocity_heading_m_s.y >= 0.0 { 0 } else { 1 };
                 match pushed.then(|| self.plan_brace(side, inp)).flatten() {
@@ -328,6 +333,7 @@ mod tests {
             t_s: t,
             velocity_deviation_m_s: dev,
             angular_deviation_rad_s: 0.0,
+            gait_starting: false,
             com_velocity_heading_m_s: Vector2::new(0.3, vy),
             heading_rad: 0.0,
             walls,
@@ -369,6 +375,8 @@ mod tests {
         let near = [left_wall(0.5)];
         assert_eq!(r.step(&inputs(0.0, 0.9, -0.5, &near, 0.0)).mode, Mode::Walking, "falling away from it");
         assert_eq!(r.step(&inputs(0.0, 0.6, 0.5, &near, 0.0)).mode, Mode::Walking, "below the threshold");
+        let starting = Inputs { gait_starting: true, ..inputs(0.0, 0.9, 0.5, &near, 0.0) };
+        assert_eq!(r.step(&starting).mode, Mode::Walking, "the gait's first step");
         assert_eq!(r.reaches, 0, "no hand raised");
     }
 

@@ -339,6 +339,16 @@ pub struct MpcConfig {
     /// at its midpoint: as the touchdown nears, the plan then changes smoothly rather than jumping
     /// each time the switch crosses a step's midpoint (every 40 ms, a roll-rate step each time).
     pub split_switching_steps: bool,
+    /// Push detection's reference for the predicted CoM velocity: the gait's HLIP orbit at each
+    /// horizon step (true: its lateral sway between the feet and its sagittal pendulum, at the
+    /// plan's command, step times and nominal width) or the constant command (false, shipped). The
+    /// QP's own reference is the command either way. Walking without a push, the sway alone made the
+    /// predicted velocity deviate 0.43-0.50 m/s from the command, more than the paper's 0.4.
+    pub orbit_deviation_reference: bool,
+    /// A deviation counts for push detection only where it lasts this many consecutive horizon steps
+    /// (1: every step, shipped). The prediction's tilt rate spikes for one step at a stance switch
+    /// (0.2-0.33 rad/s walking without a push, against the paper's 0.2 threshold); a push's lasts.
+    pub deviation_min_steps: usize,
 }
 
 impl Default for MpcConfig {
@@ -364,6 +374,8 @@ impl Default for MpcConfig {
             every_ticks: 2,
             first_step_current_stance: false,
             split_switching_steps: false,
+            orbit_deviation_reference: false,
+            deviation_min_steps: 1,
         }
     }
 }
@@ -397,6 +409,12 @@ impl MpcConfig {
             return Err(format!(
                 "mpc.input_blocks = {:?}: every block >= 1 step, summing to mpc.horizon = {}",
                 self.input_blocks, self.horizon
+            ));
+        }
+        if self.deviation_min_steps == 0 || self.deviation_min_steps > self.horizon {
+            return Err(format!(
+                "mpc.deviation_min_steps = {} must be 1..mpc.horizon ({})",
+                self.deviation_min_steps, self.horizon
             ));
         }
         if self.q.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
@@ -639,6 +657,22 @@ mod tests {
         let stance = SrbStanceConfig { swing_joint_velocity_targets: false, ..gait.control.srb_stance };
         assert_eq!(stance, torso.control.srb_stance);
         assert_eq!(gait.control.recovery, BraceConfig::default().control.recovery);
+        // paper-detection: speed-and-steady-torso with the orbit detection and the paper's thresholds.
+        let paper = load("paper-detection.toml");
+        assert!(paper.mpc.orbit_deviation_reference && paper.mpc.deviation_min_steps == 2);
+        assert_eq!(
+            MpcConfig { orbit_deviation_reference: false, deviation_min_steps: 1, ..paper.mpc.clone() },
+            both.mpc
+        );
+        assert_eq!((&paper.stepping, &paper.control.srb_stance), (&both.stepping, &both.control.srb_stance));
+        let (v, w) = (paper.control.recovery.velocity_deviation_m_s, paper.control.recovery.angular_deviation_rad_s);
+        assert_eq!((v, w), (0.4, 0.2));
+        let shipped = RecoveryConfig {
+            velocity_deviation_m_s: both.control.recovery.velocity_deviation_m_s,
+            angular_deviation_rad_s: both.control.recovery.angular_deviation_rad_s,
+            ..paper.control.recovery.clone()
+        };
+        assert_eq!(shipped, both.control.recovery);
     }
 
     #[test]
@@ -682,6 +716,9 @@ mod tests {
     fn input_blocks_must_cover_the_horizon() {
         let ok = |blocks: Vec<usize>| MpcConfig { input_blocks: blocks, ..MpcConfig::default() }.validate();
         assert!(ok(vec![]).is_ok() && ok(vec![1; 10]).is_ok() && ok(vec![4, 6]).is_ok());
+        let lasting = |n: usize| MpcConfig { deviation_min_steps: n, ..MpcConfig::default() }.validate();
+        assert!(lasting(1).is_ok() && lasting(10).is_ok());
+        assert!(lasting(0).unwrap_err().contains("deviation_min_steps") && lasting(11).is_err());
         for bad in [vec![1, 2, 3], vec![5, 6], vec![0, 10]] {
             let err = ok(bad.clone()).unwrap_err();
             assert!(err.contains("input_blocks"), "{bad:?}: {err}");

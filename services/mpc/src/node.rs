@@ -18,7 +18,7 @@ use prost::Message;
 use tokio::sync::watch;
 use zenoh::{Session, Wait};
 
-use crate::{Formulation, Mpc, ProblemBuilder};
+use crate::{Formulation, Mpc, ProblemBuilder, detection};
 
 /// The service's pure core: one answer per MPC tick.
 pub struct MpcService {
@@ -76,22 +76,31 @@ impl MpcService {
                 if hands[1].is_some() {
                     out.right_hand_force_world_n = sol.hand_force_world_n.get(1).map(v3);
                 }
-                let (mut dv, mut dw, mut dv_xy, mut dw_xy) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
-                for (x, r) in sol.predicted.iter().zip(&problem.reference) {
-                    let v = Vector3::new(x[9], x[10], x[11]);
-                    let w = Vector3::new(x[6], x[7], x[8]);
-                    let (ev, ew) = (v - Vector3::new(r[9], r[10], r[11]), w - Vector3::new(r[6], r[7], r[8]));
-                    dv = dv.max(ev.norm());
-                    dw = dw.max(ew.norm());
-                    dv_xy = dv_xy.max(ev.xy().norm());
-                    dw_xy = dw_xy.max(ew.xy().norm());
-                    out.predicted_com_velocity_world_m_s.push(v3(&v));
-                    out.predicted_angular_velocity_world_rad_s.push(v3(&w));
+                for x in &sol.predicted {
+                    out.predicted_com_velocity_world_m_s.push(v3(&Vector3::new(x[9], x[10], x[11])));
+                    out.predicted_angular_velocity_world_rad_s.push(v3(&Vector3::new(x[6], x[7], x[8])));
                 }
-                out.max_velocity_deviation_m_s = dv;
-                out.max_angular_velocity_deviation_rad_s = dw;
-                out.max_horizontal_velocity_deviation_m_s = dv_xy;
-                out.max_tilt_rate_deviation_rad_s = dw_xy;
+                let config = &self.mpc.config;
+                let orbit = config.orbit_deviation_reference.then(|| {
+                    detection::orbit_velocity_reference(
+                        plan,
+                        state.header.map(|h| h.sim_time_s).unwrap_or(0.0),
+                        config.dt_s,
+                        sol.predicted.len(),
+                        self.builder.com_height_m(),
+                        -problem.gravity_m_s2.z,
+                    )
+                });
+                let d = detection::deviations(
+                    &sol.predicted,
+                    &problem.reference,
+                    orbit.as_deref(),
+                    config.deviation_min_steps,
+                );
+                out.max_velocity_deviation_m_s = d.velocity_m_s;
+                out.max_angular_velocity_deviation_rad_s = d.angular_velocity_rad_s;
+                out.max_horizontal_velocity_deviation_m_s = d.horizontal_velocity_m_s;
+                out.max_tilt_rate_deviation_rad_s = d.tilt_rate_rad_s;
                 out.solve_us = sol.solve_us;
                 out.iterations = sol.iterations;
             }

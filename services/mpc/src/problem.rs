@@ -47,6 +47,11 @@ impl ProblemBuilder {
         Ok(ProblemBuilder { model, config, com_height_m, qpos })
     }
 
+    /// Nominal CoM height above the soles, m (the HLIP's z0).
+    pub fn com_height_m(&self) -> f64 {
+        self.com_height_m
+    }
+
     /// The MPC problem of `state` under `plan`, with `hands` (one entry per hand slot of the solver).
     pub fn build(
         &mut self,

@@ -123,6 +123,8 @@ pub struct StepPlanner {
     step_speed_sum: (f64, u32),
     /// The followed command changed during the current step (a ramp is no steady error).
     step_command_changed: bool,
+    /// The gait's first step from standing (until the first stance switch).
+    starting_step: bool,
 }
 
 impl StepPlanner {
@@ -147,6 +149,7 @@ impl StepPlanner {
             speed_correction: 0.0,
             step_speed_sum: (0.0, 0),
             step_command_changed: false,
+            starting_step: true,
         })
     }
 
@@ -188,6 +191,7 @@ impl StepPlanner {
         let dt = match self.last_time_s {
             None => {
                 self.step_start_s = t;
+                self.starting_step = true;
                 self.heading_rad = orientation.euler_angles().2;
                 0.0
             }
@@ -231,6 +235,7 @@ impl StepPlanner {
             self.step_speed_sum = (0.0, 0);
             self.step_command_changed = false;
             self.stance = 1 - self.stance;
+            self.starting_step = false;
             self.step_start_s = t;
             self.step_period_s = if self.fast_steps { self.params.t_ssp_fast_s } else { self.params.t_ssp_s };
         }
@@ -311,6 +316,8 @@ impl StepPlanner {
         plan.command = Some(VelocityCommand { vx_m_s: command[0], vy_m_s: command[1], wz_rad_s: command[2] });
         plan.heading_rad = self.heading_rad;
         plan.fast_steps = self.fast_steps;
+        plan.nominal_step_width_m = limits.step_width_m;
+        plan.starting_step = self.starting_step;
         plan.schedule.clear();
         for k in 0..STEPS_AHEAD {
             let stance_left = (self.stance == 0) == (k % 2 == 0);
@@ -390,6 +397,13 @@ mod tests {
         for k in 0..400 {
             let t = k as f64 * 0.002;
             p.step(&on_stance_foot(nominal_state(&model, t), &plan), [0.3, 0.0, 0.0], &mut plan).unwrap();
+            // Only the first step, from standing, is the starting one.
+            assert_eq!(
+                plan.starting_step,
+                stances.iter().all(|&s| s == Foot::Right as i32) && plan.stance_foot == Foot::Right as i32,
+                "t {t}"
+            );
+            assert_eq!(plan.nominal_step_width_m, 0.2);
             stances.push(plan.stance_foot);
             let f = plan.foothold_world_m.unwrap();
             assert!(f.x.is_finite() && f.y.is_finite());
@@ -407,6 +421,10 @@ mod tests {
         let (fh, st) = (plan.foothold_world_m.unwrap(), plan.stance_foot_world_m.unwrap());
         assert_eq!(fh.y > st.y, left_swing);
         assert!(plan.command.unwrap().vx_m_s > 0.0 && plan.command.unwrap().vx_m_s <= 0.3);
+        // A new run starts from standing again.
+        p.reset();
+        p.step(&on_stance_foot(nominal_state(&model, 0.0), &plan), [0.3, 0.0, 0.0], &mut plan).unwrap();
+        assert!(plan.starting_step);
     }
 
     /// Walks the planner for `seconds` on a state whose torso moves forward at `speed_m_s` (the
