@@ -66,8 +66,9 @@ pub fn deviations(
 }
 
 /// The gait's HLIP orbit velocity (world frame, m/s) at the end of each of `n` horizon steps of
-/// `dt_s` from `t_now_s`, for a CoM `z0_m` above the soles under `gravity_m_s2` (> 0). Where the plan
-/// has no single-support window (standing, or past the schedule's end) the command itself.
+/// `dt_s` from `t_now_s`, for a CoM `z0_m` above the soles under `gravity_m_s2` (> 0). Where no
+/// single-support window of the plan holds the time (standing, double support, or past the
+/// schedule's end) the command itself.
 pub fn orbit_velocity_reference(
     plan: &StepPlan,
     t_now_s: f64,
@@ -82,7 +83,11 @@ pub fn orbit_velocity_reference(
         .map(|k| {
             let t = t_now_s + k as f64 * dt_s;
             let heading = Rotation3::from_axis_angle(&Vector3::z_axis(), plan.heading_rad + wz * k as f64 * dt_s);
-            let window = plan.schedule.iter().enumerate().find(|(_, w)| t < w.t_end_s && w.left_foot != w.right_foot);
+            let window = plan
+                .schedule
+                .iter()
+                .enumerate()
+                .find(|(_, w)| w.t_start_s <= t && t < w.t_end_s && w.left_foot != w.right_foot);
             let orbit = window.and_then(|(i, w)| {
                 // Window 0 starts now; its step started earlier and lasts the plan's step period.
                 let period = if i == 0 { plan.step_period_s } else { w.t_end_s - w.t_start_s };
@@ -168,7 +173,10 @@ mod tests {
         for v in orbit_velocity_reference(&standing, 0.0, dt, 10, Z0, G) {
             assert_eq!(v, Vector3::new(0.2, 0.0, 0.0));
         }
-        // Past the schedule's end (1.2 s) the command too.
+        // In double support (a window with both feet) and past the schedule's end (1.2 s) too.
+        let mut both = plan(0.3, 0.0, 0.0);
+        both.schedule[0].left_foot = true;
+        assert_eq!(orbit_velocity_reference(&both, 0.0, dt, 1, Z0, G)[0], Vector3::new(0.3, 0.0, 0.0));
         let long = orbit_velocity_reference(&plan(0.3, 0.0, 0.0), 0.0, dt, 40, Z0, G);
         assert_eq!(long[39], Vector3::new(0.3, 0.0, 0.0));
     }
