@@ -343,7 +343,7 @@ pub struct MpcConfig {
     /// horizon step (true: its lateral sway between the feet and its sagittal pendulum, at the
     /// plan's command, step times and nominal width) or the constant command (false, shipped). The
     /// QP's own reference is the command either way. Walking without a push, the sway alone made the
-    /// predicted velocity deviate 0.43-0.50 m/s from the command, more than the paper's 0.4.
+    /// predicted velocity deviate 0.43-0.51 m/s from the command, more than the paper's 0.4.
     pub orbit_deviation_reference: bool,
     /// A deviation counts for push detection only where it lasts this many consecutive horizon steps
     /// (1: every step, shipped). The prediction's tilt rate spikes for one step at a stance switch
