@@ -79,26 +79,32 @@ pub fn orbit_velocity_reference(
 ) -> Vec<Vector3<f64>> {
     let command = plan.command.unwrap_or_default();
     let (vx, vy, wz) = (command.vx_m_s, command.vy_m_s, command.wz_rad_s);
+    // Each single-support window's model and pre-impact orbit states [sagittal, lateral], once.
+    let orbits: Vec<_> = plan
+        .schedule
+        .iter()
+        .enumerate()
+        .map(|(i, w)| {
+            if w.left_foot == w.right_foot {
+                return None;
+            }
+            // Window 0 starts now; its step started earlier and lasts the plan's step period.
+            let period = if i == 0 { plan.step_period_s } else { w.t_end_s - w.t_start_s };
+            let hlip = Hlip::new(z0_m, gravity_m_s2, period, 0.0).ok()?;
+            // A right stance foot swings the left one.
+            let lateral = hlip.lateral_orbit(vy, plan.nominal_step_width_m, w.right_foot);
+            Some((hlip, [hlip.period1_orbit(vx).state, lateral.state]))
+        })
+        .collect();
     (1..=n)
         .map(|k| {
             let t = t_now_s + k as f64 * dt_s;
             let heading = Rotation3::from_axis_angle(&Vector3::z_axis(), plan.heading_rad + wz * k as f64 * dt_s);
-            let window = plan
-                .schedule
-                .iter()
-                .enumerate()
-                .find(|(_, w)| w.t_start_s <= t && t < w.t_end_s && w.left_foot != w.right_foot);
-            let orbit = window.and_then(|(i, w)| {
-                // Window 0 starts now; its step started earlier and lasts the plan's step period.
-                let period = if i == 0 { plan.step_period_s } else { w.t_end_s - w.t_start_s };
-                let hlip = Hlip::new(z0_m, gravity_m_s2, period, 0.0).ok()?;
+            let orbit = plan.schedule.iter().zip(&orbits).find_map(|(w, orbit)| {
+                let (hlip, states) = orbit.as_ref().filter(|_| w.t_start_s <= t && t < w.t_end_s)?;
                 let remaining = (w.t_end_s - t).max(0.0);
-                let sagittal = hlip.period1_orbit(vx);
-                // A right stance foot swings the left one, whose step is u_L (the first orbit state).
-                let (before_left, before_right) = hlip.period2_orbit(vy, plan.nominal_step_width_m + vy * period);
-                let lateral = if w.right_foot { before_left } else { before_right };
                 let v = |state| hlip.ssp_flow(state, -remaining)[1];
-                Some(Vector3::new(v(sagittal.state), v(lateral.state), 0.0))
+                Some(Vector3::new(v(states[0]), v(states[1]), 0.0))
             });
             heading * orbit.unwrap_or(Vector3::new(vx, vy, 0.0))
         })

@@ -113,6 +113,14 @@ impl Hlip {
         )
     }
 
+    /// The lateral orbit state before the step the gait takes next: walking at `v_des_m_s` sideways
+    /// with feet `step_width_m` apart, a left swing steps u_L = w + v T to the left and a right swing
+    /// u_R = 2 v T − u_L (the left foot's orbit state when `left_swing`, else the right one's).
+    pub fn lateral_orbit(&self, v_des_m_s: f64, step_width_m: f64, left_swing: bool) -> Orbit {
+        let (before_left, before_right) = self.period2_orbit(v_des_m_s, step_width_m + v_des_m_s * self.period_s());
+        if left_swing { before_left } else { before_right }
+    }
+
     /// Deadbeat gain K = [1, T_DSP + coth(λ T_SSP) / λ]: with u = u* + K (x − x*) the error evolves
     /// by A + B K (the paper's A − BK with its sign of B), which is nilpotent, so the linear S2S model
     /// reaches the orbit in two steps.

@@ -265,9 +265,7 @@ impl StepPlanner {
         // Left swing (right stance) steps to +y: u_L = w + vy T; right swing: u_R = −w + vy T.
         let p = &self.params;
         let limits = &p.stepping;
-        let u_left = limits.step_width_m + command[1] * hlip.period_s();
-        let (before_left, before_right) = hlip.period2_orbit(command[1], u_left);
-        let lateral = if swing == 0 { before_left } else { before_right };
+        let lateral = hlip.lateral_orbit(command[1], limits.step_width_m, swing == 0);
         let mut u_y = hlip.step_length(y_pre, &lateral, &gain);
         u_x = u_x.clamp(-limits.max_step_forward_m, limits.max_step_forward_m);
         u_y = if swing == 0 {
