@@ -6,6 +6,7 @@ import os
 import pathlib
 import signal
 import socket
+import statistics
 import subprocess
 import time
 from collections.abc import Iterator
@@ -103,7 +104,8 @@ def test_up_runs_in_real_time_takes_a_push_and_stops_cleanly_on_sigint(tmp_path)
 
 def test_live_velocity_and_gait_commands_steer_the_walk_and_bad_ones_are_counted(tmp_path):
     """Walking in real time: NaN and out-of-limit velocity commands are refused and counted in the
-    step plan while the last valid command stays in force; cmd/gait switches to 1/5 s steps."""
+    step plan while the last valid command stays in force; cmd/gait switches to 1/5 s steps, and its
+    hand force shortens the steps toward the wall that pushes."""
     with running_up(tmp_path, "--scenario", "walk", "--controller", "hlip") as (port, _):
         keys = Keys.for_robot("brace")
         session = zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}"))
@@ -138,6 +140,32 @@ def test_live_velocity_and_gait_commands_steer_the_walk_and_bad_ones_are_counted
         time.sleep(1.0)
         newest = plans[-1]
         assert newest.fast_steps and newest.step_period_s == 0.2
+
+        def left_steps(since: int) -> list[float]:
+            # The left foot's planned step across the heading (the gait walks along +x), early in the
+            # swing, where the rest of the step is long and a force counts most.
+            return [
+                p.foothold_world_m.y - p.stance_foot_world_m.y
+                for p in plans[since:]
+                if p.stance_foot == pb.FOOT_RIGHT and 0.2 <= p.phase <= 0.4
+            ]
+
+        # A bracing hand's wall force (60 N toward -y, as from a wall on the left) is in HLIP's
+        # prediction: the left steps shrink (to the lateral minimum, 0.10 m); without it they are back.
+        since = len(plans)
+        session.put(
+            keys.cmd_gait,
+            pb.GaitCommand(fast_steps=True, hand_force_world_n=pb.Vec3(y=-60.0)).SerializeToString(),
+        )
+        time.sleep(0.6)
+        braced = left_steps(since)
+        since = len(plans)
+        session.put(keys.cmd_gait, pb.GaitCommand(fast_steps=True).SerializeToString())
+        time.sleep(1.0)
+        free = left_steps(since + len(plans[since:]) // 2)
+        assert braced and free, "left swings in both windows"
+        assert statistics.median(braced) < 0.105, f"braced {braced}"
+        assert statistics.median(free) > statistics.median(braced) + 0.03, f"braced {braced}, free {free}"
         sub.undeclare()
         truth_sub.undeclare()
         session.close()

@@ -191,6 +191,10 @@ impl Bracing {
             shoulders_world_m: [site(self.arms[0].shoulder_site), site(self.arms[1].shoulder_site)],
             hands_world_m: [site(self.arms[0].hand_site), site(self.arms[1].hand_site)],
             hand_forces_n: [contacts.left_hand_normal_force_n, contacts.right_hand_normal_force_n],
+            planned_hand_forces_world_n: [
+                mpc.and_then(|m| m.left_hand_force_world_n).map(|f| f.to_vector()).unwrap_or_default(),
+                mpc.and_then(|m| m.right_hand_force_world_n).map(|f| f.to_vector()).unwrap_or_default(),
+            ],
         };
         let o = self.recovery.step(&inputs);
         let v3 = |v: &Vector3<f64>| msg::Vec3 { x: v.x, y: v.y, z: v.z };
@@ -251,7 +255,12 @@ impl Bracing {
                 margin_m: *margin,
             })
             .collect();
-        let wanted = msg::GaitCommand { fast_steps: o.fast_steps, hold_still: o.hold_still, clearances };
+        let wanted = msg::GaitCommand {
+            fast_steps: o.fast_steps,
+            hold_still: o.hold_still,
+            clearances,
+            hand_force_world_n: o.hand_force_world_n.as_ref().map(v3),
+        };
         let gait = (wanted != self.gait_sent).then(|| {
             let bytes = wanted.encode_to_vec();
             self.gait_sent = wanted;

@@ -8,7 +8,9 @@
 //! bracing --no hand force for contact_lost_s (the body moved off the wall)--> releasing
 //! releasing --release_s--> walking
 //!
-//! Fast steps from the push until walking again; the gait holds still while reaching and bracing.
+//! Fast steps from the push until walking again; the gait holds still while reaching (unless
+//! `hold_still_while_reaching` is off) and bracing; with `hand_force_in_steps` the steps are
+//! planned with the bracing hand's wall force.
 //!
 //! A push is detected when the predicted CoM velocity deviates from the reference by more than
 //! `velocity_deviation_m_s` or the angular velocity by more than `angular_deviation_rad_s` (the
@@ -46,9 +48,13 @@ pub struct RecoveryParams {
     /// Stand still (the gait's command at zero) while the hand reaches and braces: a hand dragged
     /// along the wall by a walking body yaws it with the wall's friction and stretches the arm.
     pub hold_still: bool,
+    /// Hold still from the push (true) or only from the hand's contact (false).
+    pub hold_still_while_reaching: bool,
     /// From the push until walking again the footholds keep this far from the faces of the walls
     /// perception sees, m (0: not limited).
     pub foothold_wall_margin_m: f64,
+    /// The stepping predicts with the bracing hand's wall force (`Output::hand_force_world_n`).
+    pub hand_force_in_steps: bool,
 }
 
 impl Default for RecoveryParams {
@@ -79,7 +85,9 @@ impl RecoveryParams {
             release_s: c.release_s,
             fast_steps: c.fast_steps,
             hold_still: c.hold_still,
+            hold_still_while_reaching: c.hold_still_while_reaching,
             foothold_wall_margin_m: c.foothold_wall_margin_m,
+            hand_force_in_steps: c.hand_force_in_steps,
         }
     }
 }
@@ -121,6 +129,8 @@ pub struct Inputs<'a> {
     pub shoulders_world_m: [Vector3<f64>; 2],
     pub hands_world_m: [Vector3<f64>; 2],
     pub hand_forces_n: [f64; 2],
+    /// The MPC's hand forces this tick, the wall's force on the robot (world, N; zero: none).
+    pub planned_hand_forces_world_n: [Vector3<f64>; 2],
 }
 
 /// The wall a hand braces on: a point on its face and its normal toward the robot (world).
@@ -144,6 +154,11 @@ pub struct Output {
     /// Wall faces the footholds keep clear of (world: a point, the unit normal toward the robot,
     /// the margin, m); empty while walking or without a margin.
     pub foothold_clearances: Vec<(Vector3<f64>, Vector3<f64>, f64)>,
+    /// The force the wall exerts on the robot through the bracing hand, horizontal, world, N, for the
+    /// stepping's HLIP: the MPC's (what the arm applies and the MPC's prediction assumes; the hand's
+    /// sensor bounces between 0 and 200 N as the hand strikes the wall). None while not bracing or
+    /// without `hand_force_in_steps`.
+    pub hand_force_world_n: Option<Vector3<f64>>,
 }
 
 pub struct Recovery {
@@ -300,13 +315,26 @@ impl Recovery {
         } else {
             Vec::new()
         };
+        let hand_force_world_n = match (self.params.hand_force_in_steps && in_contact, self.brace) {
+            (true, Some(b)) => {
+                let f = inp.planned_hand_forces_world_n[b.side];
+                Some(Vector3::new(f.x, f.y, 0.0))
+            }
+            _ => None,
+        };
         Output {
             mode: self.mode,
             brace: self.brace.filter(|_| matches!(self.mode, Mode::Reaching { .. } | Mode::Bracing { .. })),
             in_contact,
             fast_steps: self.params.fast_steps && !matches!(self.mode, Mode::Walking),
-            hold_still: self.params.hold_still && matches!(self.mode, Mode::Reaching { .. } | Mode::Bracing { .. }),
+            hold_still: self.params.hold_still
+                && match self.mode {
+                    Mode::Reaching { .. } => self.params.hold_still_while_reaching,
+                    Mode::Bracing { .. } => true,
+                    Mode::Walking | Mode::Releasing { .. } => false,
+                },
             foothold_clearances,
+            hand_force_world_n,
         }
     }
 }
@@ -340,6 +368,7 @@ mod tests {
             shoulders_world_m: [Vector3::new(0.0, 0.12, 1.1), Vector3::new(0.0, -0.12, 1.1)],
             hands_world_m: [Vector3::new(0.0, 0.45, 0.9), Vector3::new(0.0, -0.2, 0.8)],
             hand_forces_n: [force_left, 0.0],
+            planned_hand_forces_world_n: [Vector3::new(0.0, -0.8 * force_left, 3.0), Vector3::zeros()],
         }
     }
 
@@ -419,6 +448,15 @@ mod tests {
         let mut r = Recovery::new(RecoveryParams { hold_still: false, fast_steps: false, ..RecoveryParams::default() });
         let o = r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
         assert!(matches!(o.mode, Mode::Reaching { .. }) && !o.hold_still && !o.fast_steps);
+        // Without hold_still_while_reaching the gait walks on while the hand reaches, and holds
+        // still from the touch until the release.
+        let mut r = Recovery::new(RecoveryParams { hold_still_while_reaching: false, ..RecoveryParams::default() });
+        let o = r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Reaching { .. }) && !o.hold_still && o.fast_steps, "{o:?}");
+        assert!(r.step(&inputs(1.1, 0.9, 0.3, &walls, 12.0)).hold_still, "bracing");
+        assert!(r.step(&inputs(1.7, 0.05, 0.0, &walls, 12.0)).hold_still, "bracing, calm");
+        let o = r.step(&inputs(2.01, 0.05, 0.0, &walls, 12.0));
+        assert!(matches!(o.mode, Mode::Releasing { .. }) && !o.hold_still, "{o:?}");
     }
 
     #[test]
@@ -464,6 +502,25 @@ mod tests {
         let o = r.step(&inputs(0.31, 0.9, -0.3, &walls, 0.0));
         assert!(matches!(o.mode, Mode::Releasing { .. }) && !o.in_contact, "{o:?}");
         assert_eq!(r.recoveries, 1);
+    }
+
+    #[test]
+    fn with_hand_force_in_steps_the_bracing_hands_wall_force_goes_to_the_steps() {
+        let walls = [left_wall(0.5)];
+        for hand_force_in_steps in [false, true] {
+            let mut r = Recovery::new(RecoveryParams { hand_force_in_steps, ..RecoveryParams::default() });
+            assert_eq!(r.step(&inputs(0.0, 0.1, 0.2, &walls, 0.0)).hand_force_world_n, None, "walking");
+            assert_eq!(r.step(&inputs(0.1, 0.9, 0.5, &walls, 0.0)).hand_force_world_n, None, "reaching");
+            // Bracing on the left wall, the MPC's force on the hand 32 N toward -y (and 3 N up): its
+            // horizontal part goes to the steps.
+            let o = r.step(&inputs(0.2, 0.9, 0.5, &walls, 40.0));
+            assert!(o.in_contact);
+            if hand_force_in_steps {
+                assert!((o.hand_force_world_n.unwrap() - Vector3::new(0.0, -32.0, 0.0)).norm() < 1e-12, "{o:?}");
+            } else {
+                assert_eq!(o.hand_force_world_n, None);
+            }
+        }
     }
 
     #[test]

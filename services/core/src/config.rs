@@ -203,6 +203,9 @@ pub struct RecoveryConfig {
     pub fast_steps: bool,
     /// Stand still while the hand reaches and braces, walk on after it lets go.
     pub hold_still: bool,
+    /// Hold still from the push (true) or only once the hand touches the wall (false): the reach
+    /// then happens at walking speed, and only a hand on the wall stops the gait.
+    pub hold_still_while_reaching: bool,
     /// From the push until walking again, footholds keep this far from the walls' faces, m (0: off).
     pub foothold_wall_margin_m: f64,
     /// A hand that touches nothing this long after the push gives up, s.
@@ -215,6 +218,10 @@ pub struct RecoveryConfig {
     pub settle_angular_rad_s: f64,
     pub settle_s: f64,
     pub release_s: f64,
+    /// While a hand braces, the stepping's HLIP predicts the pre-impact state with the wall's force
+    /// on the robot (the MPC's hand force): the steps take the share of the push the hand does not,
+    /// instead of the whole of it.
+    pub hand_force_in_steps: bool,
 }
 
 impl Default for RecoveryConfig {
@@ -228,6 +235,7 @@ impl Default for RecoveryConfig {
             brace_arm_gain_scale: 0.2,
             fast_steps: true,
             hold_still: true,
+            hold_still_while_reaching: true,
             foothold_wall_margin_m: 0.0,
             reach_timeout_s: 0.8,
             min_hold_s: 0.5,
@@ -236,6 +244,7 @@ impl Default for RecoveryConfig {
             settle_angular_rad_s: 0.1,
             settle_s: 0.3,
             release_s: 0.4,
+            hand_force_in_steps: false,
         }
     }
 }
@@ -657,7 +666,8 @@ mod tests {
         let stance = SrbStanceConfig { swing_joint_velocity_targets: false, ..gait.control.srb_stance };
         assert_eq!(stance, torso.control.srb_stance);
         assert_eq!(gait.control.recovery, BraceConfig::default().control.recovery);
-        // paper-detection: speed-and-steady-torso with the orbit detection and the paper's thresholds.
+        // paper-detection: speed-and-steady-torso with the orbit detection, the paper's thresholds and
+        // holding still only once the hand touches.
         let paper = load("paper-detection.toml");
         assert!(paper.mpc.orbit_deviation_reference && paper.mpc.deviation_min_steps == 2);
         assert_eq!(
@@ -667,9 +677,11 @@ mod tests {
         assert_eq!((&paper.stepping, &paper.control.srb_stance), (&both.stepping, &both.control.srb_stance));
         let (v, w) = (paper.control.recovery.velocity_deviation_m_s, paper.control.recovery.angular_deviation_rad_s);
         assert_eq!((v, w), (0.4, 0.2));
+        assert!(!paper.control.recovery.hold_still_while_reaching && both.control.recovery.hold_still_while_reaching);
         let shipped = RecoveryConfig {
             velocity_deviation_m_s: both.control.recovery.velocity_deviation_m_s,
             angular_deviation_rad_s: both.control.recovery.angular_deviation_rad_s,
+            hold_still_while_reaching: true,
             ..paper.control.recovery.clone()
         };
         assert_eq!(shipped, both.control.recovery);

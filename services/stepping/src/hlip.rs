@@ -81,6 +81,18 @@ impl Hlip {
         self.ssp_flow(current, remaining_s.max(0.0))
     }
 
+    /// The same under a constant external acceleration `accel_m_s2` along the axis (a bracing hand's
+    /// wall force over the mass): x'' = λ² x + a is the LIP about the point shifted by −a / λ².
+    pub fn predict_pre_impact_with_accel(
+        &self,
+        current: Vector2<f64>,
+        remaining_s: f64,
+        accel_m_s2: f64,
+    ) -> Vector2<f64> {
+        let shift = Vector2::new(accel_m_s2 / (self.lambda * self.lambda), 0.0);
+        self.predict_pre_impact(current + shift, remaining_s) - shift
+    }
+
     /// Period-1 orbit for walking at `v_des_m_s` (sagittal): u* = v T,
     /// σ1 = λ coth(λ T_SSP / 2), p* = u* / (2 + T_DSP σ1), v* = σ1 p*.
     pub fn period1_orbit(&self, v_des_m_s: f64) -> Orbit {
@@ -201,6 +213,27 @@ mod tests {
         let split = h.ssp_flow(h.ssp_flow(x, 0.1), h.t_ssp_s - 0.1);
         assert!((full - split).norm() < 1e-12);
         assert_eq!(h.predict_pre_impact(x, -1.0), x);
+    }
+
+    #[test]
+    fn pre_impact_prediction_under_a_constant_force_matches_a_fine_integration() {
+        let h = model(0.0);
+        let lambda2 = 9.81 / 0.70;
+        for (x0, accel) in
+            [(Vector2::new(0.1, 0.5), -5.0), (Vector2::new(-0.05, -0.2), 2.0), (Vector2::new(0.0, 0.3), 0.0)]
+        {
+            // Semi-implicit Euler at 1 µs over 0.15 s of x'' = λ² x + a.
+            let (mut x, mut v, dt) = (x0.x, x0.y, 1e-6);
+            for _ in 0..150_000 {
+                v += (lambda2 * x + accel) * dt;
+                x += v * dt;
+            }
+            let predicted = h.predict_pre_impact_with_accel(x0, 0.15, accel);
+            assert!((predicted - Vector2::new(x, v)).norm() < 1e-5, "{x0:?}, a {accel}: {predicted:?} vs ({x}, {v})");
+        }
+        // No force: the plain prediction.
+        let x = Vector2::new(0.1, 0.5);
+        assert_eq!(h.predict_pre_impact_with_accel(x, 0.1, 0.0), h.predict_pre_impact(x, 0.1));
     }
 
     #[test]

@@ -29,6 +29,15 @@ struct TickState {
     rejected_states: u64,
 }
 
+/// A gait command (cmd/gait) as the planner takes it at its next tick.
+struct PendingGait {
+    fast_steps: bool,
+    hold_still: bool,
+    /// A point on a wall's face, its unit normal toward the robot (world) and the margin, m.
+    clearances: Vec<(Vector3<f64>, Vector3<f64>, f64)>,
+    hand_force_world_n: Vector3<f64>,
+}
+
 /// Runs the stepping service until `shutdown` turns true.
 pub async fn run(
     session: Session,
@@ -40,9 +49,8 @@ pub async fn run(
 ) -> Result<()> {
     let planner = StepPlanner::new(model, StepParams::with_config(&config))?;
     let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
-    // The newest gait command not yet handed to the planner: fast steps, hold still, clearances.
-    type Gait = (bool, bool, Vec<(Vector3<f64>, Vector3<f64>, f64)>);
-    let gait: Arc<Mutex<Option<Gait>>> = Arc::new(Mutex::new(None));
+    // The newest gait command not yet handed to the planner.
+    let gait: Arc<Mutex<Option<PendingGait>>> = Arc::new(Mutex::new(None));
     let publisher = Arc::new(tick_publisher(&session, &keys.step_plan).await?);
     let state = Arc::new(Mutex::new(TickState {
         planner,
@@ -78,7 +86,10 @@ pub async fn run(
                     if let Ok(mut g) = cb_gait.lock()
                         && let Some(g) = g.take()
                     {
-                        (s.planner.fast_steps, s.planner.hold_still, s.planner.clearances) = g;
+                        s.planner.fast_steps = g.fast_steps;
+                        s.planner.hold_still = g.hold_still;
+                        s.planner.clearances = g.clearances;
+                        s.planner.hand_force_world_n = g.hand_force_world_n;
                     }
                     let TickState { planner, plan, .. } = &mut *s;
                     if let Err(e) = planner.step(&estimate, command, plan) {
@@ -136,8 +147,14 @@ pub async fn run(
                     .filter_map(|c| Some((c.point_world_m?.to_vector(), c.normal_world?.to_vector(), c.margin_m)))
                     .filter(|(p, n, m)| p.iter().chain(n.iter()).all(|v| v.is_finite()) && m.is_finite())
                     .collect();
+                let hand_force_world_n = g
+                    .hand_force_world_n
+                    .map(|f| f.to_vector())
+                    .filter(|f| f.iter().all(|v| v.is_finite()))
+                    .unwrap_or_default();
                 if let Ok(mut pending) = gait.lock() {
-                    *pending = Some((g.fast_steps, g.hold_still, clearances));
+                    *pending =
+                        Some(PendingGait { fast_steps: g.fast_steps, hold_still: g.hold_still, clearances, hand_force_world_n });
                 }
             }
             Err(e) => tracing::warn!(key = %gait_key, "rejected gait command: {e:#}"),

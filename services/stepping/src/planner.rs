@@ -113,6 +113,9 @@ pub struct StepPlanner {
     /// Wall faces the footholds keep clear of: a point, the unit normal toward the robot (world,
     /// horizontal) and the margin, m.
     pub clearances: Vec<(Vector3<f64>, Vector3<f64>, f64)>,
+    /// The force a bracing hand's wall exerts on the robot (world, N; zero: none): HLIP's pre-impact
+    /// prediction includes it.
+    pub hand_force_world_n: Vector3<f64>,
     /// The rate-limited command the gait follows.
     pub command_followed: Velocity,
     /// Last step lengths (heading frame), m.
@@ -144,6 +147,7 @@ impl StepPlanner {
             fast_steps: false,
             hold_still: false,
             clearances: Vec::new(),
+            hand_force_world_n: Vector3::zeros(),
             command_followed: [0.0; 3],
             last_step_m: [0.0; 2],
             speed_correction: 0.0,
@@ -258,10 +262,12 @@ impl StepPlanner {
         self.step_speed_sum.1 += 1;
         let hlip = Hlip::new(self.z0_m, -self.model.gravity_m_s2.z, t_hlip, 0.0).expect("valid HLIP parameters");
         let gain = hlip.deadbeat_gain();
-        let x_pre = hlip.predict_pre_impact(Vector2::new(rel.x, vel.x), remaining);
+        // A bracing hand's wall force takes its share of the push: the LIP predicts with it.
+        let hand_accel = heading.inverse() * self.hand_force_world_n / self.model.total_mass_kg();
+        let x_pre = hlip.predict_pre_impact_with_accel(Vector2::new(rel.x, vel.x), remaining, hand_accel.x);
         let sagittal = hlip.period1_orbit(command[0] * (1.0 + self.speed_correction));
         let mut u_x = hlip.step_length(x_pre, &sagittal, &gain);
-        let y_pre = hlip.predict_pre_impact(Vector2::new(rel.y, vel.y), remaining);
+        let y_pre = hlip.predict_pre_impact_with_accel(Vector2::new(rel.y, vel.y), remaining, hand_accel.y);
         // Left swing (right stance) steps to +y: u_L = w + vy T; right swing: u_R = −w + vy T.
         let p = &self.params;
         let limits = &p.stepping;
@@ -598,6 +604,27 @@ mod tests {
         // On time, nothing changes: the switch at the clock's end.
         let (switches, _, _) = late_first_step(Some(0.334), 0.2);
         assert!((switches[0] - 0.334).abs() < 1e-9, "{switches:?}");
+    }
+
+    #[test]
+    fn a_bracing_hands_wall_force_shortens_the_step_toward_the_wall() {
+        let (model, mut p) = planner();
+        let mut plan = StepPlan::default();
+        // Moving left at 0.5 m/s with the left foot in the air: a wide step to the left.
+        let mut state = nominal_state(&model, 0.0);
+        state.base_velocity_world_m_s = Some(Vec3 { x: 0.0, y: 0.5, z: 0.0 });
+        p.step(&state, [0.0; 3], &mut plan).unwrap();
+        let free = plan.foothold_world_m.unwrap().to_vector();
+        // The left wall pushes back through the hand with 60 N (toward -y): the LIP is braked by
+        // 3 m/s², so the step the pre-impact state asks for is shorter; no force, the same step.
+        for (force_y, shorter) in [(-60.0, true), (0.0, false)] {
+            p.reset();
+            p.hand_force_world_n = Vector3::new(0.0, force_y, 0.0);
+            p.step(&state, [0.0; 3], &mut plan).unwrap();
+            let braced = plan.foothold_world_m.unwrap().to_vector();
+            assert_eq!(braced.y < free.y - 0.02, shorter, "{braced:?} vs {free:?}");
+            assert!((braced.x - free.x).abs() < 1e-12, "a force across the heading leaves the forward step alone");
+        }
     }
 
     #[test]
