@@ -315,13 +315,10 @@ impl Recovery {
         } else {
             Vec::new()
         };
-        let hand_force_world_n = match (self.params.hand_force_in_steps && in_contact, self.brace) {
-            (true, Some(b)) => {
-                let f = inp.planned_hand_forces_world_n[b.side];
-                Some(Vector3::new(f.x, f.y, 0.0))
-            }
-            _ => None,
-        };
+        let hand_force_world_n = self.brace.filter(|_| self.params.hand_force_in_steps && in_contact).map(|b| {
+            let f = inp.planned_hand_forces_world_n[b.side];
+            Vector3::new(f.x, f.y, 0.0)
+        });
         Output {
             mode: self.mode,
             brace: self.brace.filter(|_| matches!(self.mode, Mode::Reaching { .. } | Mode::Bracing { .. })),

@@ -96,6 +96,8 @@ pub struct StepPlanner {
     pub params: StepParams,
     /// HLIP height: the nominal CoM above the soles, m.
     z0_m: f64,
+    /// The robot's mass, kg (a bracing hand's force over it is the CoM's acceleration).
+    mass_kg: f64,
     /// Gait state: 0 = left stance, 1 = right stance.
     stance: usize,
     step_start_s: f64,
@@ -133,11 +135,13 @@ pub struct StepPlanner {
 impl StepPlanner {
     pub fn new(model: Arc<RobotModel>, params: StepParams) -> anyhow::Result<Self> {
         let z0_m = brace_core::kinematics::NominalStance::of(&model)?.com_above_soles_m;
+        let mass_kg = model.total_mass_kg();
         let step_period_s = params.t_ssp_s;
         Ok(StepPlanner {
             model,
             params,
             z0_m,
+            mass_kg,
             stance: 1,
             step_start_s: 0.0,
             step_period_s,
@@ -263,7 +267,7 @@ impl StepPlanner {
         let hlip = Hlip::new(self.z0_m, -self.model.gravity_m_s2.z, t_hlip, 0.0).expect("valid HLIP parameters");
         let gain = hlip.deadbeat_gain();
         // A bracing hand's wall force takes its share of the push: the LIP predicts with it.
-        let hand_accel = heading.inverse() * self.hand_force_world_n / self.model.total_mass_kg();
+        let hand_accel = heading.inverse() * self.hand_force_world_n / self.mass_kg;
         let x_pre = hlip.predict_pre_impact_with_accel(Vector2::new(rel.x, vel.x), remaining, hand_accel.x);
         let sagittal = hlip.period1_orbit(command[0] * (1.0 + self.speed_correction));
         let mut u_x = hlip.step_length(x_pre, &sagittal, &gain);
