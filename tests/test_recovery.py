@@ -8,6 +8,8 @@ import json
 import tomllib
 from pathlib import Path
 
+import pytest
+
 from .test_closed_loop import REPO, brace
 
 WALK = """
@@ -18,7 +20,7 @@ seed = 1
 {walls}
 [[commands]]
 t = 0.0
-vx = 0.5
+vx = {vx}
 {push}
 """
 
@@ -50,10 +52,10 @@ def recovery_config(tmp_path: Path) -> tuple[Path, dict]:
 
 
 def run(
-    tmp_path: Path, config: Path, name: str, walls: str, push: str, duration_s: float = 6.0
+    tmp_path: Path, config: Path, name: str, walls: str, push: str, duration_s: float = 6.0, vx: float = 0.5
 ) -> tuple[dict, list[dict]]:
     scenario = tmp_path / f"{name}.toml"
-    scenario.write_text(WALK.format(name=name, walls=walls, push=push, duration=duration_s))
+    scenario.write_text(WALK.format(name=name, walls=walls, push=push, duration=duration_s, vx=vx))
     truth = tmp_path / f"{name}.csv"
     out = brace("--config", str(config), "run", "--scenario", str(scenario), "--json", "--truth-csv", str(truth))
     with truth.open() as f:
@@ -81,10 +83,22 @@ def test_with_the_paper_thresholds_the_orbit_reference_keeps_walking_free_of_fal
     assert not r["fell"] and r["recovery_reaches"] == 0, r
     assert r["mpc_max_horizontal_velocity_deviation_m_s"] < 0.4 and r["mpc_max_tilt_rate_deviation_rad_s"] < 0.2, r
     command_reference = tmp_path / "command-reference.toml"
-    text = paper.read_text().replace("orbit_deviation_reference = true", "orbit_deviation_reference = false")
-    command_reference.write_text(text.replace("deviation_min_steps = 2", "deviation_min_steps = 1"))
+    command_reference.write_text(
+        f'extends = "{paper}"\n[mpc]\norbit_deviation_reference = false\ndeviation_min_steps = 1\n'
+    )
     r, _ = run(tmp_path, command_reference, "command-reference-walk", CORRIDOR, "")
     assert r["mpc_max_horizontal_velocity_deviation_m_s"] > 0.4 and r["recovery_reaches"] >= 1, r
+
+
+@pytest.mark.parametrize("vx", [0.08, 0.1])
+def test_with_the_paper_thresholds_the_first_step_from_standing_raises_no_hand(tmp_path, vx):
+    """At these speeds the first touchdown falls on the tick after an MPC solve: that solve's
+    deviation, from the first step's plan (a transient, not a push: 0.44 m/s), once raised a hand in
+    the empty corridor and the robot fell at 1.2 s."""
+    paper = REPO / "config" / "paper-detection.toml"
+    r, _ = run(tmp_path, paper, f"paper-detection-walk-{vx}", CORRIDOR, "", vx=vx)
+    assert not r["fell"] and r["recovery_reaches"] == 0, r
+    assert r["mpc_max_horizontal_velocity_deviation_m_s"] < 0.4, r
 
 
 def test_a_100_n_push_toward_a_wall_is_braced_on_that_side_and_the_robot_walks_on(tmp_path):

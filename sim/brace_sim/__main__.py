@@ -9,12 +9,11 @@ import logging
 import os
 import signal
 import sys
-import tomllib
 from pathlib import Path
 
 import zenoh
 
-from brace_sim.config import SimConfig
+from brace_sim.config import SimConfig, load_document
 from brace_sim.keys import Keys
 from brace_sim.service import SimNode, zenoh_config
 
@@ -36,10 +35,9 @@ def main(argv: list[str] | None = None) -> int:
         level=args.log_level.upper(), stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     doc = {}
-    if args.config is not None:
-        with open(args.config, "rb") as f:
-            doc = tomllib.load(f)
     try:
+        if args.config is not None:
+            doc = load_document(args.config)
         table = dict(doc.get("sim", {}))
         if args.lockstep_spin_us is not None:
             table["lockstep_spin_us"] = args.lockstep_spin_us

@@ -6,6 +6,34 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+MAX_EXTENDS_DEPTH = 8
+
+
+def load_document(path: Path, depth: int = 0) -> dict:
+    """A brace config file as one table: a top-level `extends` names a base file (relative to this
+    one) whose keys this file's override, section by section (services/core/src/config.rs does the
+    same for the services)."""
+    with open(path, "rb") as f:
+        doc = tomllib.load(f)
+    base = doc.pop("extends", None)
+    if base is None:
+        return doc
+    if not isinstance(base, str):
+        raise ValueError(f"{path}: extends must be a file name (a string)")
+    if depth + 1 >= MAX_EXTENDS_DEPTH:
+        raise ValueError(f"{path}: extends chains more than {MAX_EXTENDS_DEPTH} files (a loop?)")
+    merged = load_document(Path(path).parent / base, depth + 1)
+    _merge(merged, doc)
+    return merged
+
+
+def _merge(base: dict, over: dict) -> None:
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            _merge(base[key], value)
+        else:
+            base[key] = value
+
 
 @dataclass
 class SimConfig:
@@ -70,6 +98,4 @@ class SimConfig:
     def load(path: Path | None) -> "SimConfig":
         if path is None:
             return SimConfig()
-        with open(path, "rb") as f:
-            doc = tomllib.load(f)
-        return SimConfig.from_table(doc.get("sim", {}))
+        return SimConfig.from_table(load_document(path).get("sim", {}))

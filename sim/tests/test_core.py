@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from brace_sim.config import SimConfig
+from brace_sim.config import SimConfig, load_document
 from brace_sim.core import InvalidCommand, MotorCommand, Simulator
 from brace_sim.proto import brace_pb2 as pb
 from brace_sim.world import WallSpec, wall_pose
@@ -153,6 +153,18 @@ def test_config_refuses_unknown_keys_and_bad_values():
         SimConfig.from_table({"lidar_rate": 10})
     with pytest.raises(ValueError, match="control_decimation"):
         SimConfig.from_table({"control_decimation": 3})
+
+
+def test_a_config_extends_its_base_key_by_key_as_the_services_read_it(tmp_path):
+    (tmp_path / "base.toml").write_text('robot_id = "a"\n[sim]\nlidar_rate_hz = 10.0\nlidar_beams = 90\n')
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "over.toml").write_text('extends = "../base.toml"\n[sim]\nlidar_beams = 180\n')
+    doc = load_document(tmp_path / "sub" / "over.toml")
+    assert doc == {"robot_id": "a", "sim": {"lidar_rate_hz": 10.0, "lidar_beams": 180}}
+    assert SimConfig.load(tmp_path / "sub" / "over.toml").lidar_beams == 180
+    (tmp_path / "loop.toml").write_text('extends = "loop.toml"\n')
+    with pytest.raises(ValueError, match="a loop"):
+        load_document(tmp_path / "loop.toml")
 
 
 def test_accelerometer_reports_the_ticks_mean_acceleration_through_foot_impacts():

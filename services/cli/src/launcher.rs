@@ -342,8 +342,9 @@ pub fn spawn_service(
     match name {
         "estimator" => tokio::spawn(brace_estimator::node::run(session, keys, model, shutdown)),
         "stepping" => {
-            let schedule = scenario.commands.clone();
-            tokio::spawn(brace_stepping::node::run(session, keys, model, schedule, config.stepping.clone(), shutdown))
+            let (schedule, controller) = (scenario.commands.clone(), scenario.controller.clone());
+            let stepping = config.stepping.clone();
+            tokio::spawn(brace_stepping::node::run(session, keys, model, schedule, stepping, controller, shutdown))
         }
         "mpc" => {
             // In lockstep the solver has no time bound: answers must not depend on the machine's load.

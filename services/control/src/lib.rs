@@ -21,7 +21,7 @@ use brace_core::{Kinematics, RobotModel};
 use nalgebra::{DVector, Vector3};
 
 /// Names of the controllers this crate provides.
-pub const CONTROLLERS: &[&str] = &["stand", "hlip", "srb-mpc-hlip"];
+pub const CONTROLLERS: &[&str] = brace_core::CONTROLLERS;
 /// The controllers that follow the stepping service's plan.
 pub const STEPPING_CONTROLLERS: &[&str] = &["hlip", "srb-mpc-hlip"];
 /// The controllers that apply the MPC service's contact wrenches.

@@ -121,6 +121,17 @@ struct Bracing {
     enabled: bool,
     /// Fraction of the arm's PD gains while its hand braces.
     brace_arm_gain_scale: f64,
+    /// The last tick of this run whose plan was on the gait's first step from standing.
+    last_starting_tick: Option<u64>,
+}
+
+/// Whether push detection skips this tick: the gait is on its first step from standing (a transient
+/// off the walking orbit, not a push), or the MPC answer read was solved on such a step's plan.
+/// Between MPC ticks control reads the newest answer, which can predate the first stance switch: at
+/// 0.1 m/s the first touchdown fell on the tick after a solve, and that solve's starting-step
+/// deviation raised a hand in an empty corridor.
+fn detection_paused(plan_starting: bool, mpc_tick: Option<u64>, last_starting_tick: Option<u64>) -> bool {
+    plan_starting || matches!((mpc_tick, last_starting_tick), (Some(solved), Some(last)) if solved <= last)
 }
 
 /// What one tick publishes: the recovery state and a gait change first (the MPC and the stepping
@@ -173,9 +184,15 @@ impl Bracing {
         let h = state.header.unwrap_or_default();
         if h.tick == 0 {
             self.recovery.reset();
+            self.last_starting_tick = None;
+        }
+        if plan.starting_step {
+            self.last_starting_tick = Some(h.tick);
         }
         let site = |s: usize| kin.site_pos_world_m(model, s);
         let mpc = mpc.filter(|m| m.ok);
+        let gait_starting =
+            detection_paused(plan.starting_step, mpc.map(|m| tick_of(m.header)), self.last_starting_tick);
         let v = state.com_velocity_world_m_s.map(|v| v.to_vector()).unwrap_or_default();
         let (sh, ch) = plan.heading_rad.sin_cos();
         let contacts = state.contacts.unwrap_or_default();
@@ -184,7 +201,7 @@ impl Bracing {
             t_s: h.sim_time_s,
             velocity_deviation_m_s: mpc.map(|m| m.max_horizontal_velocity_deviation_m_s).unwrap_or(0.0),
             angular_deviation_rad_s: mpc.map(|m| m.max_tilt_rate_deviation_rad_s).unwrap_or(0.0),
-            gait_starting: plan.starting_step,
+            gait_starting,
             com_velocity_heading_m_s: Vector2::new(ch * v.x + sh * v.y, -sh * v.x + ch * v.y),
             heading_rad: plan.heading_rad,
             walls: walls.map(|w| &w.walls).unwrap_or(&empty),
@@ -444,6 +461,7 @@ pub async fn run(
         walls: VecDeque::new(),
         scan_period_ticks: scan_period_ticks(&config, &model),
         gait_sent: msg::GaitCommand::default(),
+        last_starting_tick: None,
     };
     let every_ticks = u64::from(config.mpc.every_ticks);
     let controller = Controllers { active, stand, hlip, every_ticks, lockstep };
@@ -492,4 +510,22 @@ pub async fn run(
     let _ = plan_sub.undeclare().await;
     let _ = state_sub.undeclare().await;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::detection_paused;
+
+    #[test]
+    fn detection_waits_for_an_answer_solved_after_the_first_step_from_standing() {
+        // The first step ends at tick 171: its plans up to 170 were starting.
+        assert!(detection_paused(true, Some(170), Some(170)));
+        // Tick 171, past the touchdown, still reads the answer solved at 170 on the starting plan.
+        assert!(detection_paused(false, Some(170), Some(170)));
+        // From the first answer solved after it, detection runs.
+        assert!(!detection_paused(false, Some(172), Some(170)));
+        // No answer, or a run that started walking (or standing) without a starting step seen.
+        assert!(!detection_paused(false, None, Some(170)));
+        assert!(!detection_paused(false, Some(10), None));
+    }
 }

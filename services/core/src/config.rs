@@ -77,6 +77,10 @@ pub struct SteppingConfig {
     /// Per step, the fraction of the step's relative forward speed error added to the correction of
     /// HLIP's orbit speed (0, shipped = pure HLIP, which walks about a third slower than commanded).
     pub speed_feedback_gain: f64,
+    /// The controllers under which the speed feedback acts (the one in force: the start controller,
+    /// then cmd/controller); under any other the gait is pure HLIP and the correction is reset.
+    /// Default `["srb-mpc-hlip"]`: the `hlip` baseline stays the paper's pure HLIP.
+    pub speed_feedback_controllers: Vec<String>,
     /// The correction (orbit speed over the command, minus 1) stays within ± this.
     pub speed_correction_max: f64,
     /// Steps with a larger mean speed error (pushes), fast or held-still steps and commands slower
@@ -93,6 +97,7 @@ impl Default for SteppingConfig {
             max_step_lateral_m: 0.4,
             max_step_forward_m: 0.5,
             speed_feedback_gain: 0.0,
+            speed_feedback_controllers: vec!["srb-mpc-hlip".to_string()],
             speed_correction_max: 0.6,
             speed_feedback_max_error_m_s: 0.25,
             speed_feedback_min_command_m_s: 0.1,
@@ -113,6 +118,14 @@ impl SteppingConfig {
             ("speed_feedback_min_command_m_s", self.speed_feedback_min_command_m_s, 0.01, 2.0),
         ];
         check_ranges("stepping", &values)?;
+        if let Some(unknown) =
+            self.speed_feedback_controllers.iter().find(|c| !crate::CONTROLLERS.contains(&c.as_str()))
+        {
+            return Err(format!(
+                "stepping.speed_feedback_controllers: unknown controller {unknown:?}; known: {}",
+                crate::CONTROLLERS.join(", ")
+            ));
+        }
         if !(self.min_step_lateral_m <= self.step_width_m && self.step_width_m <= self.max_step_lateral_m) {
             return Err(format!(
                 "stepping: min_step_lateral_m ({}) <= step_width_m ({}) <= max_step_lateral_m ({}) does not hold",
@@ -574,14 +587,60 @@ impl BraceConfig {
         };
         let text = std::fs::read_to_string(&path)
             .map_err(|e| anyhow::anyhow!("cannot read config {}: {e}", path.display()))?;
-        let config: BraceConfig =
+        let table: toml::Table =
             toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {}", path.display(), e.message()))?;
+        // Without `extends` straight from the text, so an error names its line.
+        let config: BraceConfig = if table.contains_key("extends") {
+            let merged = read_extended(&path, table, 0)?;
+            toml::Value::Table(merged).try_into().map_err(|e: toml::de::Error| {
+                anyhow::anyhow!("config {} (with the files it extends): {}", path.display(), e.message())
+            })?
+        } else {
+            toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {}", path.display(), e.message()))?
+        };
         config.mpc.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         config.stepping.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         config.control.recovery.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         config.control.srb_stance.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         config.gateway.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         Ok((config, Some(path)))
+    }
+}
+
+/// How many files an `extends` chain may hold (a loop ends here too).
+const MAX_EXTENDS_DEPTH: usize = 8;
+
+/// `table` (read from `path`) over the file its top-level `extends` names, relative to `path`'s
+/// directory, and so on down the chain: a key set in a file overrides its base's, section by section.
+fn read_extended(path: &Path, mut table: toml::Table, depth: usize) -> anyhow::Result<toml::Table> {
+    let Some(base) = table.remove("extends") else {
+        return Ok(table);
+    };
+    let toml::Value::String(base) = base else {
+        anyhow::bail!("config {}: extends must be a file name (a string)", path.display());
+    };
+    if depth + 1 >= MAX_EXTENDS_DEPTH {
+        anyhow::bail!("config {}: extends chains more than {MAX_EXTENDS_DEPTH} files (a loop?)", path.display());
+    }
+    let base_path = path.parent().unwrap_or(Path::new(".")).join(&base);
+    let text = std::fs::read_to_string(&base_path)
+        .map_err(|e| anyhow::anyhow!("config {}: cannot read extends = {base:?}: {e}", path.display()))?;
+    let base_table: toml::Table =
+        toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {}", base_path.display(), e.message()))?;
+    let mut merged = read_extended(&base_path, base_table, depth + 1)?;
+    merge_tables(&mut merged, table);
+    Ok(merged)
+}
+
+/// Sets every key of `over` in `base`, descending into the tables both have.
+fn merge_tables(base: &mut toml::Table, over: toml::Table) {
+    for (key, value) in over {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_tables(b, o),
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
     }
 }
 
@@ -625,6 +684,30 @@ mod tests {
         assert!(negative.validate().unwrap_err().contains("torso_damping_nm_s_per_rad[0]"));
         let nan = SrbStanceConfig { torso_damping_nm_s_per_rad: [25.0, 25.0, f64::NAN], ..Default::default() };
         assert!(nan.validate().unwrap_err().contains("torso_damping_nm_s_per_rad[2]"));
+    }
+
+    #[test]
+    fn a_config_extends_its_base_key_by_key_and_a_loop_is_refused() {
+        let dir = std::env::temp_dir().join(format!("brace-extends-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("sub")).unwrap();
+        let write = |name: &str, text: &str| std::fs::write(dir.join(name), text).unwrap();
+        write("base.toml", "[mpc]\nmu_foot = 0.5\ndt_s = 0.05\n[control.recovery]\nreach_m = 0.6\n");
+        write("sub/over.toml", "extends = \"../base.toml\"\n[mpc]\ndt_s = 0.03\n");
+        let (c, _) = BraceConfig::load(Some(&dir.join("sub/over.toml")), &dir).unwrap();
+        let d = BraceConfig::default();
+        // The overlay's key wins, the base's other keys stay, and what neither sets is the default.
+        assert_eq!((c.mpc.dt_s, c.mpc.mu_foot, c.control.recovery.reach_m), (0.03, 0.5, 0.6));
+        assert_eq!((c.mpc.q, c.stepping), (d.mpc.q, d.stepping));
+        write("loop.toml", "extends = \"loop.toml\"\n");
+        let err = BraceConfig::load(Some(&dir.join("loop.toml")), &dir).unwrap_err().to_string();
+        assert!(err.contains("a loop?"), "{err}");
+        write("missing.toml", "extends = \"nowhere.toml\"\n");
+        let err = BraceConfig::load(Some(&dir.join("missing.toml")), &dir).unwrap_err().to_string();
+        assert!(err.contains("nowhere.toml"), "{err}");
+        write("typo.toml", "extends = \"base.toml\"\n[mpc]\nhorizn = 8\n");
+        let err = BraceConfig::load(Some(&dir.join("typo.toml")), &dir).unwrap_err().to_string();
+        assert!(err.contains("horizn"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
@@ -716,6 +799,10 @@ mod tests {
         assert!(on.validate().is_ok());
         let bad = SteppingConfig { speed_feedback_gain: 1.5, ..SteppingConfig::default() };
         assert!(bad.validate().unwrap_err().contains("speed_feedback_gain"));
+        let typo = SteppingConfig { speed_feedback_controllers: vec!["srb-mpc".into()], ..SteppingConfig::default() };
+        assert!(typo.validate().unwrap_err().contains("unknown controller \"srb-mpc\""));
+        let both = vec!["hlip".to_string(), "srb-mpc-hlip".to_string()];
+        assert!(SteppingConfig { speed_feedback_controllers: both, ..SteppingConfig::default() }.validate().is_ok());
         let nan = SteppingConfig { speed_correction_max: f64::NAN, ..SteppingConfig::default() };
         assert!(nan.validate().unwrap_err().contains("speed_correction_max"));
         let narrow = SteppingConfig { min_step_lateral_m: 0.25, ..SteppingConfig::default() };

@@ -31,6 +31,10 @@ pub mod msg {
 pub use kinematics::Kinematics;
 pub use model::RobotModel;
 
+/// Every controller's name (`--controller`, cmd/controller, the scenario's `controller`): the one
+/// list the control service, the MPC's switch and the config's controller lists check against.
+pub const CONTROLLERS: &[&str] = &["stand", "hlip", "srb-mpc-hlip"];
+
 /// The repository root: `BRACE_ROOT` if set, else the nearest ancestor of the current directory
 /// that holds `proto/keys.toml`, else the directory this crate was built from.
 pub fn repo_root() -> std::path::PathBuf {

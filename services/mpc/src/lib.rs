@@ -14,10 +14,10 @@ pub mod problem;
 pub mod qp;
 pub mod srb;
 
-/// The controllers that read the MPC's answers, and every controller a switch may name (kept in
-/// step with brace-control's lists, which a test checks).
+/// The controllers that read the MPC's answers (kept in step with brace-control's list, which a test
+/// checks), and every controller a switch may name.
 pub const MPC_CONTROLLERS: &[&str] = &["srb-mpc-hlip"];
-pub const CONTROLLERS_KNOWN: &[&str] = &["stand", "hlip", "srb-mpc-hlip"];
+pub const CONTROLLERS_KNOWN: &[&str] = brace_core::CONTROLLERS;
 
 pub use problem::{HandContact, ProblemBuilder};
 pub use qp::{Formulation, Mpc, MpcConfig, MpcError, MpcProblem, MpcSolution};

@@ -4,7 +4,8 @@
 //! gets no plan (in lockstep the simulator then reports control's silence).
 //!
 //! Inputs besides the estimate: cmd/velocity (replaces the scenario's schedule; bad values are refused
-//! and counted in every plan) and cmd/gait (fast steps from the next step on).
+//! and counted in every plan), cmd/gait (fast steps from the next step on) and cmd/controller (the
+//! forward speed feedback acts only under `[stepping] speed_feedback_controllers`).
 
 use std::sync::{Arc, Mutex};
 
@@ -12,7 +13,7 @@ use anyhow::Result;
 use brace_core::RobotModel;
 use brace_core::config::SteppingConfig;
 use brace_core::keys::Keys;
-use brace_core::msg::{BaseState, GaitCommand, ScheduledVelocity, StepPlan, VelocityCommand};
+use brace_core::msg::{BaseState, ControllerCommand, GaitCommand, ScheduledVelocity, StepPlan, VelocityCommand};
 use brace_core::node::{TickAction, TickReplay, decode, stay_alive_until_shutdown, tick_publisher};
 use nalgebra::Vector3;
 use prost::Message;
@@ -38,16 +39,19 @@ struct PendingGait {
     hand_force_world_n: Vector3<f64>,
 }
 
-/// Runs the stepping service until `shutdown` turns true.
+/// Runs the stepping service until `shutdown` turns true; `controller` is the one in force at start.
 pub async fn run(
     session: Session,
     keys: Keys,
     model: Arc<RobotModel>,
     schedule: Vec<ScheduledVelocity>,
     config: SteppingConfig,
+    controller: String,
     shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
-    let planner = StepPlanner::new(model, StepParams::with_config(&config))?;
+    let mut planner = StepPlanner::new(model, StepParams::with_config(&config))?;
+    let (feedback_under, feedback_gain) = (config.speed_feedback_controllers.clone(), config.speed_feedback_gain);
+    planner.set_speed_feedback(feedback_under.contains(&controller));
     let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
     // The newest gait command not yet handed to the planner.
     let gait: Arc<Mutex<Option<PendingGait>>> = Arc::new(Mutex::new(None));
@@ -60,6 +64,9 @@ pub async fn run(
     }));
     let key = keys.estimator_state.clone();
     let (cb_commands, cb_gait) = (commands.clone(), gait.clone());
+    // The speed feedback's switch from a controller switch not yet handed to the planner.
+    let speed_feedback: Arc<Mutex<Option<bool>>> = Arc::new(Mutex::new(None));
+    let cb_speed_feedback = speed_feedback.clone();
     let subscriber = session
         .declare_subscriber(keys.estimator_state.clone())
         .callback(move |sample| {
@@ -90,6 +97,11 @@ pub async fn run(
                         s.planner.hold_still = g.hold_still;
                         s.planner.clearances = g.clearances;
                         s.planner.hand_force_world_n = g.hand_force_world_n;
+                    }
+                    if let Ok(mut on) = cb_speed_feedback.lock()
+                        && let Some(on) = on.take()
+                    {
+                        s.planner.set_speed_feedback(on);
                     }
                     let TickState { planner, plan, .. } = &mut *s;
                     if let Err(e) = planner.step(&estimate, command, plan) {
@@ -161,7 +173,25 @@ pub async fn run(
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.cmd_gait))?;
+    let controller_key = keys.cmd_controller.clone();
+    let controller_sub = session
+        .declare_subscriber(keys.cmd_controller.clone())
+        .callback(move |sample| {
+            // control refuses (and logs) unknown names; the gait keeps its feedback then too.
+            if let Ok(c) = decode::<ControllerCommand>(&sample)
+                && brace_core::CONTROLLERS.contains(&c.name.as_str())
+                && let Ok(mut pending) = speed_feedback.lock()
+            {
+                let on = feedback_under.contains(&c.name);
+                let gain = if on { feedback_gain } else { 0.0 };
+                tracing::info!(key = %controller_key, speed_feedback_gain = gain, "controller {}", c.name);
+                *pending = Some(on);
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.cmd_controller))?;
     stay_alive_until_shutdown(&session, &keys, "stepping", shutdown).await?;
+    let _ = controller_sub.undeclare().await;
     let _ = gait_sub.undeclare().await;
     let _ = scene_sub.undeclare().await;
     let _ = velocity_sub.undeclare().await;

@@ -124,6 +124,9 @@ pub struct StepPlanner {
     pub last_step_m: [f64; 2],
     /// HLIP's orbit speed over the followed forward command, minus 1 (`speed_feedback_gain`).
     pub speed_correction: f64,
+    /// The speed feedback acts (the controller in force is one of `speed_feedback_controllers`);
+    /// set with `set_speed_feedback`.
+    speed_feedback_on: bool,
     /// The current step's sum of the torso CoM's forward velocity (heading frame) and its samples.
     step_speed_sum: (f64, u32),
     /// The followed command changed during the current step (a ramp is no steady error).
@@ -155,10 +158,20 @@ impl StepPlanner {
             command_followed: [0.0; 3],
             last_step_m: [0.0; 2],
             speed_correction: 0.0,
+            speed_feedback_on: true,
             step_speed_sum: (0.0, 0),
             step_command_changed: false,
             starting_step: true,
         })
+    }
+
+    /// Turns the forward speed feedback on or off (the controller in force changed). Off, the gait is
+    /// pure HLIP: the correction goes back to zero and stays there.
+    pub fn set_speed_feedback(&mut self, on: bool) {
+        self.speed_feedback_on = on;
+        if !on {
+            self.speed_correction = 0.0;
+        }
     }
 
     /// A new run: the first swing is the left foot again.
@@ -230,7 +243,7 @@ impl StepPlanner {
                 && !self.hold_still
                 && !self.step_command_changed
                 && self.step_period_s == self.params.t_ssp_s;
-            if let (true, (sum, n @ 1..)) = (steady, self.step_speed_sum) {
+            if let (true, true, (sum, n @ 1..)) = (steady, self.speed_feedback_on, self.step_speed_sum) {
                 let p = &self.params.stepping;
                 let error = command[0] - sum / f64::from(n);
                 if error.abs() <= p.speed_feedback_max_error_m_s && command[0].abs() >= p.speed_feedback_min_command_m_s
@@ -453,11 +466,13 @@ mod tests {
         let (model, _) = planner();
         let feedback =
             StepParams::with_config(&SteppingConfig { speed_feedback_gain: 0.3, ..SteppingConfig::default() });
+        let pure_hlip =
+            StepParams::with_config(&SteppingConfig { speed_feedback_gain: 0.0, ..SteppingConfig::default() });
         // The robot keeps walking at 0.2 m/s under a 0.3 m/s command: the orbit's speed grows, step
         // by step, to its limit (the state never speeds up here), and HLIP speeds the robot up the
         // way it does: with a shorter step, the CoM then further ahead of the new stance foot.
         let mut slow = StepPlanner::new(model.clone(), feedback.clone()).unwrap();
-        let mut pure = StepPlanner::new(model.clone(), StepParams::default()).unwrap();
+        let mut pure = StepPlanner::new(model.clone(), pure_hlip).unwrap();
         let corrected = walk_at(&model, &mut slow, 0.3, 0.2, 6.0);
         let uncorrected = walk_at(&model, &mut pure, 0.3, 0.2, 6.0);
         assert!((slow.speed_correction - 0.6).abs() < 1e-9, "{}", slow.speed_correction);
@@ -477,6 +492,17 @@ mod tests {
             walk_at(&model, &mut p, 0.3, 0.2, 6.0);
             assert_eq!(p.speed_correction, 0.0);
         }
+        // Off (a controller outside speed_feedback_controllers took over), the gait is pure HLIP:
+        // the correction drops to zero and no longer grows; on again, it grows from zero.
+        slow.set_speed_feedback(false);
+        assert_eq!(slow.speed_correction, 0.0);
+        slow.reset();
+        let off = walk_at(&model, &mut slow, 0.3, 0.2, 6.0);
+        assert_eq!((slow.speed_correction, off), (0.0, uncorrected));
+        slow.set_speed_feedback(true);
+        slow.reset();
+        walk_at(&model, &mut slow, 0.3, 0.2, 6.0);
+        assert!((slow.speed_correction - 0.6).abs() < 1e-9, "{}", slow.speed_correction);
     }
 
     #[test]
