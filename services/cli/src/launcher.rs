@@ -370,7 +370,7 @@ mod tests {
 
     #[test]
     fn the_mpc_service_knows_the_controllers_control_has() {
-        assert_eq!(brace_mpc::CONTROLLERS_KNOWN, brace_control::CONTROLLERS);
+        // Both name every controller from brace_core::CONTROLLERS; the MPC's readers must match.
         assert_eq!(brace_mpc::MPC_CONTROLLERS, brace_control::MPC_CONTROLLERS);
     }
 

@@ -585,10 +585,7 @@ impl BraceConfig {
         let Some(path) = path else {
             return Ok((BraceConfig::default(), None));
         };
-        let text = std::fs::read_to_string(&path)
-            .map_err(|e| anyhow::anyhow!("cannot read config {}: {e}", path.display()))?;
-        let table: toml::Table =
-            toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {}", path.display(), e.message()))?;
+        let (text, table) = read_table(&path)?;
         // Without `extends` straight from the text, so an error names its line.
         let config: BraceConfig = if table.contains_key("extends") {
             let merged = read_extended(&path, table, 0)?;
@@ -623,13 +620,19 @@ fn read_extended(path: &Path, mut table: toml::Table, depth: usize) -> anyhow::R
         anyhow::bail!("config {}: extends chains more than {MAX_EXTENDS_DEPTH} files (a loop?)", path.display());
     }
     let base_path = path.parent().unwrap_or(Path::new(".")).join(&base);
-    let text = std::fs::read_to_string(&base_path)
-        .map_err(|e| anyhow::anyhow!("config {}: cannot read extends = {base:?}: {e}", path.display()))?;
-    let base_table: toml::Table =
-        toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {}", base_path.display(), e.message()))?;
+    let (_, base_table) =
+        read_table(&base_path).map_err(|e| anyhow::anyhow!("config {}: extends = {base:?}: {e}", path.display()))?;
     let mut merged = read_extended(&base_path, base_table, depth + 1)?;
     merge_tables(&mut merged, table);
     Ok(merged)
+}
+
+/// A config file's text and its table.
+fn read_table(path: &Path) -> anyhow::Result<(String, toml::Table)> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("cannot read config {}: {e}", path.display()))?;
+    let table = toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {}", path.display(), e.message()))?;
+    Ok((text, table))
 }
 
 /// Sets every key of `over` in `base`, descending into the tables both have.

@@ -237,7 +237,7 @@ pub async fn run(
         .callback(move |sample| {
             if let Ok(c) = decode::<msg::ControllerCommand>(&sample)
                 && let Ok(mut j) = switch_join.lock()
-                && crate::CONTROLLERS_KNOWN.contains(&c.name.as_str())
+                && brace_core::CONTROLLERS.contains(&c.name.as_str())
             {
                 j.enabled = crate::MPC_CONTROLLERS.contains(&c.name.as_str());
                 tracing::info!(key = %switch_key, enabled = j.enabled, "controller {}", c.name);

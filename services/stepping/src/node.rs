@@ -7,6 +7,7 @@
 //! and counted in every plan), cmd/gait (fast steps from the next step on) and cmd/controller (the
 //! forward speed feedback acts only under `[stepping] speed_feedback_controllers`).
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
 use anyhow::Result;
@@ -49,9 +50,11 @@ pub async fn run(
     controller: String,
     shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
-    let mut planner = StepPlanner::new(model, StepParams::with_config(&config))?;
+    let planner = StepPlanner::new(model, StepParams::with_config(&config))?;
     let (feedback_under, feedback_gain) = (config.speed_feedback_controllers.clone(), config.speed_feedback_gain);
-    planner.set_speed_feedback(feedback_under.contains(&controller));
+    // Whether the controller in force is one the speed feedback acts under (cmd/controller sets it;
+    // each tick hands it to the planner, for which an unchanged value is a no-op).
+    let speed_feedback = Arc::new(AtomicBool::new(feedback_under.contains(&controller)));
     let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
     // The newest gait command not yet handed to the planner.
     let gait: Arc<Mutex<Option<PendingGait>>> = Arc::new(Mutex::new(None));
@@ -64,8 +67,6 @@ pub async fn run(
     }));
     let key = keys.estimator_state.clone();
     let (cb_commands, cb_gait) = (commands.clone(), gait.clone());
-    // The speed feedback's switch from a controller switch not yet handed to the planner.
-    let speed_feedback: Arc<Mutex<Option<bool>>> = Arc::new(Mutex::new(None));
     let cb_speed_feedback = speed_feedback.clone();
     let subscriber = session
         .declare_subscriber(keys.estimator_state.clone())
@@ -98,11 +99,7 @@ pub async fn run(
                         s.planner.clearances = g.clearances;
                         s.planner.hand_force_world_n = g.hand_force_world_n;
                     }
-                    if let Ok(mut on) = cb_speed_feedback.lock()
-                        && let Some(on) = on.take()
-                    {
-                        s.planner.set_speed_feedback(on);
-                    }
+                    s.planner.set_speed_feedback(cb_speed_feedback.load(Ordering::Relaxed));
                     let TickState { planner, plan, .. } = &mut *s;
                     if let Err(e) = planner.step(&estimate, command, plan) {
                         s.rejected_states += 1;
@@ -180,12 +177,11 @@ pub async fn run(
             // control refuses (and logs) unknown names; the gait keeps its feedback then too.
             if let Ok(c) = decode::<ControllerCommand>(&sample)
                 && brace_core::CONTROLLERS.contains(&c.name.as_str())
-                && let Ok(mut pending) = speed_feedback.lock()
             {
                 let on = feedback_under.contains(&c.name);
                 let gain = if on { feedback_gain } else { 0.0 };
                 tracing::info!(key = %controller_key, speed_feedback_gain = gain, "controller {}", c.name);
-                *pending = Some(on);
+                speed_feedback.store(on, Ordering::Relaxed);
             }
         })
         .await
