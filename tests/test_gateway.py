@@ -127,6 +127,13 @@ def test_rest_api_pushes_steers_switches_and_resets_a_running_robot(tmp_path):
             assert status == 200 and r["scenario"] == "corridor" and r["controller"] == "hlip"
             wait_for(lambda: len(call("GET", f"{api}/state")[1]["walls"]) == 2, 10, "the corridor's walls")
             assert not call("GET", f"{api}/state")[1]["fallen"]
+            # A reset right after a switch keeps the controller switched to, though the joint
+            # commands still name the one it replaces.
+            wait_for(lambda: call("GET", f"{api}/state")[1]["controller"] == "hlip", 5, "hlip in force")
+            assert call("PUT", f"{api}/controller", {"name": "srb-mpc-hlip"})[0] == 200
+            status, r = call("POST", f"{api}/reset", {"scenario": "corridor"})
+            assert status == 200 and r["controller"] == "srb-mpc-hlip", r
+            wait_for(lambda: call("GET", f"{api}/state")[1]["controller"] == "srb-mpc-hlip", 10, "it stays in force")
         finally:
             for sub in subs:
                 sub.undeclare()

@@ -221,3 +221,49 @@ def test_the_controller_switches_at_run_time_and_unknown_names_are_refused(tmp_p
             s.undeclare()
         session.close()
         assert lowest_com[0] > 0.6, "it kept walking through the switches"
+
+
+def test_switching_away_from_srb_mpc_hlip_mid_recovery_hands_the_gait_back_plain(tmp_path):
+    """A push toward the corridor's wall starts a recovery under srb-mpc-hlip (fast steps, a hand
+    reaching); switching to hlip then ends it: the gait command goes back to plain steps (no fast
+    steps, no hold-still) and the recovery state to walking, instead of staying as last sent."""
+    with running_up(tmp_path, "--scenario", "corridor", "--controller", "srb-mpc-hlip") as (port, _):
+        keys = Keys.for_robot("brace")
+        session = zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}"))
+        gaits: list[pb.GaitCommand] = []
+        modes: list[str] = []
+        subs = [
+            session.declare_subscriber(
+                keys.cmd_gait, lambda s: gaits.append(pb.GaitCommand.FromString(s.payload.to_bytes()))
+            ),
+            session.declare_subscriber(
+                keys.control_recovery, lambda s: modes.append(pb.RecoveryState.FromString(s.payload.to_bytes()).mode)
+            ),
+        ]
+        try:
+            deadline = time.monotonic() + 10
+            while not modes and time.monotonic() < deadline:
+                time.sleep(0.1)
+            time.sleep(1.5)
+            assert modes and set(modes[-20:]) == {"walking"}, modes[-20:]
+            push = pb.PushCommand(id="toward-the-left-wall", height_above_com_m=0.1, duration_s=0.2)
+            push.force_world_n.y = 100.0
+            session.put(keys.cmd_push, push.SerializeToString())
+            deadline = time.monotonic() + 5
+            while not (gaits and gaits[-1].fast_steps) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert gaits and gaits[-1].fast_steps, "the push started a recovery"
+            assert modes[-1] in ("reaching", "bracing", "releasing"), modes[-1]
+            session.put(keys.cmd_controller, pb.ControllerCommand(name="hlip").SerializeToString())
+            deadline = time.monotonic() + 5
+            while gaits[-1].fast_steps and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert not gaits[-1].fast_steps and not gaits[-1].hold_still and not gaits[-1].clearances, gaits[-1]
+            assert modes[-1] == "walking", modes[-5:]
+            n = len(gaits), len(modes)
+            time.sleep(0.5)
+            assert (len(gaits), len(modes)) == n, "sent once, and nothing more under hlip"
+        finally:
+            for s in subs:
+                s.undeclare()
+            session.close()

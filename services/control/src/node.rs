@@ -168,6 +168,29 @@ impl Bracing {
         }
     }
 
+    /// Another controller took over (hlip, stand): a recovery in progress ends, and the gait's fast
+    /// steps, hold-still and clearances, which only srb-mpc-hlip's recovery sends and clears, go back
+    /// to the plain gait. The recovery state (walking) and the gait command to publish, once.
+    fn stand_down(&mut self, header: Option<msg::Header>) -> (Option<Vec<u8>>, Option<Vec<u8>>) {
+        let dropped = self.recovery.abandon();
+        let rec = dropped.then(|| {
+            msg::RecoveryState {
+                header,
+                mode: self.recovery.mode().name().into(),
+                recoveries: self.recovery.recoveries,
+                reaches: self.recovery.reaches,
+                ..Default::default()
+            }
+            .encode_to_vec()
+        });
+        let plain = msg::GaitCommand::default();
+        let gait = (self.gait_sent != plain).then(|| {
+            self.gait_sent = plain;
+            self.gait_sent.encode_to_vec()
+        });
+        (rec, gait)
+    }
+
     /// Runs the recovery for this tick and adds the arm's command to `out`. `measured` is the
     /// configuration and kinematics the walking controller built for this tick's command.
     fn apply(
@@ -345,6 +368,9 @@ impl TickState {
             TickAction::Compute => {}
         }
         let mut extra = (None, None);
+        if active != Active::SrbMpcHlip {
+            extra = self.bracing.stand_down(state.header);
+        }
         let c = &mut self.controller;
         let result = match active {
             Active::Stand => c.stand.step(state, &mut self.out),

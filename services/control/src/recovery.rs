@@ -35,6 +35,9 @@ pub struct RecoveryParams {
     /// A bracing hand whose force stays under `contact_force_n` this long has left the wall (the
     /// body moved off it): the hand lets go, s.
     pub contact_lost_s: f64,
+    /// While bracing, the hand counts as on the wall (`Output::in_contact`) while its force was over
+    /// `contact_force_n` within this, s.
+    pub contact_felt_within_s: f64,
     pub reach_timeout_s: f64,
     pub min_hold_s: f64,
     pub max_hold_s: f64,
@@ -75,7 +78,8 @@ impl RecoveryParams {
             press_m: c.press_m,
             target_ahead_m: 0.05,
             contact_force_n: 5.0,
-            contact_lost_s: 0.1,
+            contact_lost_s: c.contact_lost_s,
+            contact_felt_within_s: c.contact_felt_within_s,
             reach_timeout_s: c.reach_timeout_s,
             min_hold_s: c.min_hold_s,
             max_hold_s: c.max_hold_s,
@@ -146,7 +150,8 @@ pub struct Brace {
 pub struct Output {
     pub mode: Mode,
     pub brace: Option<Brace>,
-    /// The hand touches its wall (the MPC takes its force from now on).
+    /// Bracing, and the hand felt its wall within `contact_felt_within_s`: the MPC takes its force
+    /// and the arm braces; bracing without it, the arm reaches for the wall again.
     pub in_contact: bool,
     pub fast_steps: bool,
     /// The gait should stand still (reaching or bracing).
@@ -204,6 +209,15 @@ impl Recovery {
         self.brace = None;
         self.recoveries = 0;
         self.reaches = 0;
+    }
+
+    /// The controller left srb-mpc-hlip: walking, no brace (a hand on the wall is let go at once),
+    /// the run's counts kept. Whether there was anything to drop.
+    pub fn abandon(&mut self) -> bool {
+        let dropped = self.mode != Mode::Walking || self.brace.is_some();
+        self.mode = Mode::Walking;
+        self.brace = None;
+        dropped
     }
 
     pub fn mode(&self) -> Mode {
@@ -305,7 +319,10 @@ impl Recovery {
                 }
             }
         };
-        let in_contact = matches!(self.mode, Mode::Bracing { .. });
+        let in_contact = match self.mode {
+            Mode::Bracing { touched_s, .. } => t - touched_s < self.params.contact_felt_within_s,
+            _ => false,
+        };
         let margin = self.params.foothold_wall_margin_m;
         let foothold_clearances = if margin > 0.0 && !matches!(self.mode, Mode::Walking) {
             inp.walls
@@ -532,5 +549,48 @@ mod tests {
         r.step(&inputs(0.1, 0.9, 0.5, &walls, 10.0));
         assert!(matches!(r.step(&inputs(2.9, 0.9, 0.5, &walls, 10.0)).mode, Mode::Bracing { .. }), "still pushed");
         assert!(matches!(r.step(&inputs(3.2, 0.9, 0.5, &walls, 10.0)).mode, Mode::Releasing { .. }), "max hold");
+    }
+
+    #[test]
+    fn a_hand_that_feels_no_wall_for_contact_lost_s_lets_go_and_a_shorter_gap_keeps_the_brace() {
+        let walls = [left_wall(0.5)];
+        for (lost_s, released) in [(0.1, true), (0.3, false)] {
+            let params = RecoveryParams { contact_lost_s: lost_s, ..RecoveryParams::default() };
+            let mut r = Recovery::new(params);
+            r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
+            assert!(matches!(r.step(&inputs(1.1, 0.9, 0.3, &walls, 12.0)).mode, Mode::Bracing { .. }));
+            // The body rebounds off the wall: 0.2 s with under 5 N on the hand, still pushed.
+            assert!(matches!(r.step(&inputs(1.2, 0.9, -0.3, &walls, 1.0)).mode, Mode::Bracing { .. }));
+            let o = r.step(&inputs(1.3, 0.9, -0.3, &walls, 1.0));
+            assert_eq!(matches!(o.mode, Mode::Releasing { .. }), released, "contact_lost_s {lost_s}: {o:?}");
+        }
+    }
+
+    #[test]
+    fn in_a_gap_longer_than_contact_felt_within_s_the_brace_holds_without_a_planned_wall_force() {
+        let walls = [left_wall(0.5)];
+        let params = RecoveryParams { contact_lost_s: 0.3, contact_felt_within_s: 0.05, ..RecoveryParams::default() };
+        let mut r = Recovery::new(params);
+        r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
+        assert!(r.step(&inputs(1.1, 0.9, 0.3, &walls, 12.0)).in_contact);
+        assert!(r.step(&inputs(1.14, 0.9, -0.3, &walls, 1.0)).in_contact, "a bounce shorter than 0.05 s");
+        let o = r.step(&inputs(1.2, 0.9, -0.3, &walls, 1.0));
+        assert!(matches!(o.mode, Mode::Bracing { .. }) && !o.in_contact && o.hold_still, "{o:?}");
+        assert!(o.brace.is_some(), "the hand still goes for the wall");
+        assert!(r.step(&inputs(1.3, 0.9, 0.3, &walls, 12.0)).in_contact, "back on the wall");
+        assert!(matches!(r.step(&inputs(1.61, 0.9, -0.3, &walls, 1.0)).mode, Mode::Releasing { .. }), "lost");
+    }
+
+    #[test]
+    fn another_controller_taking_over_drops_the_brace_and_keeps_the_counts() {
+        let walls = [left_wall(0.5)];
+        let mut r = Recovery::new(RecoveryParams::default());
+        assert!(!r.abandon(), "walking: nothing to drop");
+        r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
+        r.step(&inputs(1.1, 0.9, 0.3, &walls, 12.0));
+        assert!(r.abandon(), "bracing");
+        assert_eq!((r.mode(), r.reaches, r.recoveries), (Mode::Walking, 1, 1));
+        let o = r.step(&inputs(1.2, 0.1, 0.0, &walls, 0.0));
+        assert!(o.brace.is_none() && !o.fast_steps && !o.hold_still, "{o:?}");
     }
 }

@@ -231,6 +231,15 @@ pub struct RecoveryConfig {
     pub settle_angular_rad_s: f64,
     pub settle_s: f64,
     pub release_s: f64,
+    /// A bracing hand that feels under 5 N this long has left the wall (the body moved off it) and
+    /// lets go, s. Too short, and a body rebounding off the wall drops the hand it still needs.
+    pub contact_lost_s: f64,
+    /// While bracing, the hand counts as on the wall (the MPC's hand input and its friction cone,
+    /// the arm's τ = −Jᵀ F_h at reduced gains) only while its sensor felt the wall within this, s;
+    /// in a longer gap the arm reaches for the wall again and the MPC plans without the hand, so no
+    /// wall force is planned that the wall does not give. At or above contact_lost_s (the default
+    /// 0.1, the same) it never binds: the hand counts as on the wall until it lets go.
+    pub contact_felt_within_s: f64,
     /// While a hand braces, the stepping's HLIP predicts the pre-impact state with the wall's force
     /// on the robot (the MPC's hand force): the steps take the share of the push the hand does not,
     /// instead of the whole of it.
@@ -257,6 +266,8 @@ impl Default for RecoveryConfig {
             settle_angular_rad_s: 0.1,
             settle_s: 0.3,
             release_s: 0.4,
+            contact_lost_s: 0.1,
+            contact_felt_within_s: 0.1,
             hand_force_in_steps: false,
         }
     }
@@ -278,6 +289,8 @@ impl RecoveryConfig {
             ("settle_angular_rad_s", self.settle_angular_rad_s, 0.0, 50.0),
             ("settle_s", self.settle_s, 0.0, 60.0),
             ("release_s", self.release_s, 0.0, 10.0),
+            ("contact_lost_s", self.contact_lost_s, 0.0, 10.0),
+            ("contact_felt_within_s", self.contact_felt_within_s, 0.0, 10.0),
         ];
         check_ranges("control.recovery", &checks)?;
         if self.min_hold_s > self.max_hold_s {

@@ -52,6 +52,9 @@ pub struct Live {
     pub recovery: Option<msg::RecoveryState>,
     /// The controller named in the newest joint command (the one in force).
     pub controller: Option<String>,
+    /// The controller this gateway last commanded (a switch, or a reset's), until the joint commands
+    /// name it: a reset right after a switch keeps the switched one, not the one still in force.
+    commanded_controller: Option<String>,
     pub scene: Option<Scenario>,
     /// The scene may have changed (a new run started): the node asks the simulator for it.
     pub scene_stale: bool,
@@ -218,7 +221,21 @@ impl Live {
     pub fn on_joint_command(&mut self, c: &JointCommand) {
         if self.controller.as_deref() != Some(c.controller.as_str()) {
             self.controller = Some(c.controller.clone());
+            if self.commanded_controller.as_deref() == Some(c.controller.as_str()) {
+                self.commanded_controller = None;
+            }
         }
+    }
+
+    /// The gateway sent `name` on cmd/controller.
+    pub fn on_controller_commanded(&mut self, name: &str) {
+        self.commanded_controller = (self.controller.as_deref() != Some(name)).then(|| name.to_string());
+    }
+
+    /// The controller a reset keeps when its request names none: the one last commanded here while
+    /// it has not yet taken over, else the one in force.
+    pub fn controller_to_keep(&self) -> Option<String> {
+        self.commanded_controller.clone().or_else(|| self.controller.clone())
     }
 
     /// Newest tick seen on sim/truth.
@@ -557,6 +574,28 @@ mod tests {
         assert_eq!(s["contacts"]["right_foot"], false);
         assert_eq!(s["sim"]["state"], "running");
         assert_eq!(s["recovery"], Value::Null, "no recovery state yet");
+    }
+
+    #[test]
+    fn a_reset_keeps_the_controller_just_switched_to_before_the_joint_commands_name_it() {
+        let mut live = Live::default();
+        let joint = |name: &str| JointCommand { controller: name.into(), ..Default::default() };
+        assert_eq!(live.controller_to_keep(), None);
+        live.on_joint_command(&joint("stand"));
+        assert_eq!(live.controller_to_keep().as_deref(), Some("stand"));
+        // Switched, and the joint commands still come from the old controller: the switch stays.
+        live.on_controller_commanded("srb-mpc-hlip");
+        live.on_joint_command(&joint("stand"));
+        assert_eq!(live.controller_to_keep().as_deref(), Some("srb-mpc-hlip"));
+        live.on_joint_command(&joint("srb-mpc-hlip"));
+        assert_eq!(live.controller_to_keep().as_deref(), Some("srb-mpc-hlip"));
+        // Once it has taken over, a change made elsewhere (not through this gateway) is the newest.
+        live.on_joint_command(&joint("hlip"));
+        assert_eq!(live.controller_to_keep().as_deref(), Some("hlip"));
+        // A switch to the controller already in force leaves nothing pending.
+        live.on_controller_commanded("hlip");
+        live.on_joint_command(&joint("stand"));
+        assert_eq!(live.controller_to_keep().as_deref(), Some("stand"));
     }
 
     #[test]

@@ -195,7 +195,13 @@ async fn carry(
         }
         Outgoing::Velocity(v) => put(session, &keys.cmd_velocity, v.encode_to_vec()).await,
         Outgoing::Controller(name) => {
-            put(session, &keys.cmd_controller, msg::ControllerCommand { name }.encode_to_vec()).await
+            let sent =
+                put(session, &keys.cmd_controller, msg::ControllerCommand { name: name.clone() }.encode_to_vec())
+                    .await?;
+            if let Ok(mut l) = live.lock() {
+                l.on_controller_commanded(&name);
+            }
+            Ok(sent)
         }
         Outgoing::Reset(target, controller) => {
             let mut scenario = match target {
@@ -208,8 +214,8 @@ async fn carry(
                     ..Default::default()
                 },
             };
-            // The controller in force stays unless the request names one.
-            let in_force = live.lock().ok().and_then(|l| l.controller.clone());
+            // The controller in force (or just switched to) stays unless the request names one.
+            let in_force = live.lock().ok().and_then(|l| l.controller_to_keep());
             if let Some(c) = controller.or(in_force) {
                 scenario.controller = c;
             }
@@ -226,6 +232,7 @@ async fn carry(
             )
             .await?;
             if let Ok(mut l) = live.lock() {
+                l.on_controller_commanded(&scenario.controller);
                 l.scene = Some(scenario.clone());
                 l.scene_stale = false;
             }
