@@ -142,3 +142,27 @@ def test_a_push_without_a_wall_raises_no_hand(tmp_path):
     detectable = r["mpc_max_horizontal_velocity_deviation_m_s"] > thresholds["velocity_deviation_m_s"]
     assert detectable, "the push is detectable: " + json.dumps(r)
     assert r["recovery_reaches"] == 0 and r["recoveries"] == 0, r
+
+
+def test_a_body_rebounding_off_one_wall_is_caught_by_the_other_hand(tmp_path):
+    """With contact_felt_within_s under contact_lost_s, a bracing hand that has felt no wall that long
+    is out of the MPC's plan, and a push detected toward the other wall (the body rebounding off the
+    first) sends the other hand. The paper grid's trial paper-f30-right-h0.1-v0.3-t2.0 with the
+    paper's thresholds: 30 N from the right at 2 s, walking at 0.3 m/s; the left hand braces, the body
+    rebounds, the right hand catches it. Holding the left hand as long without the handover fell
+    (CoM drop at 3.40 s, 2026-12-18)."""
+    config = tmp_path / "rebound-config.toml"
+    paper = REPO / "config" / "paper-detection.toml"
+    config.write_text(f'extends = "{paper}"\n[control.recovery]\ncontact_lost_s = 0.3\ncontact_felt_within_s = 0.2\n')
+    push = "[[pushes]]\nt = 2.0\nforce = [0.0, 30.0, 0.0]\nheight = 0.1\nduration = 0.2\n"
+    r, rows = run(tmp_path, config, "rebound", CORRIDOR, push, vx=0.3)
+    assert not r["fell"], r
+    assert r["recovery_reaches"] == 2 and r["recoveries"] == 2, r
+    # Truth, for the check only: the left hand on the left wall first, then the right on the right.
+    first_touch = {
+        side: min((float(row["t_s"]) for row in rows if row[f"{side}_hand_wall"] == "1"), default=None)
+        for side in ("left", "right")
+    }
+    assert first_touch["left"] is not None and first_touch["right"] is not None, first_touch
+    assert 2.0 < first_touch["left"] < first_touch["right"] < 3.0, first_touch
+    assert r["recovery_mode_at_end"] == "walking", r

@@ -6,6 +6,7 @@
 //! reaching --hand contact--> bracing          reaching --no contact in reach_timeout_s--> releasing
 //! bracing --state back near the reference for settle_s, after min_hold_s (or max_hold_s)--> releasing
 //! bracing --no hand force for contact_lost_s (the body moved off the wall)--> releasing
+//! bracing --no hand force for contact_felt_within_s, a push toward the other wall--> reaching (that hand)
 //! releasing --release_s--> walking
 //!
 //! Fast steps from the push until walking again; the gait holds still while reaching (unless
@@ -224,6 +225,18 @@ impl Recovery {
         self.mode
     }
 
+    /// A push detected (the deviations over the thresholds, not on the gait's first step) toward a
+    /// wall in reach of the fall side's hand: that hand's brace. The fall side is where the CoM is
+    /// heading sideways.
+    fn push_toward_a_wall(&self, inp: &Inputs) -> Option<Brace> {
+        let p = &self.params;
+        let pushed = !inp.gait_starting
+            && (inp.velocity_deviation_m_s > p.velocity_deviation_m_s
+                || inp.angular_deviation_rad_s > p.angular_deviation_rad_s);
+        let side = if inp.com_velocity_heading_m_s.y >= 0.0 { 0 } else { 1 };
+        pushed.then(|| self.plan_brace(side, inp)).flatten()
+    }
+
     /// The hand's target on the nearest wall of `side` in reach, if any.
     fn plan_brace(&self, side: Side, inp: &Inputs) -> Option<Brace> {
         let want = if side == 0 { WallSide::Left } else { WallSide::Right } as i32;
@@ -257,21 +270,14 @@ impl Recovery {
         let p = &self.params;
         let t = inp.t_s;
         self.mode = match self.mode {
-            Mode::Walking => {
-                let pushed = !inp.gait_starting
-                    && (inp.velocity_deviation_m_s > p.velocity_deviation_m_s
-                        || inp.angular_deviation_rad_s > p.angular_deviation_rad_s);
-                // The fall side: where the CoM is heading sideways.
-                let side = if inp.com_velocity_heading_m_s.y >= 0.0 { 0 } else { 1 };
-                match pushed.then(|| self.plan_brace(side, inp)).flatten() {
-                    Some(b) => {
-                        self.brace = Some(b);
-                        self.reaches += 1;
-                        Mode::Reaching { since_s: t }
-                    }
-                    None => Mode::Walking,
+            Mode::Walking => match self.push_toward_a_wall(inp) {
+                Some(b) => {
+                    self.brace = Some(b);
+                    self.reaches += 1;
+                    Mode::Reaching { since_s: t }
                 }
-            }
+                None => Mode::Walking,
+            },
             Mode::Reaching { since_s } => {
                 let side = self.brace.map(|b| b.side).unwrap_or(0);
                 if inp.hand_forces_n[side] > p.contact_force_n {
@@ -304,8 +310,20 @@ impl Recovery {
                 let side = self.brace.map(|b| b.side).unwrap_or(0);
                 let touched_s = if inp.hand_forces_n[side] > p.contact_force_n { t } else { touched_s };
                 let left_the_wall = t - touched_s >= p.contact_lost_s;
+                // Off the wall past contact_felt_within_s (and not yet contact_lost_s: never with
+                // the defaults, where the two are equal), the body rebounding toward the other
+                // wall: that side's hand reaches (this one could only hold the body back from
+                // behind), as after a release, without waiting out contact_lost_s.
+                let rebound = (t - touched_s >= p.contact_felt_within_s)
+                    .then(|| self.push_toward_a_wall(inp))
+                    .flatten()
+                    .filter(|b| b.side != side);
                 if (held >= p.min_hold_s && calm) || held >= p.max_hold_s || left_the_wall {
                     Mode::Releasing { since_s: t }
+                } else if let Some(b) = rebound {
+                    self.brace = Some(b);
+                    self.reaches += 1;
+                    Mode::Reaching { since_s: t }
                 } else {
                     Mode::Bracing { since_s, settled_since_s, touched_s }
                 }
@@ -579,6 +597,43 @@ mod tests {
         assert!(o.brace.is_some(), "the hand still goes for the wall");
         assert!(r.step(&inputs(1.3, 0.9, 0.3, &walls, 12.0)).in_contact, "back on the wall");
         assert!(matches!(r.step(&inputs(1.61, 0.9, -0.3, &walls, 1.0)).mode, Mode::Releasing { .. }), "lost");
+    }
+
+    #[test]
+    fn a_body_rebounding_off_one_wall_toward_the_other_hands_the_brace_to_that_side() {
+        let right_wall = WallEstimate {
+            side: WallSide::Right as i32,
+            normal_toward_robot_heading: Some(Vec3 { x: 0.0, y: 1.0, z: 0.0 }),
+            normal_toward_robot_world: Some(Vec3 { x: 0.0, y: 1.0, z: 0.0 }),
+            start_world_m: Some(Vec3 { x: -1.0, y: -0.5, z: 0.86 }),
+            end_world_m: Some(Vec3 { x: 3.0, y: -0.5, z: 0.86 }),
+            ..left_wall(0.5)
+        };
+        let walls = [left_wall(0.5), right_wall];
+        let params = RecoveryParams { contact_lost_s: 0.3, contact_felt_within_s: 0.1, ..RecoveryParams::default() };
+        let mut r = Recovery::new(params.clone());
+        r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
+        assert!(r.step(&inputs(1.1, 0.9, 0.3, &walls, 12.0)).in_contact);
+        // Off the left wall for 0.05 s, heading right and still pushed: the left hand keeps bracing.
+        let o = r.step(&inputs(1.15, 0.9, -0.6, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Bracing { .. }) && o.brace.unwrap().side == 0, "{o:?}");
+        // Past contact_felt_within_s: the right hand reaches for the right wall.
+        let o = r.step(&inputs(1.21, 0.9, -0.6, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Reaching { .. }) && o.brace.unwrap().side == 1, "{o:?}");
+        assert_eq!((r.reaches, r.recoveries), (2, 1));
+        // Heading back toward the bracing wall, or not pushed, in the same gap: the brace stays.
+        for (dev, vy) in [(0.9, 0.6), (0.1, -0.6)] {
+            let mut r = Recovery::new(params.clone());
+            r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
+            r.step(&inputs(1.1, 0.9, 0.3, &walls, 12.0));
+            let o = r.step(&inputs(1.21, dev, vy, &walls, 0.0));
+            assert!(matches!(o.mode, Mode::Bracing { .. }) && o.brace.unwrap().side == 0, "{dev} {vy}: {o:?}");
+        }
+        // With the defaults (contact_felt_within_s = contact_lost_s) the hand lets go first.
+        let mut r = Recovery::new(RecoveryParams::default());
+        r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
+        r.step(&inputs(1.1, 0.9, 0.3, &walls, 12.0));
+        assert!(matches!(r.step(&inputs(1.21, 0.9, -0.6, &walls, 0.0)).mode, Mode::Releasing { .. }));
     }
 
     #[test]

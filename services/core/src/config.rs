@@ -237,8 +237,9 @@ pub struct RecoveryConfig {
     /// While bracing, the hand counts as on the wall (the MPC's hand input and its friction cone,
     /// the arm's τ = −Jᵀ F_h at reduced gains) only while its sensor felt the wall within this, s;
     /// in a longer gap the arm reaches for the wall again and the MPC plans without the hand, so no
-    /// wall force is planned that the wall does not give. At or above contact_lost_s (the default
-    /// 0.1, the same) it never binds: the hand counts as on the wall until it lets go.
+    /// wall force is planned that the wall does not give, and a push detected toward the other wall
+    /// (the body rebounding) sends that side's hand. At or above contact_lost_s (the default 0.1,
+    /// the same) it never binds: the hand counts as on the wall until it lets go.
     pub contact_felt_within_s: f64,
     /// While a hand braces, the stepping's HLIP predicts the pre-impact state with the wall's force
     /// on the robot (the MPC's hand force): the steps take the share of the push the hand does not,
@@ -680,6 +681,24 @@ mod tests {
         assert_eq!(c.gateway, d.gateway, "config/brace.toml's [gateway] matches the built-in defaults");
         assert_eq!(c.control.recovery, d.control.recovery, "[control.recovery] matches the defaults");
         assert_eq!(c.control.srb_stance, d.control.srb_stance, "[control.srb_stance] matches the defaults");
+    }
+
+    #[test]
+    fn every_config_file_shipped_in_config_loads_and_validates() {
+        let root = crate::repo_root();
+        let mut loaded = Vec::new();
+        for entry in std::fs::read_dir(root.join("config")).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                BraceConfig::load(Some(&path), &root).unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
+                loaded.push(path);
+            }
+        }
+        assert!(loaded.len() >= 9, "{loaded:?}");
+        let (rebound, _) = BraceConfig::load(Some(&root.join("config/paper-detection-rebound.toml")), &root).unwrap();
+        let r = &rebound.control.recovery;
+        assert!(r.contact_felt_within_s < r.contact_lost_s, "the handover can happen");
+        assert_eq!((r.velocity_deviation_m_s, r.angular_deviation_rad_s), (0.4, 0.2), "the paper's thresholds");
     }
 
     #[test]
