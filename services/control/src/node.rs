@@ -29,7 +29,7 @@ use zenoh::{Session, Wait};
 use crate::StandController;
 use crate::hlip::{HlipController, HlipParams};
 use crate::ik::{Arm, solve_arm};
-use crate::recovery::{Inputs, Recovery, RecoveryParams};
+use crate::recovery::{Inputs, Mode, Recovery, RecoveryParams};
 use brace_core::Kinematics;
 use nalgebra::{Vector2, Vector3};
 use std::collections::VecDeque;
@@ -172,23 +172,29 @@ impl Bracing {
     /// steps, hold-still and clearances, which only srb-mpc-hlip's recovery sends and clears, go back
     /// to the plain gait. The recovery state (walking) and the gait command to publish, once.
     fn stand_down(&mut self, header: Option<msg::Header>) -> (Option<Vec<u8>>, Option<Vec<u8>>) {
-        let dropped = self.recovery.abandon();
-        let rec = dropped.then(|| {
-            msg::RecoveryState {
-                header,
-                mode: self.recovery.mode().name().into(),
-                recoveries: self.recovery.recoveries,
-                reaches: self.recovery.reaches,
-                ..Default::default()
-            }
-            .encode_to_vec()
-        });
-        let plain = msg::GaitCommand::default();
-        let gait = (self.gait_sent != plain).then(|| {
-            self.gait_sent = plain;
-            self.gait_sent.encode_to_vec()
-        });
-        (rec, gait)
+        let rec = self.recovery.abandon().then(|| self.state_message(header, Mode::Walking, false).encode_to_vec());
+        (rec, self.gait_change(msg::GaitCommand::default()))
+    }
+
+    /// The recovery state's mode, fast steps and this run's counts (no brace yet).
+    fn state_message(&self, header: Option<msg::Header>, mode: Mode, fast_steps: bool) -> msg::RecoveryState {
+        msg::RecoveryState {
+            header,
+            mode: mode.name().into(),
+            fast_steps,
+            recoveries: self.recovery.recoveries,
+            reaches: self.recovery.reaches,
+            ..Default::default()
+        }
+    }
+
+    /// `wanted` to publish on cmd/gait if it differs from the command last sent.
+    fn gait_change(&mut self, wanted: msg::GaitCommand) -> Option<Vec<u8>> {
+        (wanted != self.gait_sent).then(|| {
+            let bytes = wanted.encode_to_vec();
+            self.gait_sent = wanted;
+            bytes
+        })
     }
 
     /// Runs the recovery for this tick and adds the arm's command to `out`. `measured` is the
@@ -238,14 +244,7 @@ impl Bracing {
         };
         let o = self.recovery.step(&inputs);
         let v3 = |v: &Vector3<f64>| msg::Vec3 { x: v.x, y: v.y, z: v.z };
-        let mut rec = msg::RecoveryState {
-            header: state.header,
-            mode: o.mode.name().into(),
-            fast_steps: o.fast_steps,
-            recoveries: self.recovery.recoveries,
-            reaches: self.recovery.reaches,
-            ..Default::default()
-        };
+        let mut rec = self.state_message(state.header, o.mode, o.fast_steps);
         if let Some(brace) = o.brace {
             let arm = &self.arms[brace.side];
             // Reach: the arm's joint targets from IK toward the point just beyond the wall. Brace:
@@ -301,12 +300,7 @@ impl Bracing {
             clearances,
             hand_force_world_n: o.hand_force_world_n.as_ref().map(v3),
         };
-        let gait = (wanted != self.gait_sent).then(|| {
-            let bytes = wanted.encode_to_vec();
-            self.gait_sent = wanted;
-            bytes
-        });
-        (rec.encode_to_vec(), gait)
+        (rec.encode_to_vec(), self.gait_change(wanted))
     }
 }
 

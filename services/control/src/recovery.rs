@@ -309,18 +309,20 @@ impl Recovery {
                 let calm = settled_since_s.is_some_and(|s0| t - s0 >= p.settle_s);
                 let side = self.brace.map(|b| b.side).unwrap_or(0);
                 let touched_s = if inp.hand_forces_n[side] > p.contact_force_n { t } else { touched_s };
-                let left_the_wall = t - touched_s >= p.contact_lost_s;
+                let off_the_wall_s = t - touched_s;
                 // Off the wall past contact_felt_within_s (and not yet contact_lost_s: never with
                 // the defaults, where the two are equal), the body rebounding toward the other
                 // wall: that side's hand reaches (this one could only hold the body back from
                 // behind), as after a release, without waiting out contact_lost_s.
-                let rebound = (t - touched_s >= p.contact_felt_within_s)
-                    .then(|| self.push_toward_a_wall(inp))
-                    .flatten()
-                    .filter(|b| b.side != side);
-                if (held >= p.min_hold_s && calm) || held >= p.max_hold_s || left_the_wall {
+                let rebound = || {
+                    (off_the_wall_s >= p.contact_felt_within_s)
+                        .then(|| self.push_toward_a_wall(inp))
+                        .flatten()
+                        .filter(|b| b.side != side)
+                };
+                if (held >= p.min_hold_s && calm) || held >= p.max_hold_s || off_the_wall_s >= p.contact_lost_s {
                     Mode::Releasing { since_s: t }
-                } else if let Some(b) = rebound {
+                } else if let Some(b) = rebound() {
                     self.brace = Some(b);
                     self.reaches += 1;
                     Mode::Reaching { since_s: t }
