@@ -3,8 +3,6 @@
 import csv
 import json
 
-import pytest
-
 from .test_closed_loop import brace, run_json
 
 
@@ -64,20 +62,32 @@ def test_smoke_sweep_writes_rows_summary_figures_and_resumes(tmp_path):
 STEP_START_PUSH = r"^paper-f30-right-h0\.3-v0\.0-t2\.0$"
 
 
-@pytest.mark.parametrize("controller", ["hlip", "srb-mpc-hlip"])
-def test_a_lateral_push_as_a_step_starts_is_stepped_out(tmp_path, controller):
+def test_a_lateral_push_as_a_step_starts_is_stepped_out_by_both_controllers_side_by_side(tmp_path):
     # One paper-grid trial chosen with --only: 30 N from the right for 0.2 s, 0.3 m above the CoM, at
     # 2.0 s as the left foot lifts. Its wide step lands early; before the stance switched at that
     # touchdown, the leg still swinging shoved the body back and both controllers fell about 1.2 s
-    # after the push.
+    # after the push. Two controllers in one sweep: each its own directory, then the comparison.
+    out_dir = tmp_path / "both"
     out = brace(
-        *("sweep", "--grid", "paper", "--only", STEP_START_PUSH, "--controller", controller),
-        *("--jobs", "1", "--out", str(tmp_path / "one"), "--no-plots"),
+        *("sweep", "--grid", "paper", "--only", STEP_START_PUSH, "--controller", "hlip,srb-mpc-hlip"),
+        *("--jobs", "1", "--out", str(out_dir), "--no-plots"),
     )
-    summary = json.loads(out.stdout)
-    assert summary["trials"] == 1 and summary["only"] == STEP_START_PUSH and summary["errors"] == 0, summary
-    rows = list(csv.DictReader((tmp_path / "one" / "trials.csv").open()))
-    assert summary["survived"] == 1, rows
+    both = json.loads(out.stdout)
+    assert [s["controller"] for s in both["sweeps"]] == ["hlip", "srb-mpc-hlip"]
+    for summary in both["sweeps"]:
+        assert summary["trials"] == 1 and summary["only"] == STEP_START_PUSH and summary["errors"] == 0, summary
+        assert summary["config_file"].endswith("brace.toml"), summary
+        rows = list(csv.DictReader((out_dir / summary["controller"] / "trials.csv").open()))
+        assert summary["survived"] == 1, rows
+    comparison = json.loads((out_dir / "comparison.json").read_text())
+    assert comparison == both["comparison"]
+    assert comparison["shared_trials"] == 1
+    assert [s["survived"] for s in comparison["sweeps"]] == [1, 1]
+    assert comparison["by_force_n"] == [{"value": "30", "trials": 1, "survived": [1, 1]}]
+    assert "1 shared trials" in out.stderr
+    # The same table from the two directories afterwards.
+    table = brace("compare", str(out_dir / "hlip"), str(out_dir / "srb-mpc-hlip")).stdout
+    assert "1/1 100.0 %" in table and "hlip survived 0 trials that srb-mpc-hlip did not" in table, table
 
 
 def test_a_sweep_filter_that_matches_nothing_is_refused(tmp_path):

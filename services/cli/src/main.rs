@@ -3,6 +3,7 @@
 mod bench_gateway;
 mod bench_mpc;
 mod bench_perception;
+mod compare;
 mod evaluate;
 mod kinematics_cmd;
 mod launcher;
@@ -55,6 +56,8 @@ enum Cmd {
         /// paper (1440 trials) | in-place (384) | smoke (12) | corridor-push (18) | corridor-late (18, 8 s trials).
         #[arg(long)]
         grid: String,
+        /// A controller, or several separated by commas (hlip,srb-mpc-hlip): each then sweeps the
+        /// same trials into OUT/CONTROLLER/, and OUT/comparison.json puts them side by side.
         #[arg(long, default_value = "hlip")]
         controller: String,
         #[arg(long, default_value_t = 2)]
@@ -72,6 +75,15 @@ enum Cmd {
         /// Skip the figures.
         #[arg(long)]
         no_plots: bool,
+    },
+    /// Sweeps side by side on the trials they share: safe set, by force, side, height and speed,
+    /// failure kinds, and the trials one survived and another did not.
+    Compare {
+        /// Two or more sweep output directories (each with a trials.csv).
+        #[arg(required = true, num_args = 2..)]
+        dirs: Vec<PathBuf>,
+        #[arg(long)]
+        json: bool,
     },
     /// The robot model read from the MJCF.
     Model {
@@ -410,31 +422,50 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
             let _ = session.close().await;
         }
         Cmd::Sweep { grid, controller, jobs, out, only, limit, no_plots } => {
-            check_controller(&controller)?;
-            let summary = sweep::sweep(sweep::SweepOptions {
-                root: root.clone(),
-                config,
-                config_path,
-                grid,
-                controller,
-                jobs,
-                out: out.clone(),
-                only,
-                limit,
-            })
-            .await?;
-            if !no_plots {
-                let status = std::process::Command::new(launcher::python(&root))
-                    .args(["-m", "brace_sim.sweep_plots"])
-                    .arg(&out)
-                    .env("PYTHONPATH", root.join("sim"))
-                    .status()
-                    .context("run the plotting script")?;
-                if !status.success() {
-                    anyhow::bail!("plotting the sweep failed ({status})");
-                }
+            let controllers: Vec<String> =
+                controller.split(',').map(str::trim).filter(|c| !c.is_empty()).map(str::to_string).collect();
+            anyhow::ensure!(!controllers.is_empty(), "--controller names no controller");
+            for c in &controllers {
+                check_controller(c)?;
             }
-            println!("{}", serde_json::to_string(&summary)?);
+            let several = controllers.len() > 1;
+            let mut summaries = Vec::new();
+            for controller in &controllers {
+                let dir = if several { out.join(controller) } else { out.clone() };
+                let summary = sweep::sweep(sweep::SweepOptions {
+                    root: root.clone(),
+                    config: config.clone(),
+                    config_path: config_path.clone(),
+                    grid: grid.clone(),
+                    controller: controller.clone(),
+                    jobs,
+                    out: dir.clone(),
+                    only: only.clone(),
+                    limit,
+                })
+                .await?;
+                if !no_plots {
+                    plot_sweep(&root, &dir)?;
+                }
+                summaries.push(summary);
+            }
+            if several {
+                let dirs: Vec<PathBuf> = controllers.iter().map(|c| out.join(c)).collect();
+                let comparison = compare::compare(dirs.iter().map(|d| compare::load(d)).collect::<Result<_>>()?)?;
+                std::fs::write(out.join("comparison.json"), serde_json::to_string_pretty(&comparison)? + "\n")?;
+                eprint!("{}", compare::render(&comparison));
+                println!("{}", serde_json::to_string(&json!({ "sweeps": summaries, "comparison": comparison }))?);
+            } else {
+                println!("{}", serde_json::to_string(&summaries[0])?);
+            }
+        }
+        Cmd::Compare { dirs, json } => {
+            let comparison = compare::compare(dirs.iter().map(|d| compare::load(d)).collect::<Result<_>>()?)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&comparison)?);
+            } else {
+                print!("{}", compare::render(&comparison));
+            }
         }
         Cmd::Up { port, scenario, controller, no_viewer } => {
             up::up(root, config, config_path, up::UpOptions { port, scenario, controller, no_viewer }).await?;
@@ -442,6 +473,18 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
         Cmd::Kinematics { input } => kinematics_cmd::run(&model_path, &input)?,
     }
     Ok(std::process::ExitCode::SUCCESS)
+}
+
+/// The sweep's Fig. 4-style figures, drawn by `brace_sim.sweep_plots` next to its trials.csv.
+fn plot_sweep(root: &std::path::Path, dir: &std::path::Path) -> Result<()> {
+    let status = std::process::Command::new(launcher::python(root))
+        .args(["-m", "brace_sim.sweep_plots"])
+        .arg(dir)
+        .env("PYTHONPATH", root.join("sim"))
+        .status()
+        .context("run the plotting script")?;
+    anyhow::ensure!(status.success(), "plotting the sweep failed ({status})");
+    Ok(())
 }
 
 fn check_controller(name: &str) -> Result<()> {

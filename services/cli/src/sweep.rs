@@ -288,6 +288,9 @@ pub struct SweepSummary {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub only: Option<String>,
     pub controller: String,
+    /// The configuration file the sweep read: `--config`, else BRACE_CONFIG, else config/brace.toml
+    /// (null: none, the built-in defaults).
+    pub config_file: Option<String>,
     pub trials: usize,
     pub survived: usize,
     pub safe_set_pct: f64,
@@ -407,6 +410,7 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
         grid: opts.grid.clone(),
         only: opts.only.clone(),
         controller: opts.controller.clone(),
+        config_file: opts.config_path.as_ref().map(|p| p.display().to_string()),
         trials: outcomes.len(),
         survived,
         safe_set_pct: if outcomes.is_empty() { 0.0 } else { 100.0 * survived as f64 / outcomes.len() as f64 },

@@ -1,0 +1,438 @@
+//! `brace compare DIR DIR…`: sweeps side by side, on the trials they share.
+//!
+//! A sweep directory holds `trials.csv` (one row per finished trial) and, once the sweep ended,
+//! `summary.json`. Sweeps are compared on the trial ids every one of them finished, so a partial or
+//! `--only` sweep is compared on its part: the safe set of each, the same broken down by push force,
+//! side, height and walking speed, the failure kinds, the worst-case all-direction force of the
+//! in-place grid, and for each pair the trials one survived and the other did not.
+
+use std::collections::{BTreeMap, BTreeSet, HashSet};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+use crate::sweep::{Outcome, worst_case_all_direction};
+
+/// One finished trial as `trials.csv` has it.
+#[derive(Debug, Clone)]
+struct TrialRow {
+    force_n: f64,
+    side: String,
+    height_m: f64,
+    vx_m_s: f64,
+    survived: bool,
+    /// The failure criterion, `error` for a stack that failed to run, empty for a survivor.
+    failure: String,
+}
+
+/// The trials of one sweep directory.
+#[derive(Debug, Clone)]
+pub struct SweepResult {
+    pub dir: PathBuf,
+    /// The directory's name, or its summary's controller where two directories share a name.
+    pub label: String,
+    pub grid: Option<String>,
+    pub controller: Option<String>,
+    pub config_file: Option<String>,
+    trials: BTreeMap<String, TrialRow>,
+}
+
+/// Reads `DIR/trials.csv` (columns by header name) and, when present, `DIR/summary.json`.
+pub fn load(dir: &Path) -> Result<SweepResult> {
+    let csv_path = dir.join("trials.csv");
+    let text = std::fs::read_to_string(&csv_path).with_context(|| format!("read {}", csv_path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().context("trials.csv is empty")?.split(',').collect();
+    let col = |name: &str| {
+        header.iter().position(|h| *h == name).with_context(|| format!("{} has no column {name:?}", csv_path.display()))
+    };
+    let (id, force, side, height, vx, survived, failure, error) = (
+        col("id")?,
+        col("force_n")?,
+        col("side")?,
+        col("height_m")?,
+        col("vx_m_s")?,
+        col("survived")?,
+        col("failure")?,
+        col("error")?,
+    );
+    let mut trials = BTreeMap::new();
+    for line in lines.filter(|l| !l.trim().is_empty()) {
+        let cols: Vec<&str> = line.split(',').collect();
+        if cols.len() < header.len() - 1 {
+            continue; // a row an interrupted sweep cut short (the sweep runs it again)
+        }
+        let num = |i: usize| cols.get(i).and_then(|s| s.parse::<f64>().ok()).unwrap_or(f64::NAN);
+        let errored = cols.get(error).is_some_and(|s| !s.is_empty());
+        trials.insert(
+            cols[id].to_string(),
+            TrialRow {
+                force_n: num(force),
+                side: cols.get(side).unwrap_or(&"").to_string(),
+                height_m: num(height),
+                vx_m_s: num(vx),
+                survived: cols.get(survived) == Some(&"true"),
+                failure: if errored { "error".into() } else { cols.get(failure).unwrap_or(&"").to_string() },
+            },
+        );
+    }
+    let summary: Option<serde_json::Value> =
+        std::fs::read_to_string(dir.join("summary.json")).ok().and_then(|s| serde_json::from_str(&s).ok());
+    let field = |k: &str| summary.as_ref().and_then(|s| s.get(k)).and_then(|v| v.as_str()).map(str::to_string);
+    let label = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| dir.display().to_string());
+    Ok(SweepResult {
+        dir: dir.to_path_buf(),
+        label,
+        grid: field("grid"),
+        controller: field("controller"),
+        config_file: field("config_file"),
+        trials,
+    })
+}
+
+/// One sweep's figures on the shared trials.
+#[derive(Debug, Serialize)]
+pub struct ComparedSweep {
+    pub label: String,
+    pub dir: String,
+    pub grid: Option<String>,
+    pub controller: Option<String>,
+    pub config_file: Option<String>,
+    /// Trials in the directory, shared or not.
+    pub trials_in_dir: usize,
+    pub survived: usize,
+    pub safe_set_pct: f64,
+    /// Failure criterion (or `error`) → trials, on the shared trials.
+    pub failures: BTreeMap<String, usize>,
+    /// In-place grid: the largest force at or below which every shared trial survived, N.
+    pub worst_case_all_direction_n: Option<f64>,
+}
+
+/// Survivors per sweep in one slice of the shared trials (one force, side, height or speed).
+#[derive(Debug, Serialize)]
+pub struct Slice {
+    pub value: String,
+    pub trials: usize,
+    pub survived: Vec<usize>,
+}
+
+/// Between two sweeps (by index into `sweeps`): the shared trials only one of them survived.
+#[derive(Debug, Serialize)]
+pub struct PairDifference {
+    pub a: String,
+    pub b: String,
+    pub survived_only_by_a: usize,
+    pub survived_only_by_b: usize,
+    /// Up to 20 ids of each, to rerun with `--only` or `brace run --scenario DIR/trials/ID.toml`.
+    pub examples_only_a: Vec<String>,
+    pub examples_only_b: Vec<String>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct Comparison {
+    /// Trial ids every sweep finished: what the figures below count.
+    pub shared_trials: usize,
+    pub sweeps: Vec<ComparedSweep>,
+    pub by_force_n: Vec<Slice>,
+    pub by_side: Vec<Slice>,
+    pub by_height_m: Vec<Slice>,
+    pub by_vx_m_s: Vec<Slice>,
+    pub pairs: Vec<PairDifference>,
+}
+
+fn pct(n: usize, of: usize) -> f64 {
+    if of == 0 { 0.0 } else { 100.0 * n as f64 / of as f64 }
+}
+
+/// Compares sweeps on the trials all of them finished. Needs at least two, of one grid where the
+/// summaries say so, and at least one shared trial.
+pub fn compare(mut sweeps: Vec<SweepResult>) -> Result<Comparison> {
+    anyhow::ensure!(sweeps.len() >= 2, "compare needs at least two sweep directories");
+    let grids: BTreeSet<&str> = sweeps.iter().filter_map(|s| s.grid.as_deref()).collect();
+    anyhow::ensure!(
+        grids.len() <= 1,
+        "these sweeps ran different grids: {}",
+        grids.into_iter().collect::<Vec<_>>().join(", ")
+    );
+    let grid = sweeps.iter().find_map(|s| s.grid.clone());
+    // Two directories of one name (runs/a/out, runs/b/out) are told apart by their path.
+    let names: Vec<String> = sweeps.iter().map(|s| s.label.clone()).collect();
+    for s in &mut sweeps {
+        if names.iter().filter(|n| **n == s.label).count() > 1 {
+            s.label = s.dir.display().to_string();
+        }
+    }
+    let mut shared: Vec<&String> = sweeps[0].trials.keys().collect();
+    for s in &sweeps[1..] {
+        shared.retain(|id| s.trials.contains_key(*id));
+    }
+    anyhow::ensure!(
+        !shared.is_empty(),
+        "these sweeps share no finished trial ({})",
+        sweeps.iter().map(|s| format!("{}: {}", s.label, s.trials.len())).collect::<Vec<_>>().join(", ")
+    );
+    let shared_set: HashSet<&str> = shared.iter().map(|s| s.as_str()).collect();
+    let compared = sweeps
+        .iter()
+        .map(|s| {
+            let rows: Vec<(&String, &TrialRow)> =
+                s.trials.iter().filter(|(id, _)| shared_set.contains(id.as_str())).collect();
+            let survived = rows.iter().filter(|(_, r)| r.survived).count();
+            let mut failures = BTreeMap::new();
+            for (_, r) in rows.iter().filter(|(_, r)| !r.survived) {
+                let kind = if r.failure.is_empty() { "unknown".to_string() } else { r.failure.clone() };
+                *failures.entry(kind).or_insert(0) += 1;
+            }
+            let outcomes: Vec<Outcome> = rows
+                .iter()
+                .map(|(id, r)| Outcome {
+                    id: (*id).clone(),
+                    force_n: r.force_n,
+                    survived: r.survived,
+                    error: r.failure == "error",
+                })
+                .collect();
+            ComparedSweep {
+                label: s.label.clone(),
+                dir: s.dir.display().to_string(),
+                grid: s.grid.clone(),
+                controller: s.controller.clone(),
+                config_file: s.config_file.clone(),
+                trials_in_dir: s.trials.len(),
+                survived,
+                safe_set_pct: pct(survived, rows.len()),
+                failures,
+                worst_case_all_direction_n: (grid.as_deref() == Some("in-place"))
+                    .then(|| worst_case_all_direction(&outcomes)),
+            }
+        })
+        .collect();
+    let slices = |key: &dyn Fn(&TrialRow) -> (f64, String)| -> Vec<Slice> {
+        // Sorted by the numeric key (then the text), so 100 N comes after 90 N.
+        let mut groups: BTreeMap<(i64, String), Vec<&String>> = BTreeMap::new();
+        for id in &shared {
+            let (order, value) = key(&sweeps[0].trials[*id]);
+            groups.entry(((order * 1000.0).round() as i64, value)).or_default().push(id);
+        }
+        groups
+            .into_iter()
+            .map(|((_, value), ids)| Slice {
+                value,
+                trials: ids.len(),
+                survived: sweeps.iter().map(|s| ids.iter().filter(|id| s.trials[**id].survived).count()).collect(),
+            })
+            .collect()
+    };
+    let fmt = |x: f64| format!("{x}");
+    let by_force_n = slices(&|r| (r.force_n, fmt(r.force_n)));
+    let by_side = slices(&|r| (0.0, r.side.clone()));
+    let by_height_m = slices(&|r| (r.height_m, fmt(r.height_m)));
+    let by_vx_m_s = slices(&|r| (r.vx_m_s, fmt(r.vx_m_s)));
+    let mut pairs = Vec::new();
+    for i in 0..sweeps.len() {
+        for j in i + 1..sweeps.len() {
+            let only = |a: &SweepResult, b: &SweepResult| -> Vec<String> {
+                shared
+                    .iter()
+                    .filter(|id| a.trials[**id].survived && !b.trials[**id].survived)
+                    .map(|id| (*id).clone())
+                    .collect()
+            };
+            let (only_a, only_b) = (only(&sweeps[i], &sweeps[j]), only(&sweeps[j], &sweeps[i]));
+            pairs.push(PairDifference {
+                a: sweeps[i].label.clone(),
+                b: sweeps[j].label.clone(),
+                survived_only_by_a: only_a.len(),
+                survived_only_by_b: only_b.len(),
+                examples_only_a: only_a.into_iter().take(20).collect(),
+                examples_only_b: only_b.into_iter().take(20).collect(),
+            });
+        }
+    }
+    Ok(Comparison { shared_trials: shared.len(), sweeps: compared, by_force_n, by_side, by_height_m, by_vx_m_s, pairs })
+}
+
+/// The comparison as a text table: one column per sweep.
+pub fn render(c: &Comparison) -> String {
+    use std::fmt::Write;
+    let width = c.sweeps.iter().map(|s| s.label.len()).max().unwrap_or(0).clamp(14, 40);
+    let mut out = String::new();
+    let _ = writeln!(out, "{} shared trials", c.shared_trials);
+    let _ = write!(out, "{:<22}", "");
+    for s in &c.sweeps {
+        let _ = write!(out, " {:>width$}", s.label);
+    }
+    out.push('\n');
+    let row = |out: &mut String, name: &str, cells: Vec<String>| {
+        let _ = write!(out, "{name:<22}");
+        for cell in cells {
+            let _ = write!(out, " {cell:>width$}");
+        }
+        out.push('\n');
+    };
+    row(&mut out, "controller", c.sweeps.iter().map(|s| s.controller.clone().unwrap_or_else(|| "?".into())).collect());
+    if c.sweeps.iter().any(|s| s.config_file.is_some()) {
+        row(
+            &mut out,
+            "config",
+            c.sweeps
+                .iter()
+                .map(|s| {
+                    s.config_file.as_deref().map_or("default".into(), |f| {
+                        Path::new(f).file_name().map_or(f.to_string(), |n| n.to_string_lossy().into_owned())
+                    })
+                })
+                .collect(),
+        );
+    }
+    row(
+        &mut out,
+        "safe set",
+        c.sweeps.iter().map(|s| format!("{}/{} {:.1} %", s.survived, c.shared_trials, s.safe_set_pct)).collect(),
+    );
+    if c.sweeps.iter().any(|s| s.worst_case_all_direction_n.is_some()) {
+        row(
+            &mut out,
+            "worst case",
+            c.sweeps
+                .iter()
+                .map(|s| s.worst_case_all_direction_n.map_or("-".into(), |f| format!("{f} N all dirs")))
+                .collect(),
+        );
+    }
+    for (title, slices, unit) in [
+        ("force", &c.by_force_n, " N"),
+        ("side", &c.by_side, ""),
+        ("height", &c.by_height_m, " m"),
+        ("vx", &c.by_vx_m_s, " m/s"),
+    ] {
+        if slices.len() < 2 {
+            continue;
+        }
+        for slice in slices {
+            row(
+                &mut out,
+                &format!("{title} {}{unit}", slice.value),
+                slice.survived.iter().map(|n| format!("{n}/{}", slice.trials)).collect(),
+            );
+        }
+    }
+    let kinds: BTreeSet<&String> = c.sweeps.iter().flat_map(|s| s.failures.keys()).collect();
+    for kind in kinds {
+        row(
+            &mut out,
+            &format!("fell: {kind}"),
+            c.sweeps.iter().map(|s| s.failures.get(kind).copied().unwrap_or(0).to_string()).collect(),
+        );
+    }
+    for p in &c.pairs {
+        let _ = writeln!(
+            out,
+            "{} survived {} trials that {} did not; {} the other way",
+            p.a, p.survived_only_by_a, p.b, p.survived_only_by_b
+        );
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const HEADER: &str = "id,force_n,side,direction_deg,height_m,vx_m_s,push_t_s,phase,walls,survived,failure,t_fail_s,\
+max_abs_roll_rad,max_abs_pitch_rad,max_com_drop_m,hand_contact_s,wall_s,rtf,error,scenario_file";
+
+    fn write_sweep(dir: &Path, controller: &str, rows: &[(&str, f64, bool, &str)]) {
+        std::fs::create_dir_all(dir).unwrap();
+        let mut csv = format!("{HEADER}\n");
+        for (id, force, survived, failure) in rows {
+            let error = if *failure == "error" { "stack died" } else { "" };
+            let failure = if *failure == "error" { "" } else { failure };
+            csv +=
+                &format!("{id},{force},left,-90,0.1,0.2,2,0,true,{survived},{failure},,0,0,0,0,1,1,{error},x.toml\n");
+        }
+        csv += "paper-cut-short,30,left"; // an interrupted row
+        std::fs::write(dir.join("trials.csv"), csv).unwrap();
+        let summary = serde_json::json!({ "grid": "paper", "controller": controller });
+        std::fs::write(dir.join("summary.json"), summary.to_string()).unwrap();
+    }
+
+    fn scratch(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("brace-compare-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        dir
+    }
+
+    #[test]
+    fn sweeps_are_compared_on_the_trials_they_share() {
+        let root = scratch("shared");
+        write_sweep(
+            &root.join("a"),
+            "hlip",
+            &[("t1", 30.0, true, ""), ("t2", 30.0, false, "roll"), ("t3", 100.0, true, ""), ("t4", 100.0, true, "")],
+        );
+        // b has not run t4 yet, and fails t3 where a survives it.
+        write_sweep(
+            &root.join("b"),
+            "srb-mpc-hlip",
+            &[("t1", 30.0, true, ""), ("t2", 30.0, true, ""), ("t3", 100.0, false, "error")],
+        );
+        let c = compare(vec![load(&root.join("a")).unwrap(), load(&root.join("b")).unwrap()]).unwrap();
+        assert_eq!(c.shared_trials, 3);
+        assert_eq!((c.sweeps[0].survived, c.sweeps[1].survived), (2, 2));
+        assert_eq!(c.sweeps[0].trials_in_dir, 4);
+        assert_eq!(c.sweeps[1].controller.as_deref(), Some("srb-mpc-hlip"));
+        assert_eq!(c.sweeps[0].failures.get("roll"), Some(&1));
+        assert_eq!(c.sweeps[1].failures.get("error"), Some(&1));
+        // 100 N sorts after 30 N.
+        let forces: Vec<&str> = c.by_force_n.iter().map(|s| s.value.as_str()).collect();
+        assert_eq!(forces, ["30", "100"]);
+        assert_eq!(c.by_force_n[0].survived, [1, 2]);
+        assert_eq!(c.by_force_n[1].survived, [1, 0]);
+        assert_eq!((c.pairs[0].survived_only_by_a, c.pairs[0].survived_only_by_b), (1, 1));
+        assert_eq!(c.pairs[0].examples_only_a, ["t3"]);
+        let table = render(&c);
+        assert!(table.contains("3 shared trials"), "{table}");
+        assert!(table.contains("a survived 1 trials that b did not; 1 the other way"), "{table}");
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn in_place_sweeps_are_compared_by_their_worst_case_force_too() {
+        let root = scratch("in-place");
+        write_sweep(
+            &root.join("hlip"),
+            "hlip",
+            &[("f5", 5.0, true, ""), ("f10", 10.0, false, "com_drop"), ("f15", 15.0, true, "")],
+        );
+        write_sweep(
+            &root.join("srb"),
+            "srb-mpc-hlip",
+            &[("f5", 5.0, true, ""), ("f10", 10.0, true, ""), ("f15", 15.0, true, "")],
+        );
+        for d in ["hlip", "srb"] {
+            std::fs::write(root.join(d).join("summary.json"), r#"{"grid":"in-place"}"#).unwrap();
+        }
+        let c = compare(vec![load(&root.join("hlip")).unwrap(), load(&root.join("srb")).unwrap()]).unwrap();
+        assert_eq!(c.sweeps[0].worst_case_all_direction_n, Some(5.0));
+        assert_eq!(c.sweeps[1].worst_case_all_direction_n, Some(15.0));
+        assert!(render(&c).contains("15 N all dirs"));
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn sweeps_of_different_grids_or_without_shared_trials_are_refused() {
+        let root = scratch("refused");
+        write_sweep(&root.join("a"), "hlip", &[("t1", 30.0, true, "")]);
+        write_sweep(&root.join("b"), "hlip", &[("t2", 30.0, true, "")]);
+        let err = compare(vec![load(&root.join("a")).unwrap(), load(&root.join("b")).unwrap()]).unwrap_err();
+        assert!(err.to_string().contains("share no finished trial"), "{err}");
+        std::fs::write(root.join("b/summary.json"), r#"{"grid":"in-place"}"#).unwrap();
+        let err = compare(vec![load(&root.join("a")).unwrap(), load(&root.join("b")).unwrap()]).unwrap_err();
+        assert!(err.to_string().contains("different grids"), "{err}");
+        assert!(compare(vec![load(&root.join("a")).unwrap()]).is_err());
+        assert!(load(&root.join("missing")).is_err());
+        let _ = std::fs::remove_dir_all(&root);
+    }
+}
