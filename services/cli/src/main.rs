@@ -425,6 +425,11 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
             let controllers: Vec<String> =
                 controller.split(',').map(str::trim).filter(|c| !c.is_empty()).map(str::to_string).collect();
             anyhow::ensure!(!controllers.is_empty(), "--controller names no controller");
+            let distinct: std::collections::HashSet<&String> = controllers.iter().collect();
+            anyhow::ensure!(
+                distinct.len() == controllers.len(),
+                "--controller {controller:?} names a controller twice"
+            );
             for c in &controllers {
                 check_controller(c)?;
             }
