@@ -15,8 +15,8 @@ use crate::ik::{Leg, solve_leg};
 use crate::{ControlError, contact_feedforward, gravity_feedforward};
 
 /// The stance leg's law: torso damping through the stance hip, and the two srb-mpc-hlip options
-/// (see [`SrbStanceConfig`]). `hlip`, the baseline, runs with the defaults; srb-mpc-hlip with
-/// `[control.srb_stance]`. τ_hip += D (ω_torso − ω_cmd): the hip's reaction on the torso opposes its
+/// (see [`SrbStanceConfig`]). `hlip`, the baseline, runs with [`SrbStanceConfig::BASELINE`];
+/// srb-mpc-hlip with `[control.srb_stance]`. τ_hip += D (ω_torso − ω_cmd): the hip's reaction on the torso opposes its
 /// rotation (yaw relative to the commanded turn).
 pub type HlipParams = SrbStanceConfig;
 
@@ -43,6 +43,9 @@ pub struct HlipController {
     /// The stance leg's law under hlip (the baseline) and under srb-mpc-hlip.
     params: HlipParams,
     srb_params: HlipParams,
+    /// A recovery is under way (the recovery mode is not walking): with
+    /// `srb_params.baseline_law_while_recovering` srb-mpc-hlip then runs the baseline law.
+    recovering: bool,
     legs: [Leg; 2],
     nominal_q: Vec<f64>,
     kp: Vec<f64>,
@@ -68,6 +71,7 @@ impl HlipController {
             model,
             params,
             srb_params: params,
+            recovering: false,
             legs,
             nominal_q,
             kp,
@@ -83,6 +87,12 @@ impl HlipController {
     pub fn with_srb_params(mut self, srb_params: HlipParams) -> Self {
         self.srb_params = srb_params;
         self
+    }
+
+    /// Whether a recovery is under way (srb-mpc-hlip's recovery mode is not walking), for
+    /// `baseline_law_while_recovering`; the recovery's state of the tick before is soon enough.
+    pub fn set_recovering(&mut self, recovering: bool) {
+        self.recovering = recovering;
     }
 
     /// The measured configuration and its kinematics of the last successful command.
@@ -118,7 +128,11 @@ impl HlipController {
     ) -> Result<(), ControlError> {
         let model = self.model.clone();
         let model = &*model;
-        let params = if name == "srb-mpc-hlip" { self.srb_params } else { self.params };
+        let params = match name {
+            "srb-mpc-hlip" if self.recovering && self.srb_params.baseline_law_while_recovering => HlipParams::BASELINE,
+            "srb-mpc-hlip" => self.srb_params,
+            _ => self.params,
+        };
         let n = model.joints.len();
         let joints = state.joints.as_ref().ok_or(ControlError::Missing("joints"))?;
         crate::check_len("joints.position_rad", &joints.position_rad, n)?;
@@ -295,7 +309,7 @@ mod tests {
             RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap(),
         );
         let n = model.joints.len();
-        let c = HlipController::new(model.clone(), vec![100.0; n], vec![1.0; n], HlipParams::default()).unwrap();
+        let c = HlipController::new(model.clone(), vec![100.0; n], vec![1.0; n], HlipParams::BASELINE).unwrap();
         let p = StepPlanner::new(model.clone(), StepParams::default()).unwrap();
         (model, p, c)
     }
@@ -349,9 +363,10 @@ mod tests {
             stance_joint_velocity_targets: true,
             cancel_swing_hip_roll: true,
             swing_joint_velocity_targets: false,
+            baseline_law_while_recovering: false,
         };
         let build = |srb| {
-            HlipController::new(model.clone(), vec![100.0; n], vec![1.0; n], HlipParams::default())
+            HlipController::new(model.clone(), vec![100.0; n], vec![1.0; n], HlipParams::BASELINE)
                 .unwrap()
                 .with_srb_params(srb)
         };
@@ -364,7 +379,7 @@ mod tests {
         }
         let plan = plan;
         let stance = if plan.stance_foot == Foot::Left as i32 { 0 } else { 1 };
-        let (mut default, mut changed) = (build(HlipParams::default()), build(on));
+        let (mut default, mut changed) = (build(HlipParams::BASELINE), build(on));
         let command = |c: &mut HlipController, srb: bool| {
             let mut out = JointCommand::default();
             if srb { c.step_with_wrench(&state, &plan, None, &mut out) } else { c.step(&state, &plan, &mut out) }
@@ -402,6 +417,15 @@ mod tests {
         let mut c = JointCommand::default();
         swinging.step_with_wrench(&state, &older, None, &mut c).unwrap();
         assert!(swing_legs.iter().all(|&j| c.qd_des_rad_s[j] == 0.0));
+        // baseline_law_while_recovering: during a recovery the baseline law, else the keys' law.
+        let mut switching = build(HlipParams { baseline_law_while_recovering: true, ..on });
+        assert_eq!(command(&mut switching, true), b, "walking: the steadier law");
+        switching.set_recovering(true);
+        assert_eq!(command(&mut switching, true), a, "recovering: the baseline law");
+        changed.set_recovering(true);
+        assert_eq!(command(&mut changed, true), b, "without the key a recovery changes nothing");
+        switching.set_recovering(false);
+        assert_eq!(command(&mut switching, true), b);
     }
 
     #[test]

@@ -372,6 +372,7 @@ impl TickState {
             Active::SrbMpcHlip => {
                 let plan = plan.expect("checked above");
                 let wrench = mpc.and_then(|m| stance_wrench(m, plan));
+                c.hlip.set_recovering(self.bracing.enabled && self.bracing.recovery.mode() != Mode::Walking);
                 let r = c.hlip.step_with_wrench(state, plan, wrench, &mut self.out);
                 if let (Ok(()), true, Some(measured)) = (&r, self.bracing.enabled, c.hlip.measured()) {
                     let (rec, gait) = self.bracing.apply(state, plan, mpc, walls.as_ref(), measured, &mut self.out);
@@ -469,7 +470,7 @@ pub async fn run(
     let stand = StandController::new(model.clone(), &config.control.stand)?;
     let (kp, kd) = stand.gains();
     let hlip = Box::new(
-        HlipController::new(model.clone(), kp, kd, HlipParams::default())?.with_srb_params(config.control.srb_stance),
+        HlipController::new(model.clone(), kp, kd, HlipParams::BASELINE)?.with_srb_params(config.control.srb_stance),
     );
     let arms = [Arm::new(&model, "left_hand", "left_shoulder")?, Arm::new(&model, "right_hand", "right_shoulder")?];
     let bracing = Bracing {

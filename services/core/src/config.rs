@@ -155,7 +155,7 @@ pub struct ControlConfig {
 }
 
 /// The stance leg's joint level under srb-mpc-hlip (services/control/src/hlip.rs). `hlip`, the
-/// paper's baseline, keeps the defaults whatever this says.
+/// paper's baseline, runs [`SrbStanceConfig::BASELINE`] whatever this says.
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SrbStanceConfig {
@@ -171,6 +171,10 @@ pub struct SrbStanceConfig {
     /// reference velocity while the base moves at its estimate (false: zero, so the joint damping
     /// drags the foot behind its reference and it lands late, still reaching for the ground).
     pub swing_joint_velocity_targets: bool,
+    /// While the recovery mode is not walking (a hand reaching, bracing or letting go), the legs run
+    /// [`SrbStanceConfig::BASELINE`] instead of the keys above: the steadier walking law without the
+    /// recovery losing the pushes it was tuned for at the baseline law.
+    pub baseline_law_while_recovering: bool,
 }
 
 impl Default for SrbStanceConfig {
@@ -180,11 +184,22 @@ impl Default for SrbStanceConfig {
             stance_joint_velocity_targets: false,
             cancel_swing_hip_roll: false,
             swing_joint_velocity_targets: false,
+            baseline_law_while_recovering: false,
         }
     }
 }
 
 impl SrbStanceConfig {
+    /// The law of `hlip`, the paper's baseline (srb-mpc-hlip's default too): the stance hip's torso
+    /// damping only, zero joint velocity targets, the swing hip's roll torque left on the torso.
+    pub const BASELINE: SrbStanceConfig = SrbStanceConfig {
+        torso_damping_nm_s_per_rad: [25.0, 25.0, 5.0],
+        stance_joint_velocity_targets: false,
+        cancel_swing_hip_roll: false,
+        swing_joint_velocity_targets: false,
+        baseline_law_while_recovering: false,
+    };
+
     pub fn validate(&self) -> Result<(), String> {
         let [roll, pitch, yaw] = self.torso_damping_nm_s_per_rad;
         let checks = [
@@ -710,6 +725,18 @@ mod tests {
         assert!(c.control.srb_stance.stance_joint_velocity_targets && c.control.srb_stance.cancel_swing_hip_roll);
         assert_eq!((c.mpc, c.stepping, c.control.recovery), (d.mpc, d.stepping, d.control.recovery));
         assert_eq!((c.control.stand.kp_leg, c.control.stand.kd_leg), (d.control.stand.kp_leg, d.control.stand.kd_leg));
+    }
+
+    #[test]
+    fn the_srb_stance_defaults_are_the_baseline_law() {
+        assert_eq!(SrbStanceConfig::default(), SrbStanceConfig::BASELINE);
+        let root = crate::repo_root();
+        let (c, _) = BraceConfig::load(Some(&root.join("config/steady-walking.toml")), &root).unwrap();
+        let (both, _) = BraceConfig::load(Some(&root.join("config/speed-and-steady-torso.toml")), &root).unwrap();
+        assert!(c.control.srb_stance.baseline_law_while_recovering);
+        let without = SrbStanceConfig { baseline_law_while_recovering: false, ..c.control.srb_stance };
+        assert_eq!((without, &c.mpc, &c.stepping), (both.control.srb_stance, &both.mpc, &both.stepping));
+        assert_eq!(c.control.recovery, both.control.recovery);
     }
 
     #[test]
