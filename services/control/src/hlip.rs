@@ -16,8 +16,8 @@ use crate::{ControlError, contact_feedforward, gravity_feedforward};
 
 /// The stance leg's law: torso damping through the stance hip, and the two srb-mpc-hlip options
 /// (see [`SrbStanceConfig`]). `hlip`, the baseline, runs with [`SrbStanceConfig::BASELINE`];
-/// srb-mpc-hlip with `[control.srb_stance]`. τ_hip += D (ω_torso − ω_cmd): the hip's reaction on the torso opposes its
-/// rotation (yaw relative to the commanded turn).
+/// srb-mpc-hlip with `[control.srb_stance]`. τ_hip += D (ω_torso − ω_cmd): the hip's reaction on
+/// the torso opposes its rotation (yaw relative to the commanded turn).
 pub type HlipParams = SrbStanceConfig;
 
 /// The most a lifting swing foot's yaw target jumps toward the heading, rad.
