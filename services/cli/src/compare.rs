@@ -6,77 +6,31 @@
 //! side, height and walking speed, the failure kinds, the worst-case all-direction force of the
 //! in-place grid, and for each pair the trials one survived and the other did not.
 
-use std::collections::{BTreeMap, BTreeSet, HashSet};
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use serde::Serialize;
 
-use crate::sweep::{Outcome, worst_case_all_direction};
-
-/// One finished trial as `trials.csv` has it.
-#[derive(Debug, Clone)]
-struct TrialRow {
-    force_n: f64,
-    side: String,
-    height_m: f64,
-    vx_m_s: f64,
-    survived: bool,
-    /// The failure criterion, `error` for a stack that failed to run, empty for a survivor.
-    failure: String,
-}
+use crate::sweep::{Outcome, read_done, worst_case_all_direction};
 
 /// The trials of one sweep directory.
 #[derive(Debug, Clone)]
 pub struct SweepResult {
     pub dir: PathBuf,
-    /// The directory's name, or its summary's controller where two directories share a name.
+    /// The directory's name, or its path where two directories share a name.
     pub label: String,
     pub grid: Option<String>,
     pub controller: Option<String>,
     pub config_file: Option<String>,
-    trials: BTreeMap<String, TrialRow>,
+    trials: BTreeMap<String, Outcome>,
 }
 
-/// Reads `DIR/trials.csv` (columns by header name) and, when present, `DIR/summary.json`.
+/// Reads `DIR/trials.csv` (as a resumed sweep does) and, when present, `DIR/summary.json`.
 pub fn load(dir: &Path) -> Result<SweepResult> {
     let csv_path = dir.join("trials.csv");
-    let text = std::fs::read_to_string(&csv_path).with_context(|| format!("read {}", csv_path.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().context("trials.csv is empty")?.split(',').collect();
-    let col = |name: &str| {
-        header.iter().position(|h| *h == name).with_context(|| format!("{} has no column {name:?}", csv_path.display()))
-    };
-    let (id, force, side, height, vx, survived, failure, error) = (
-        col("id")?,
-        col("force_n")?,
-        col("side")?,
-        col("height_m")?,
-        col("vx_m_s")?,
-        col("survived")?,
-        col("failure")?,
-        col("error")?,
-    );
-    let mut trials = BTreeMap::new();
-    for line in lines.filter(|l| !l.trim().is_empty()) {
-        let cols: Vec<&str> = line.split(',').collect();
-        if cols.len() < header.len() - 1 {
-            continue; // a row an interrupted sweep cut short (the sweep runs it again)
-        }
-        let num = |i: usize| cols.get(i).and_then(|s| s.parse::<f64>().ok()).unwrap_or(f64::NAN);
-        let errored = cols.get(error).is_some_and(|s| !s.is_empty());
-        trials.insert(
-            cols[id].to_string(),
-            TrialRow {
-                force_n: num(force),
-                side: cols.get(side).unwrap_or(&"").to_string(),
-                height_m: num(height),
-                vx_m_s: num(vx),
-                survived: cols.get(survived) == Some(&"true"),
-                failure: if errored { "error".into() } else { cols.get(failure).unwrap_or(&"").to_string() },
-            },
-        );
-    }
+    anyhow::ensure!(csv_path.is_file(), "{} does not exist", csv_path.display());
+    let trials = read_done(&csv_path)?.into_iter().map(|o| (o.id.clone(), o)).collect();
     let summary: Option<serde_json::Value> =
         std::fs::read_to_string(dir.join("summary.json")).ok().and_then(|s| serde_json::from_str(&s).ok());
     let field = |k: &str| summary.as_ref().and_then(|s| s.get(k)).and_then(|v| v.as_str()).map(str::to_string);
@@ -89,6 +43,11 @@ pub fn load(dir: &Path) -> Result<SweepResult> {
         config_file: field("config_file"),
         trials,
     })
+}
+
+/// [`compare`] of the sweeps in `dirs`.
+pub fn compare_dirs(dirs: &[PathBuf]) -> Result<Comparison> {
+    compare(dirs.iter().map(|d| load(d)).collect::<Result<_>>()?)
 }
 
 /// One sweep's figures on the shared trials.
@@ -172,27 +131,20 @@ pub fn compare(mut sweeps: Vec<SweepResult>) -> Result<Comparison> {
         "these sweeps share no finished trial ({})",
         sweeps.iter().map(|s| format!("{}: {}", s.label, s.trials.len())).collect::<Vec<_>>().join(", ")
     );
-    let shared_set: HashSet<&str> = shared.iter().map(|s| s.as_str()).collect();
     let compared = sweeps
         .iter()
         .map(|s| {
-            let rows: Vec<(&String, &TrialRow)> =
-                s.trials.iter().filter(|(id, _)| shared_set.contains(id.as_str())).collect();
-            let survived = rows.iter().filter(|(_, r)| r.survived).count();
+            let rows: Vec<Outcome> = shared.iter().map(|id| s.trials[*id].clone()).collect();
+            let survived = rows.iter().filter(|r| r.survived).count();
             let mut failures = BTreeMap::new();
-            for (_, r) in rows.iter().filter(|(_, r)| !r.survived) {
-                let kind = if r.failure.is_empty() { "unknown".to_string() } else { r.failure.clone() };
-                *failures.entry(kind).or_insert(0) += 1;
+            for r in rows.iter().filter(|r| !r.survived) {
+                let kind = match (r.error, r.failure.as_str()) {
+                    (true, _) => "error",
+                    (false, "") => "unknown",
+                    (false, kind) => kind,
+                };
+                *failures.entry(kind.to_string()).or_insert(0) += 1;
             }
-            let outcomes: Vec<Outcome> = rows
-                .iter()
-                .map(|(id, r)| Outcome {
-                    id: (*id).clone(),
-                    force_n: r.force_n,
-                    survived: r.survived,
-                    error: r.failure == "error",
-                })
-                .collect();
             ComparedSweep {
                 label: s.label.clone(),
                 dir: s.dir.display().to_string(),
@@ -204,11 +156,11 @@ pub fn compare(mut sweeps: Vec<SweepResult>) -> Result<Comparison> {
                 safe_set_pct: pct(survived, rows.len()),
                 failures,
                 worst_case_all_direction_n: (grid.as_deref() == Some("in-place"))
-                    .then(|| worst_case_all_direction(&outcomes)),
+                    .then(|| worst_case_all_direction(&rows)),
             }
         })
         .collect();
-    let slices = |key: &dyn Fn(&TrialRow) -> (f64, String)| -> Vec<Slice> {
+    let slices = |key: &dyn Fn(&Outcome) -> (f64, String)| -> Vec<Slice> {
         // Sorted by the numeric key (then the text), so 100 N comes after 90 N.
         let mut groups: BTreeMap<(i64, String), Vec<&String>> = BTreeMap::new();
         for id in &shared {
@@ -340,12 +292,11 @@ pub fn render(c: &Comparison) -> String {
 mod tests {
     use super::*;
 
-    const HEADER: &str = "id,force_n,side,direction_deg,height_m,vx_m_s,push_t_s,phase,walls,survived,failure,t_fail_s,\
-max_abs_roll_rad,max_abs_pitch_rad,max_com_drop_m,hand_contact_s,wall_s,rtf,error,scenario_file";
+    use crate::sweep::CSV_HEADER;
 
     fn write_sweep(dir: &Path, controller: &str, rows: &[(&str, f64, bool, &str)]) {
         std::fs::create_dir_all(dir).unwrap();
-        let mut csv = format!("{HEADER}\n");
+        let mut csv = format!("{CSV_HEADER}\n");
         for (id, force, survived, failure) in rows {
             let error = if *failure == "error" { "stack died" } else { "" };
             let failure = if *failure == "error" { "" } else { failure };

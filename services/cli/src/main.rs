@@ -434,7 +434,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 check_controller(c)?;
             }
             let several = controllers.len() > 1;
-            let mut summaries = Vec::new();
+            let (mut summaries, mut dirs) = (Vec::new(), Vec::new());
             for controller in &controllers {
                 let dir = if several { out.join(controller) } else { out.clone() };
                 let summary = sweep::sweep(sweep::SweepOptions {
@@ -453,10 +453,10 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                     plot_sweep(&root, &dir)?;
                 }
                 summaries.push(summary);
+                dirs.push(dir);
             }
             if several {
-                let dirs: Vec<PathBuf> = controllers.iter().map(|c| out.join(c)).collect();
-                let comparison = compare::compare(dirs.iter().map(|d| compare::load(d)).collect::<Result<_>>()?)?;
+                let comparison = compare::compare_dirs(&dirs)?;
                 std::fs::write(out.join("comparison.json"), serde_json::to_string_pretty(&comparison)? + "\n")?;
                 eprint!("{}", compare::render(&comparison));
                 println!("{}", serde_json::to_string(&json!({ "sweeps": summaries, "comparison": comparison }))?);
@@ -465,7 +465,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
             }
         }
         Cmd::Compare { dirs, json } => {
-            let comparison = compare::compare(dirs.iter().map(|d| compare::load(d)).collect::<Result<_>>()?)?;
+            let comparison = compare::compare_dirs(&dirs)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&comparison)?);
             } else {

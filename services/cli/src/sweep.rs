@@ -245,19 +245,27 @@ pub fn grid(name: &str) -> Result<Vec<Trial>> {
     }
 }
 
-const CSV_HEADER: &str = "id,force_n,side,direction_deg,height_m,vx_m_s,push_t_s,phase,walls,survived,failure,t_fail_s,\
+pub const CSV_HEADER: &str = "id,force_n,side,direction_deg,height_m,vx_m_s,push_t_s,phase,walls,survived,failure,t_fail_s,\
 max_abs_roll_rad,max_abs_pitch_rad,max_com_drop_m,hand_contact_s,wall_s,rtf,error,scenario_file";
 
+/// One finished trial, as `trials.csv` has it.
 #[derive(Debug, Clone)]
 pub struct Outcome {
     pub id: String,
     pub force_n: f64,
+    /// The trial's `side`, `height_m` and `vx_m_s` (what `brace compare` breaks the safe set down by).
+    pub side: String,
+    pub height_m: f64,
+    pub vx_m_s: f64,
     pub survived: bool,
+    /// The failure criterion of a trial that fell (empty for a survivor or an error).
+    pub failure: String,
     pub error: bool,
 }
 
-/// Reads the finished trials of an earlier (interrupted) sweep.
-fn read_done(path: &Path) -> Result<Vec<Outcome>> {
+/// Reads the finished trials of a sweep (an interrupted one, to resume; or any, to compare); no
+/// file is none.
+pub fn read_done(path: &Path) -> Result<Vec<Outcome>> {
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(vec![]) };
     let mut lines = text.lines();
     match lines.next() {
@@ -271,10 +279,15 @@ fn read_done(path: &Path) -> Result<Vec<Outcome>> {
         if cols.len() < 19 {
             continue; // a row cut short by an interruption is run again
         }
+        let num = |i: usize| cols[i].parse().unwrap_or(f64::NAN);
         out.push(Outcome {
             id: cols[0].to_string(),
-            force_n: cols[1].parse().unwrap_or(f64::NAN),
+            force_n: num(1),
+            side: cols[2].to_string(),
+            height_m: num(4),
+            vx_m_s: num(5),
             survived: cols[9] == "true",
+            failure: cols[10].to_string(),
             error: !cols[18].is_empty(),
         });
     }
@@ -458,6 +471,7 @@ fn record(
         ),
         Err(e) => (false, None, None, f64::NAN, f64::NAN, f64::NAN, f64::NAN, f64::NAN, format!("{e:#}")),
     };
+    let failure = failure.unwrap_or_default();
     let clean = |s: &str| s.replace([',', '\n', '"'], ";");
     writeln!(
         csv,
@@ -472,7 +486,7 @@ fn record(
         t.phase,
         t.walls,
         survived,
-        failure.unwrap_or_default(),
+        failure,
         t_fail.map(|x| x.to_string()).unwrap_or_default(),
         roll,
         pitch,
@@ -487,7 +501,16 @@ fn record(
     if !error.is_empty() {
         eprintln!("\rbrace sweep: trial {} failed to run: {error}", t.id);
     }
-    outcomes.push(Outcome { id: t.id, force_n: t.force_n, survived, error: !error.is_empty() });
+    outcomes.push(Outcome {
+        id: t.id,
+        force_n: t.force_n,
+        side: t.side,
+        height_m: t.height_m,
+        vx_m_s: t.vx_m_s,
+        survived,
+        failure,
+        error: !error.is_empty(),
+    });
     let n = outcomes.len();
     let elapsed = started.elapsed().as_secs_f64();
     let rate = elapsed / n.max(1) as f64;
@@ -541,7 +564,16 @@ mod tests {
 
     #[test]
     fn worst_case_is_the_largest_force_below_every_failure() {
-        let o = |f: f64, ok: bool| Outcome { id: String::new(), force_n: f, survived: ok, error: false };
+        let o = |f: f64, ok: bool| Outcome {
+            id: String::new(),
+            force_n: f,
+            side: String::new(),
+            height_m: 0.0,
+            vx_m_s: 0.0,
+            survived: ok,
+            failure: String::new(),
+            error: false,
+        };
         assert_eq!(worst_case_all_direction(&[o(5.0, true), o(10.0, true), o(15.0, false), o(20.0, true)]), 10.0);
         assert_eq!(worst_case_all_direction(&[o(5.0, false), o(10.0, true)]), 0.0);
         assert_eq!(worst_case_all_direction(&[o(5.0, true), o(10.0, true)]), 10.0);

@@ -43,9 +43,6 @@ pub struct HlipController {
     /// The stance leg's law under hlip (the baseline) and under srb-mpc-hlip.
     params: HlipParams,
     srb_params: HlipParams,
-    /// A recovery is under way (the recovery mode is not walking): with
-    /// `srb_params.baseline_law_while_recovering` srb-mpc-hlip then runs the baseline law.
-    recovering: bool,
     legs: [Leg; 2],
     nominal_q: Vec<f64>,
     kp: Vec<f64>,
@@ -71,7 +68,6 @@ impl HlipController {
             model,
             params,
             srb_params: params,
-            recovering: false,
             legs,
             nominal_q,
             kp,
@@ -89,12 +85,6 @@ impl HlipController {
         self
     }
 
-    /// Whether a recovery is under way (srb-mpc-hlip's recovery mode is not walking), for
-    /// `baseline_law_while_recovering`; the recovery's state of the tick before is soon enough.
-    pub fn set_recovering(&mut self, recovering: bool) {
-        self.recovering = recovering;
-    }
-
     /// The measured configuration and its kinematics of the last successful command.
     pub fn measured(&self) -> Option<(&[f64], &Kinematics)> {
         self.kin_measured.as_ref().map(|k| (self.qpos.as_slice(), k))
@@ -102,20 +92,23 @@ impl HlipController {
 
     /// Joint command for `state` following `plan` (the plan of the same tick).
     pub fn step(&mut self, state: &BaseState, plan: &StepPlan, out: &mut JointCommand) -> Result<(), ControlError> {
-        self.command(state, plan, None, "hlip", out)
+        self.command(state, plan, None, "hlip", false, out)
     }
 
     /// The same under `srb-mpc-hlip`: the stance foot's feed-forward from a contact wrench (F, M) on
     /// the robot, world frame (the MPC's first input) instead of the HLIP stance law's static weight;
     /// without one (a failed solve, a stance switch between MPC ticks) the HLIP stance law.
+    /// `recovering`: the recovery mode is not walking (its state of the tick before is soon enough),
+    /// where `baseline_law_while_recovering` runs the baseline law.
     pub fn step_with_wrench(
         &mut self,
         state: &BaseState,
         plan: &StepPlan,
         stance_wrench: Option<(Vector3<f64>, Vector3<f64>)>,
+        recovering: bool,
         out: &mut JointCommand,
     ) -> Result<(), ControlError> {
-        self.command(state, plan, stance_wrench, "srb-mpc-hlip", out)
+        self.command(state, plan, stance_wrench, "srb-mpc-hlip", recovering, out)
     }
 
     fn command(
@@ -124,12 +117,13 @@ impl HlipController {
         plan: &StepPlan,
         stance_wrench: Option<(Vector3<f64>, Vector3<f64>)>,
         name: &str,
+        recovering: bool,
         out: &mut JointCommand,
     ) -> Result<(), ControlError> {
         let model = self.model.clone();
         let model = &*model;
         let params = match name {
-            "srb-mpc-hlip" if self.recovering && self.srb_params.baseline_law_while_recovering => HlipParams::BASELINE,
+            "srb-mpc-hlip" if recovering && self.srb_params.baseline_law_while_recovering => HlipParams::BASELINE,
             "srb-mpc-hlip" => self.srb_params,
             _ => self.params,
         };
@@ -380,12 +374,17 @@ mod tests {
         let plan = plan;
         let stance = if plan.stance_foot == Foot::Left as i32 { 0 } else { 1 };
         let (mut default, mut changed) = (build(HlipParams::BASELINE), build(on));
-        let command = |c: &mut HlipController, srb: bool| {
+        let command_while = |c: &mut HlipController, srb: bool, recovering: bool| {
             let mut out = JointCommand::default();
-            if srb { c.step_with_wrench(&state, &plan, None, &mut out) } else { c.step(&state, &plan, &mut out) }
-                .unwrap();
+            if srb {
+                c.step_with_wrench(&state, &plan, None, recovering, &mut out)
+            } else {
+                c.step(&state, &plan, &mut out)
+            }
+            .unwrap();
             out
         };
+        let command = |c: &mut HlipController, srb: bool| command_while(c, srb, false);
         // hlip, the baseline, ignores the srb law.
         assert_eq!(command(&mut default, false), command(&mut changed, false));
         let (a, b) = (command(&mut default, true), command(&mut changed, true));
@@ -415,16 +414,13 @@ mod tests {
         // Without the plan's velocity (an older stepping service) the targets stay zero.
         let older = StepPlan { swing_reference_velocity_world_m_s: None, ..plan.clone() };
         let mut c = JointCommand::default();
-        swinging.step_with_wrench(&state, &older, None, &mut c).unwrap();
+        swinging.step_with_wrench(&state, &older, None, false, &mut c).unwrap();
         assert!(swing_legs.iter().all(|&j| c.qd_des_rad_s[j] == 0.0));
         // baseline_law_while_recovering: during a recovery the baseline law, else the keys' law.
         let mut switching = build(HlipParams { baseline_law_while_recovering: true, ..on });
         assert_eq!(command(&mut switching, true), b, "walking: the steadier law");
-        switching.set_recovering(true);
-        assert_eq!(command(&mut switching, true), a, "recovering: the baseline law");
-        changed.set_recovering(true);
-        assert_eq!(command(&mut changed, true), b, "without the key a recovery changes nothing");
-        switching.set_recovering(false);
+        assert_eq!(command_while(&mut switching, true, true), a, "recovering: the baseline law");
+        assert_eq!(command_while(&mut changed, true, true), b, "without the key a recovery changes nothing");
         assert_eq!(command(&mut switching, true), b);
     }
 

@@ -372,8 +372,8 @@ impl TickState {
             Active::SrbMpcHlip => {
                 let plan = plan.expect("checked above");
                 let wrench = mpc.and_then(|m| stance_wrench(m, plan));
-                c.hlip.set_recovering(self.bracing.enabled && self.bracing.recovery.mode() != Mode::Walking);
-                let r = c.hlip.step_with_wrench(state, plan, wrench, &mut self.out);
+                let recovering = self.bracing.enabled && self.bracing.recovery.mode() != Mode::Walking;
+                let r = c.hlip.step_with_wrench(state, plan, wrench, recovering, &mut self.out);
                 if let (Ok(()), true, Some(measured)) = (&r, self.bracing.enabled, c.hlip.measured()) {
                     let (rec, gait) = self.bracing.apply(state, plan, mpc, walls.as_ref(), measured, &mut self.out);
                     extra = (Some(rec), gait);

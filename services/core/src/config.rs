@@ -179,13 +179,7 @@ pub struct SrbStanceConfig {
 
 impl Default for SrbStanceConfig {
     fn default() -> Self {
-        SrbStanceConfig {
-            torso_damping_nm_s_per_rad: [25.0, 25.0, 5.0],
-            stance_joint_velocity_targets: false,
-            cancel_swing_hip_roll: false,
-            swing_joint_velocity_targets: false,
-            baseline_law_while_recovering: false,
-        }
+        Self::BASELINE
     }
 }
 
