@@ -61,7 +61,7 @@ def test_clarabel_agrees_with_quadprog_on_recorded_qps(tmp_path):
         assert relative <= 1e-4, f"{path.name}: Clarabel and quadprog differ by {relative:.2e} relative"
 
 
-def test_srb_mpc_hlip_walks_10_s_at_0_3_m_s_with_every_solve_answered(tmp_path):
+def test_srb_mpc_hlip_walks_10_s_at_0_3_m_s_steadily_with_every_solve_answered(tmp_path):
     out = subprocess.run(
         [
             str(BRACE),
@@ -86,5 +86,9 @@ def test_srb_mpc_hlip_walks_10_s_at_0_3_m_s_with_every_solve_answered(tmp_path):
     assert s["fell"] is False, s
     assert s["controller"] == "srb-mpc-hlip"
     assert s["vx_rmse_m_s"] < 0.1, s
+    # The steadier stance leg (the defaults since 2026-12-18): the settled roll-rate band was
+    # -0.038 .. +0.054 rad/s here, -0.31 .. +0.30 with hlip's baseline law (config/previous-defaults.toml).
+    band = max(-s["roll_rate_settled_min_rad_s"], s["roll_rate_settled_max_rad_s"])
+    assert band < 0.15, s
     # 250 Hz over 10 s, every solve answered.
     assert s["mpc_solves"] == 2500 and s["mpc_failed_solves"] == 0, s

@@ -75,7 +75,8 @@ pub struct SteppingConfig {
     /// A step's forward (or backward) distance from the stance foot at most, m.
     pub max_step_forward_m: f64,
     /// Per step, the fraction of the step's relative forward speed error added to the correction of
-    /// HLIP's orbit speed (0, shipped = pure HLIP, which walks about a third slower than commanded).
+    /// HLIP's orbit speed (0 = pure HLIP, which walks about a third slower than commanded; shipped
+    /// 0.3 since 2026-12-18, config/previous-defaults.toml has 0).
     pub speed_feedback_gain: f64,
     /// The controllers under which the speed feedback acts (the one in force: the start controller,
     /// then cmd/controller); under any other the gait is pure HLIP and the correction is reset.
@@ -96,7 +97,7 @@ impl Default for SteppingConfig {
             min_step_lateral_m: 0.10,
             max_step_lateral_m: 0.4,
             max_step_forward_m: 0.5,
-            speed_feedback_gain: 0.0,
+            speed_feedback_gain: 0.3,
             speed_feedback_controllers: vec!["srb-mpc-hlip".to_string()],
             speed_correction_max: 0.6,
             speed_feedback_max_error_m_s: 0.25,
@@ -155,7 +156,8 @@ pub struct ControlConfig {
 }
 
 /// The stance leg's joint level under srb-mpc-hlip (services/control/src/hlip.rs). `hlip`, the
-/// paper's baseline, runs [`SrbStanceConfig::BASELINE`] whatever this says.
+/// paper's baseline, runs [`SrbStanceConfig::BASELINE`] whatever this says. The default is
+/// [`SrbStanceConfig::STEADY`] (since 2026-12-18; before, `BASELINE`: config/previous-defaults.toml).
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SrbStanceConfig {
@@ -179,19 +181,32 @@ pub struct SrbStanceConfig {
 
 impl Default for SrbStanceConfig {
     fn default() -> Self {
-        Self::BASELINE
+        Self::STEADY
     }
 }
 
 impl SrbStanceConfig {
-    /// The law of `hlip`, the paper's baseline (srb-mpc-hlip's default too): the stance hip's torso
-    /// damping only, zero joint velocity targets, the swing hip's roll torque left on the torso.
+    /// The law of `hlip`, the paper's baseline (srb-mpc-hlip's default before 2026-12-18): the
+    /// stance hip's torso damping only, zero joint velocity targets, the swing hip's roll torque left
+    /// on the torso.
     pub const BASELINE: SrbStanceConfig = SrbStanceConfig {
         torso_damping_nm_s_per_rad: [25.0, 25.0, 5.0],
         stance_joint_velocity_targets: false,
         cancel_swing_hip_roll: false,
         swing_joint_velocity_targets: false,
         baseline_law_while_recovering: false,
+    };
+
+    /// srb-mpc-hlip's default: the stance leg follows the body riding over the foot, takes the swing
+    /// hip's roll torque off the torso and damps its roll at 150, while walking; from a detected push
+    /// until the recovery walks again it runs [`SrbStanceConfig::BASELINE`], the law the recovery was
+    /// tuned with (config/steady-walking.toml).
+    pub const STEADY: SrbStanceConfig = SrbStanceConfig {
+        torso_damping_nm_s_per_rad: [150.0, 25.0, 5.0],
+        stance_joint_velocity_targets: true,
+        cancel_swing_hip_roll: true,
+        swing_joint_velocity_targets: false,
+        baseline_law_while_recovering: true,
     };
 
     pub fn validate(&self) -> Result<(), String> {
@@ -375,9 +390,10 @@ pub struct MpcConfig {
     pub time_limit_s: f64,
     /// Solve every this many control ticks (2 at 500 Hz control: 250 Hz, the paper's rate).
     pub every_ticks: u32,
-    /// The first horizon step's contacts: the plan's current stance (true) or the schedule's at the
-    /// step's midpoint (false, shipped). At its midpoint the last 20 ms of each step hand the load to
-    /// the swing foot still in the air, and the torso rolls away unsupported (the roll-rate spikes).
+    /// The first horizon step's contacts: the plan's current stance (true, shipped since 2026-12-18)
+    /// or the schedule's at the step's midpoint (false). At its midpoint the last 20 ms of each step
+    /// hand the load to the swing foot still in the air, and the torso rolls away unsupported (the
+    /// roll-rate spikes).
     pub first_step_current_stance: bool,
     /// A later horizon step (k ≥ 1) in which the schedule switches stance gets both feet, each
     /// acting for its share of the step (its wrench scaled by that fraction), instead of the contacts
@@ -417,7 +433,7 @@ impl Default for MpcConfig {
             max_iterations: 50,
             time_limit_s: 0.004,
             every_ticks: 2,
-            first_step_current_stance: false,
+            first_step_current_stance: true,
             split_switching_steps: false,
             orbit_deviation_reference: false,
             deviation_min_steps: 1,
@@ -714,7 +730,7 @@ mod tests {
     fn the_steady_torso_config_changes_only_the_srb_stance_leg() {
         let root = crate::repo_root();
         let (c, _) = BraceConfig::load(Some(&root.join("config/steady-torso.toml")), &root).unwrap();
-        let d = BraceConfig::default();
+        let (d, _) = BraceConfig::load(Some(&root.join("config/previous-defaults.toml")), &root).unwrap();
         assert_ne!(c.control.srb_stance, d.control.srb_stance);
         assert!(c.control.srb_stance.stance_joint_velocity_targets && c.control.srb_stance.cancel_swing_hip_roll);
         assert_eq!((c.mpc, c.stepping, c.control.recovery), (d.mpc, d.stepping, d.control.recovery));
@@ -722,10 +738,25 @@ mod tests {
     }
 
     #[test]
-    fn the_srb_stance_defaults_are_the_baseline_law() {
-        assert_eq!(SrbStanceConfig::default(), SrbStanceConfig::BASELINE);
+    fn the_defaults_are_steady_walking_and_the_previous_defaults_the_baseline_law() {
+        assert_eq!(SrbStanceConfig::default(), SrbStanceConfig::STEADY);
         let root = crate::repo_root();
-        let (c, _) = BraceConfig::load(Some(&root.join("config/steady-walking.toml")), &root).unwrap();
+        let load = |name: &str| BraceConfig::load(Some(&root.join("config").join(name)), &root).unwrap().0;
+        let d = BraceConfig::default();
+        let c = load("steady-walking.toml");
+        assert_eq!((&c.mpc, &c.stepping, c.control.srb_stance), (&d.mpc, &d.stepping, d.control.srb_stance));
+        assert_eq!(c.control.recovery, d.control.recovery);
+        // The previous defaults differ in the three gait changes only.
+        let previous = load("previous-defaults.toml");
+        assert_eq!(previous.control.srb_stance, SrbStanceConfig::BASELINE);
+        assert!(!previous.mpc.first_step_current_stance && previous.stepping.speed_feedback_gain == 0.0);
+        let mpc_on = MpcConfig { first_step_current_stance: true, ..previous.mpc.clone() };
+        let stepping_on =
+            SteppingConfig { speed_feedback_gain: d.stepping.speed_feedback_gain, ..previous.stepping.clone() };
+        assert_eq!(
+            (mpc_on, stepping_on, &previous.control.recovery),
+            (d.mpc.clone(), d.stepping.clone(), &d.control.recovery)
+        );
         let (both, _) = BraceConfig::load(Some(&root.join("config/speed-and-steady-torso.toml")), &root).unwrap();
         assert!(c.control.srb_stance.baseline_law_while_recovering);
         let without = SrbStanceConfig { baseline_law_while_recovering: false, ..c.control.srb_stance };
@@ -781,7 +812,7 @@ mod tests {
     fn the_speed_tracking_config_turns_on_only_the_two_gait_fixes() {
         let root = crate::repo_root();
         let (c, _) = BraceConfig::load(Some(&root.join("config/speed-tracking.toml")), &root).unwrap();
-        let d = BraceConfig::default();
+        let (d, _) = BraceConfig::load(Some(&root.join("config/previous-defaults.toml")), &root).unwrap();
         assert!(c.mpc.first_step_current_stance && !d.mpc.first_step_current_stance);
         assert!(c.stepping.speed_feedback_gain > 0.0 && d.stepping.speed_feedback_gain == 0.0);
         let mpc_off = MpcConfig { first_step_current_stance: false, ..c.mpc.clone() };

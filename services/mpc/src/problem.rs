@@ -266,8 +266,10 @@ mod tests {
         let p = b.build(&s, &plan(), &[]).unwrap();
         assert_eq!(stance(&p, 0), [false, true]);
         assert_eq!(stance(&p, 1), [true, false]);
-        // Off (shipped): the first step is the left foot's from 20 ms before the switch on.
-        let mut midpoint = ProblemBuilder::new(model.clone(), MpcConfig::default()).unwrap();
+        // Off (shipped before 2026-12-18): the first step is the left foot's from 20 ms before the
+        // switch on.
+        let off = MpcConfig { first_step_current_stance: false, ..MpcConfig::default() };
+        let mut midpoint = ProblemBuilder::new(model.clone(), off).unwrap();
         s.header = Some(Header { tick: 145, sim_time_s: 0.29 });
         assert_eq!(stance(&midpoint.build(&s, &plan(), &[]).unwrap(), 0), [true, false]);
     }
