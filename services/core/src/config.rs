@@ -361,7 +361,7 @@ pub struct MpcConfig {
     /// Move blocking: the horizon's steps in consecutive blocks that share one input vector (the
     /// lengths sum to `horizon`; empty = every step its own inputs). A block is split further where
     /// the contacts change inside it. Fewer inputs make a smaller QP; the states and the contact
-    /// timing keep the full resolution.
+    /// timing keep the full resolution. [1, 1, 3, 5] since 2026-12-18 ([1, 1, 2, 3, 3] before).
     pub input_blocks: Vec<usize>,
     /// State weights: θ (roll, pitch, yaw), p_c (x, y, z), ω (x, y, z), ṗ_c (x, y, z).
     pub q: [f64; 12],
@@ -417,7 +417,7 @@ impl Default for MpcConfig {
         MpcConfig {
             horizon: 10,
             dt_s: 0.04,
-            input_blocks: vec![1, 1, 2, 3, 3],
+            input_blocks: vec![1, 1, 3, 5],
             q: [100.0, 100.0, 0.0, 0.0, 0.0, 300.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
             r_force: 1e-4,
             r_moment: 1e-2,
@@ -738,19 +738,26 @@ mod tests {
     }
 
     #[test]
-    fn the_defaults_are_steady_walking_and_the_previous_defaults_the_baseline_law() {
+    fn the_defaults_are_steady_walking_with_four_input_blocks_and_the_previous_defaults_the_baseline_law() {
         assert_eq!(SrbStanceConfig::default(), SrbStanceConfig::STEADY);
         let root = crate::repo_root();
         let load = |name: &str| BraceConfig::load(Some(&root.join("config").join(name)), &root).unwrap().0;
         let d = BraceConfig::default();
         let c = load("steady-walking.toml");
-        assert_eq!((&c.mpc, &c.stepping, c.control.srb_stance), (&d.mpc, &d.stepping, d.control.srb_stance));
+        // steady-walking.toml was measured on the previous defaults' five input blocks.
+        assert_eq!((d.mpc.input_blocks.len(), c.mpc.input_blocks.len()), (4, 5));
+        let c_blocks = MpcConfig { input_blocks: d.mpc.input_blocks.clone(), ..c.mpc.clone() };
+        assert_eq!((&c_blocks, &c.stepping, c.control.srb_stance), (&d.mpc, &d.stepping, d.control.srb_stance));
         assert_eq!(c.control.recovery, d.control.recovery);
-        // The previous defaults differ in the three gait changes only.
+        // The previous defaults differ in the three gait changes and the blocks only.
         let previous = load("previous-defaults.toml");
         assert_eq!(previous.control.srb_stance, SrbStanceConfig::BASELINE);
         assert!(!previous.mpc.first_step_current_stance && previous.stepping.speed_feedback_gain == 0.0);
-        let mpc_on = MpcConfig { first_step_current_stance: true, ..previous.mpc.clone() };
+        let mpc_on = MpcConfig {
+            first_step_current_stance: true,
+            input_blocks: d.mpc.input_blocks.clone(),
+            ..previous.mpc.clone()
+        };
         let stepping_on =
             SteppingConfig { speed_feedback_gain: d.stepping.speed_feedback_gain, ..previous.stepping.clone() };
         assert_eq!(

@@ -9,9 +9,10 @@
 //!   `brace bench mpc` measured.
 //!
 //! Move blocking (`mpc.input_blocks`): consecutive horizon steps share one input vector, split where
-//! the contacts change, so the default [1, 1, 2, 3, 3] solves 5 input groups instead of 10 (one more
-//! per block a stance switch splits) while every step keeps its state, its cost and its contacts. The condensed Hessian, whose
-//! factorisation is most of the solve, shrinks with the square of the inputs.
+//! the contacts change, so the default [1, 1, 3, 5] solves 4 input groups instead of 10 (one more
+//! per block a stance switch splits) while every step keeps its state, its cost and its contacts.
+//! The condensed Hessian, whose factorisation is most of the solve, shrinks with the square of the
+//! inputs.
 //!
 //! A contact out of contact has no inputs at that horizon step (a swing foot is removed from the
 //! problem, not forced to zero): single support solves half the foot inputs of double support. The
@@ -96,9 +97,9 @@ pub enum Formulation {
     Sparse,
     Condensed,
     /// Per contact pattern, whichever `brace bench mpc` measured faster: condensed up to
-    /// [`CONDENSED_MAX_INPUTS`] inputs over the horizon (with the default blocks every pattern but
-    /// both feet and a hand throughout), sparse above, where the dense Hessian's factorisation costs
-    /// more than the states.
+    /// [`CONDENSED_MAX_INPUTS`] inputs over the horizon (with the default four blocks, both feet and
+    /// a hand throughout are 52), sparse above, where the dense Hessian's factorisation costs more
+    /// than the states.
     Auto,
 }
 
