@@ -200,13 +200,13 @@ impl SrbStanceConfig {
     /// srb-mpc-hlip's default: the stance leg follows the body riding over the foot, takes the swing
     /// hip's roll torque off the torso and damps its roll at 150, while walking; from a detected push
     /// until the recovery walks again it runs [`SrbStanceConfig::BASELINE`], the law the recovery was
-    /// tuned with (config/steady-walking.toml).
+    /// tuned with (config/steady-walking.toml). The swing leg's targets stay the baseline's.
     pub const STEADY: SrbStanceConfig = SrbStanceConfig {
         torso_damping_nm_s_per_rad: [150.0, 25.0, 5.0],
         stance_joint_velocity_targets: true,
         cancel_swing_hip_roll: true,
-        swing_joint_velocity_targets: false,
         baseline_law_while_recovering: true,
+        ..Self::BASELINE
     };
 
     pub fn validate(&self) -> Result<(), String> {
@@ -764,7 +764,7 @@ mod tests {
             (mpc_on, stepping_on, &previous.control.recovery),
             (d.mpc.clone(), d.stepping.clone(), &d.control.recovery)
         );
-        let (both, _) = BraceConfig::load(Some(&root.join("config/speed-and-steady-torso.toml")), &root).unwrap();
+        let both = load("speed-and-steady-torso.toml");
         assert!(c.control.srb_stance.baseline_law_while_recovering);
         let without = SrbStanceConfig { baseline_law_while_recovering: false, ..c.control.srb_stance };
         assert_eq!((without, &c.mpc, &c.stepping), (both.control.srb_stance, &both.mpc, &both.stepping));
