@@ -62,6 +62,9 @@ struct Controllers {
     stand: StandController,
     hlip: Box<HlipController>,
     every_ticks: u64,
+    /// `[mpc] solve_on_stance_switch`: the MPC also answers a tick whose plan has another stance
+    /// foot than its last answer's, and in lockstep that tick waits for it.
+    solve_on_stance_switch: bool,
     /// Lockstep: wait for each MPC tick's answer (determinism); real time: use the newest.
     lockstep: bool,
 }
@@ -85,6 +88,22 @@ fn stance_wrench(
     };
     let (f, m) = (f?.to_vector(), m?.to_vector());
     (f.z > 1.0 && f.iter().chain(m.iter()).all(|v| v.is_finite())).then_some((f, m))
+}
+
+/// Whether the MPC answers `tick` (the rule of services/mpc's `MpcService::is_mpc_tick`): every
+/// `every`-th tick, and with `solve_on_stance_switch` a tick whose plan has another stance foot
+/// (`plan_stance`) than the newest answer was solved for (`newest_answer_stance`): a touchdown
+/// between MPC ticks.
+fn mpc_answers_tick(
+    tick: u64,
+    every: u64,
+    solve_on_stance_switch: bool,
+    plan_stance: Option<i32>,
+    newest_answer_stance: Option<i32>,
+) -> bool {
+    tick.is_multiple_of(every)
+        || (solve_on_stance_switch
+            && matches!((plan_stance, newest_answer_stance), (Some(plan), Some(answer)) if plan != answer))
 }
 
 fn tick_of(header: Option<brace_core::msg::Header>) -> u64 {
@@ -343,7 +362,11 @@ impl TickState {
         let mpc = match active {
             Active::SrbMpcHlip => {
                 let every = self.controller.every_ticks;
-                if self.controller.lockstep && tick.is_multiple_of(every) {
+                let newest_stance = self.mpc.latest_up_to(tick).map(|(_, m)| m.stance_foot);
+                let plan_stance = plan.map(|p| p.stance_foot);
+                if self.controller.lockstep
+                    && mpc_answers_tick(tick, every, self.controller.solve_on_stance_switch, plan_stance, newest_stance)
+                {
                     Some(self.mpc.at(tick)?)
                 } else {
                     let max_age = if self.controller.lockstep { every } else { every + REALTIME_MPC_MAX_AGE_TICKS };
@@ -485,7 +508,8 @@ pub async fn run(
         last_starting_tick: None,
     };
     let every_ticks = u64::from(config.mpc.every_ticks);
-    let controller = Controllers { active, stand, hlip, every_ticks, lockstep };
+    let solve_on_stance_switch = config.mpc.solve_on_stance_switch;
+    let controller = Controllers { active, stand, hlip, every_ticks, solve_on_stance_switch, lockstep };
     let outputs = Arc::new(Outputs {
         joint: Arc::new(tick_publisher(&session, &keys.joint_cmd).await?),
         recovery: Arc::new(tick_publisher(&session, &keys.control_recovery).await?),
@@ -535,7 +559,17 @@ pub async fn run(
 
 #[cfg(test)]
 mod tests {
-    use super::detection_paused;
+    use super::{detection_paused, mpc_answers_tick, msg};
+
+    #[test]
+    fn lockstep_waits_for_the_answer_of_a_touchdown_between_mpc_ticks_only_when_it_is_solved() {
+        let (left, right) = (Some(msg::Foot::Left as i32), Some(msg::Foot::Right as i32));
+        assert!(mpc_answers_tick(10, 2, false, right, left), "an MPC tick");
+        assert!(!mpc_answers_tick(11, 2, false, right, left), "off: the touchdown tick uses the last answer");
+        assert!(mpc_answers_tick(11, 2, true, right, left), "on: the touchdown tick has its own answer");
+        assert!(!mpc_answers_tick(11, 2, true, right, right), "that answer is here, or the stance is unchanged");
+        assert!(!mpc_answers_tick(11, 2, true, right, None), "no answer yet: nothing switched");
+    }
 
     #[test]
     fn detection_waits_for_an_answer_solved_after_the_first_step_from_standing() {

@@ -390,6 +390,12 @@ pub struct MpcConfig {
     pub time_limit_s: f64,
     /// Solve every this many control ticks (2 at 500 Hz control: 250 Hz, the paper's rate).
     pub every_ticks: u32,
+    /// Also solve on a tick between those whose step plan has another stance foot than the last
+    /// answer was solved for (the tick a swing foot touches down), and in lockstep the controller
+    /// waits for that answer. Off, a touchdown on such a tick meets the new stance leg with the last
+    /// answer, which has no wrench for it: for that tick the leg runs the HLIP stance law, and the
+    /// torso rolls at up to 0.09 rad/s for 2-4 ms (the band's extremes at 0.5 m/s).
+    pub solve_on_stance_switch: bool,
     /// The first horizon step's contacts: the plan's current stance (true, shipped since 2026-12-18)
     /// or the schedule's at the step's midpoint (false). At its midpoint the last 20 ms of each step
     /// hand the load to the swing foot still in the air, and the torso rolls away unsupported (the
@@ -433,6 +439,7 @@ impl Default for MpcConfig {
             max_iterations: 50,
             time_limit_s: 0.004,
             every_ticks: 2,
+            solve_on_stance_switch: false,
             first_step_current_stance: true,
             split_switching_steps: false,
             orbit_deviation_reference: false,

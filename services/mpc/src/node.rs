@@ -25,6 +25,9 @@ pub struct MpcService {
     builder: ProblemBuilder,
     mpc: Mpc,
     every_ticks: u64,
+    solve_on_stance_switch: bool,
+    /// The tick and the plan's stance foot of the last answer.
+    last_answer: Option<(u64, i32)>,
     solves: u64,
     failed: u64,
 }
@@ -40,11 +43,25 @@ impl MpcService {
         let mut mpc = Mpc::new(config.clone(), Formulation::Auto, 2).map_err(anyhow::Error::msg)?;
         mpc.deterministic = lockstep;
         let every_ticks = u64::from(config.every_ticks);
-        Ok(MpcService { builder: ProblemBuilder::new(model, config)?, mpc, every_ticks, solves: 0, failed: 0 })
+        let solve_on_stance_switch = config.solve_on_stance_switch;
+        Ok(MpcService {
+            builder: ProblemBuilder::new(model, config)?,
+            mpc,
+            every_ticks,
+            solve_on_stance_switch,
+            last_answer: None,
+            solves: 0,
+            failed: 0,
+        })
     }
 
-    pub fn is_mpc_tick(&self, tick: u64) -> bool {
+    /// Whether `tick` (with its step plan) gets an answer: every `every_ticks`-th tick, and with
+    /// `solve_on_stance_switch` a tick whose plan has another stance foot than the last answer's
+    /// (and that tick again when it is re-sent).
+    pub fn is_mpc_tick(&self, tick: u64, plan: &StepPlan) -> bool {
         tick.is_multiple_of(self.every_ticks)
+            || (self.solve_on_stance_switch
+                && self.last_answer.is_some_and(|(t, stance)| t == tick || stance != plan.stance_foot))
     }
 
     /// The answer for `state` and `plan` (the same tick) with the hands that brace on walls (slot 0
@@ -56,8 +73,14 @@ impl MpcService {
         hands: &[Option<crate::HandContact>; 2],
     ) -> msg::MpcSolution {
         self.solves += 1;
-        let mut out =
-            msg::MpcSolution { header: state.header, horizon_dt_s: self.mpc.config.dt_s, ..Default::default() };
+        let tick = state.header.map(|h| h.tick).unwrap_or(0);
+        self.last_answer = Some((tick, plan.stance_foot));
+        let mut out = msg::MpcSolution {
+            header: state.header,
+            horizon_dt_s: self.mpc.config.dt_s,
+            stance_foot: plan.stance_foot,
+            ..Default::default()
+        };
         let result = self
             .builder
             .build(state, plan, hands)
@@ -130,10 +153,13 @@ struct Join {
 
 impl Join {
     fn answer(&mut self, tick: u64) -> Option<Vec<u8>> {
-        if !self.enabled || !self.core.is_mpc_tick(tick) {
+        if !self.enabled {
             return None;
         }
         let (state, plan) = (self.state.at(tick)?, self.plan.at(tick)?);
+        if !self.core.is_mpc_tick(tick, plan) {
+            return None;
+        }
         match self.replay.check(tick) {
             TickAction::Replay(bytes) => Some(bytes),
             TickAction::Ignore => None,
@@ -263,10 +289,43 @@ mod tests {
             RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap(),
         );
         let mut service = MpcService::new(model, MpcConfig::default(), true).unwrap();
-        assert!(service.is_mpc_tick(0) && !service.is_mpc_tick(1) && service.is_mpc_tick(2));
+        let plan = StepPlan::default();
+        assert!(service.is_mpc_tick(0, &plan) && !service.is_mpc_tick(1, &plan) && service.is_mpc_tick(2, &plan));
         let answer = service.solve_with_hands(&BaseState::default(), &StepPlan::default(), &[None, None]);
         assert!(!answer.ok && answer.error.contains("missing"), "{answer:?}");
         assert_eq!((answer.solves, answer.failed_solves), (1, 1));
         assert!(answer.left_foot_force_world_n.is_none(), "no wrench to apply");
+    }
+
+    fn header(tick: u64) -> Option<msg::Header> {
+        Some(msg::Header { tick, sim_time_s: tick as f64 * 0.002, ..Default::default() })
+    }
+
+    #[test]
+    fn a_stance_switch_between_mpc_ticks_gets_its_own_answer_only_when_asked() {
+        let model = Arc::new(
+            RobotModel::from_file(brace_core::repo_root().join(brace_core::model::DEFAULT_MODEL_PATH)).unwrap(),
+        );
+        let left = StepPlan { stance_foot: msg::Foot::Left as i32, ..Default::default() };
+        let right = StepPlan { stance_foot: msg::Foot::Right as i32, ..Default::default() };
+        for on in [false, true] {
+            let config = MpcConfig { solve_on_stance_switch: on, ..MpcConfig::default() };
+            let mut service = MpcService::new(model.clone(), config, true).unwrap();
+            let answer =
+                service.solve_with_hands(&BaseState { header: header(10), ..Default::default() }, &left, &[None, None]);
+            assert_eq!(answer.stance_foot, msg::Foot::Left as i32, "the answer names the stance it was solved for");
+            assert!(!service.is_mpc_tick(11, &left), "the same stance waits for the next MPC tick");
+            assert_eq!(service.is_mpc_tick(11, &right), on, "a touchdown on tick 11 (solve_on_stance_switch = {on})");
+            assert!(service.is_mpc_tick(12, &right));
+            if on {
+                service.solve_with_hands(
+                    &BaseState { header: header(11), ..Default::default() },
+                    &right,
+                    &[None, None],
+                );
+                assert!(service.is_mpc_tick(11, &right), "a re-sent tick is answered again (the replay's)");
+                assert!(!service.is_mpc_tick(13, &right));
+            }
+        }
     }
 }
