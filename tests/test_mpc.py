@@ -92,3 +92,29 @@ def test_srb_mpc_hlip_walks_10_s_at_0_3_m_s_steadily_with_every_solve_answered(t
     assert band < 0.15, s
     # 250 Hz over 10 s, every solve answered.
     assert s["mpc_solves"] == 2500 and s["mpc_failed_solves"] == 0, s
+
+
+def walk_0_5_m_s(*config: str) -> dict:
+    out = subprocess.run(
+        [str(BRACE), *config, "run", "--scenario", "walk", "--controller", "srb-mpc-hlip"]
+        + ["--vx", "0.5", "--duration", "10", "--json"],
+        env=env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def test_paper_roll_band_config_walks_at_0_5_m_s_within_a_third_of_the_defaults_band():
+    """config/paper-roll-band.toml (opt-in): the settled roll-rate band at 0.5 m/s was -0.0241 ..
+    +0.0232 rad/s (the paper's ±0.025), the defaults' -0.089 .. +0.082. The bounds leave room for
+    another CPU's rounding; one extra MPC solve per touchdown between MPC ticks."""
+    s = walk_0_5_m_s("--config", "config/paper-roll-band.toml")
+    assert s["fell"] is False and s["mpc_failed_solves"] == 0, s
+    band = max(-s["roll_rate_settled_min_rad_s"], s["roll_rate_settled_max_rad_s"])
+    assert band < 0.03, s
+    assert s["vx_rmse_m_s"] < 0.05, s
+    # 2500 on the 250 Hz ticks, and at most one more per step (3 a second).
+    assert 2500 < s["mpc_solves"] <= 2530, s

@@ -88,6 +88,12 @@ pub struct SteppingConfig {
     /// than `speed_feedback_min_command_m_s` leave the correction alone, m/s.
     pub speed_feedback_max_error_m_s: f64,
     pub speed_feedback_min_command_m_s: f64,
+    /// The swing foot's apex above the ground, m (its 7-point vertical Bézier peaks there at
+    /// mid-swing): under `hlip` (the paper's baseline) and `stand`.
+    pub swing_apex_m: f64,
+    /// The same under srb-mpc-hlip. The swing foot meets the ground with a vertical speed
+    /// proportional to the apex (about 0.26 m/s at 0.07), and that impact rolls the torso.
+    pub srb_mpc_hlip_swing_apex_m: f64,
 }
 
 impl Default for SteppingConfig {
@@ -102,11 +108,19 @@ impl Default for SteppingConfig {
             speed_correction_max: 0.6,
             speed_feedback_max_error_m_s: 0.25,
             speed_feedback_min_command_m_s: 0.1,
+            swing_apex_m: 0.07,
+            srb_mpc_hlip_swing_apex_m: 0.07,
         }
     }
 }
 
 impl SteppingConfig {
+    /// The swing apex under `controller`, m: `srb_mpc_hlip_swing_apex_m` under srb-mpc-hlip,
+    /// `swing_apex_m` under the others (`hlip`, the paper's baseline, and `stand`).
+    pub fn swing_apex_under(&self, controller: &str) -> f64 {
+        if controller == "srb-mpc-hlip" { self.srb_mpc_hlip_swing_apex_m } else { self.swing_apex_m }
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         let values = [
             ("step_width_m", self.step_width_m, 0.05, 0.5),
@@ -117,6 +131,8 @@ impl SteppingConfig {
             ("speed_correction_max", self.speed_correction_max, 0.0, 1.0),
             ("speed_feedback_max_error_m_s", self.speed_feedback_max_error_m_s, 0.0, 2.0),
             ("speed_feedback_min_command_m_s", self.speed_feedback_min_command_m_s, 0.01, 2.0),
+            ("swing_apex_m", self.swing_apex_m, 0.02, 0.2),
+            ("srb_mpc_hlip_swing_apex_m", self.srb_mpc_hlip_swing_apex_m, 0.02, 0.2),
         ];
         check_ranges("stepping", &values)?;
         if let Some(unknown) =
@@ -891,6 +907,17 @@ mod tests {
         assert!(bad.validate().unwrap_err().contains("brace_arm_gain_scale"));
         let nan = RecoveryConfig { velocity_deviation_m_s: f64::NAN, ..RecoveryConfig::default() };
         assert!(nan.validate().unwrap_err().contains("velocity_deviation_m_s"));
+    }
+
+    #[test]
+    fn the_swing_apex_follows_the_controller_and_hlip_keeps_the_papers() {
+        let c = SteppingConfig { srb_mpc_hlip_swing_apex_m: 0.05, ..SteppingConfig::default() };
+        assert_eq!(
+            (c.swing_apex_under("srb-mpc-hlip"), c.swing_apex_under("hlip"), c.swing_apex_under("stand")),
+            (0.05, 0.07, 0.07)
+        );
+        assert!(SteppingConfig { srb_mpc_hlip_swing_apex_m: 0.01, ..SteppingConfig::default() }.validate().is_err());
+        assert!(SteppingConfig { swing_apex_m: f64::NAN, ..SteppingConfig::default() }.validate().is_err());
     }
 
     #[test]

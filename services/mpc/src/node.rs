@@ -298,7 +298,7 @@ mod tests {
     }
 
     fn header(tick: u64) -> Option<msg::Header> {
-        Some(msg::Header { tick, sim_time_s: tick as f64 * 0.002, ..Default::default() })
+        Some(msg::Header { tick, sim_time_s: tick as f64 * 0.002 })
     }
 
     #[test]

@@ -5,9 +5,10 @@
 //!
 //! Inputs besides the estimate: cmd/velocity (replaces the scenario's schedule; bad values are refused
 //! and counted in every plan), cmd/gait (fast steps from the next step on) and cmd/controller (the
-//! forward speed feedback acts only under `[stepping] speed_feedback_controllers`).
+//! forward speed feedback acts only under `[stepping] speed_feedback_controllers`, and the swing apex
+//! is `srb_mpc_hlip_swing_apex_m` under srb-mpc-hlip).
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use anyhow::Result;
@@ -55,6 +56,8 @@ pub async fn run(
     // Whether the controller in force is one the speed feedback acts under (cmd/controller sets it;
     // each tick hands it to the planner, for which an unchanged value is a no-op).
     let speed_feedback = Arc::new(AtomicBool::new(feedback_under.contains(&controller)));
+    // The swing apex under the controller in force, m (f64 bits; cmd/controller sets it).
+    let swing_apex = Arc::new(AtomicU64::new(config.swing_apex_under(&controller).to_bits()));
     let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
     // The newest gait command not yet handed to the planner.
     let gait: Arc<Mutex<Option<PendingGait>>> = Arc::new(Mutex::new(None));
@@ -68,6 +71,7 @@ pub async fn run(
     let key = keys.estimator_state.clone();
     let (cb_commands, cb_gait) = (commands.clone(), gait.clone());
     let cb_speed_feedback = speed_feedback.clone();
+    let (cb_swing_apex, switch_swing_apex, apex_config) = (swing_apex.clone(), swing_apex, config.clone());
     let subscriber = session
         .declare_subscriber(keys.estimator_state.clone())
         .callback(move |sample| {
@@ -100,6 +104,7 @@ pub async fn run(
                         s.planner.hand_force_world_n = g.hand_force_world_n;
                     }
                     s.planner.set_speed_feedback(cb_speed_feedback.load(Ordering::Relaxed));
+                    s.planner.params.swing_apex_m = f64::from_bits(cb_swing_apex.load(Ordering::Relaxed));
                     let TickState { planner, plan, .. } = &mut *s;
                     if let Err(e) = planner.step(&estimate, command, plan) {
                         s.rejected_states += 1;
@@ -182,6 +187,7 @@ pub async fn run(
                 let gain = if on { feedback_gain } else { 0.0 };
                 tracing::info!(key = %controller_key, speed_feedback_gain = gain, "controller {}", c.name);
                 speed_feedback.store(on, Ordering::Relaxed);
+                switch_swing_apex.store(apex_config.swing_apex_under(&c.name).to_bits(), Ordering::Relaxed);
             }
         })
         .await

@@ -32,6 +32,7 @@ const TOUCHDOWN_AVERAGING: f64 = 0.3;
 pub struct StepParams {
     pub t_ssp_s: f64,
     pub t_ssp_fast_s: f64,
+    /// The swing apex in force, m (`[stepping]`'s for the controller in force: the node sets it).
     pub swing_apex_m: f64,
     /// The command the gait follows changes at most this fast: m/s² for vx and vy, rad/s² for wz.
     pub max_accel: [f64; 3],
@@ -69,7 +70,7 @@ impl StepParams {
         StepParams {
             t_ssp_s: 1.0 / 3.0,
             t_ssp_fast_s: 1.0 / 5.0,
-            swing_apex_m: 0.07,
+            swing_apex_m: stepping.swing_apex_m,
             max_accel: [0.4, 0.4, 1.0],
             early_touchdown_phase: 0.7,
             late_touchdown_max_fraction: 0.25,
