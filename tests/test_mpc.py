@@ -86,12 +86,14 @@ def test_srb_mpc_hlip_walks_10_s_at_0_3_m_s_steadily_with_every_solve_answered(t
     assert s["fell"] is False, s
     assert s["controller"] == "srb-mpc-hlip"
     assert s["vx_rmse_m_s"] < 0.1, s
-    # The steadier stance leg (the defaults since 2026-12-18): the settled roll-rate band was
-    # -0.038 .. +0.054 rad/s here, -0.31 .. +0.30 with hlip's baseline law (config/previous-defaults.toml).
+    # The steadier stance leg and the touchdown solve (the defaults since 2026-12-18): the settled
+    # roll-rate band was -0.038 .. +0.038 rad/s here (-0.038 .. +0.054 without the touchdown solve),
+    # -0.31 .. +0.30 with hlip's baseline law (config/previous-defaults.toml).
     band = max(-s["roll_rate_settled_min_rad_s"], s["roll_rate_settled_max_rad_s"])
     assert band < 0.15, s
-    # 250 Hz over 10 s, every solve answered.
-    assert s["mpc_solves"] == 2500 and s["mpc_failed_solves"] == 0, s
+    # 250 Hz over 10 s, one more at each touchdown between MPC ticks (at most one a step, 3 a
+    # second: [mpc] solve_on_stance_switch), every solve answered.
+    assert 2500 < s["mpc_solves"] <= 2530 and s["mpc_failed_solves"] == 0, s
 
 
 def walk_0_5_m_s(*config: str) -> dict:
@@ -107,9 +109,9 @@ def walk_0_5_m_s(*config: str) -> dict:
     return json.loads(out.stdout)
 
 
-def test_paper_roll_band_config_walks_at_0_5_m_s_within_a_third_of_the_defaults_band():
+def test_paper_roll_band_config_walks_at_0_5_m_s_near_the_papers_band():
     """config/paper-roll-band.toml (opt-in): the settled roll-rate band at 0.5 m/s was -0.0241 ..
-    +0.0232 rad/s (the paper's ±0.025), the defaults' -0.089 .. +0.082. The bounds leave room for
+    +0.0232 rad/s (the paper's ±0.025), the defaults' -0.046 .. +0.047. The bounds leave room for
     another CPU's rounding; one extra MPC solve per touchdown between MPC ticks."""
     s = walk_0_5_m_s("--config", "config/paper-roll-band.toml")
     assert s["fell"] is False and s["mpc_failed_solves"] == 0, s

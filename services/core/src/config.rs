@@ -410,7 +410,8 @@ pub struct MpcConfig {
     /// answer was solved for (the tick a swing foot touches down), and in lockstep the controller
     /// waits for that answer. Off, a touchdown on such a tick meets the new stance leg with the last
     /// answer, which has no wrench for it: for that tick the leg runs the HLIP stance law, and the
-    /// torso rolls at up to 0.09 rad/s for 2-4 ms (the band's extremes at 0.5 m/s).
+    /// torso rolls at up to 0.09 rad/s for 2-4 ms (the band's extremes at 0.5 m/s). On by default
+    /// since 2026-12-18 evening (config/previous-defaults.toml has it off).
     pub solve_on_stance_switch: bool,
     /// The first horizon step's contacts: the plan's current stance (true, shipped since 2026-12-18)
     /// or the schedule's at the step's midpoint (false). At its midpoint the last 20 ms of each step
@@ -455,7 +456,7 @@ impl Default for MpcConfig {
             max_iterations: 50,
             time_limit_s: 0.004,
             every_ticks: 2,
-            solve_on_stance_switch: false,
+            solve_on_stance_switch: true,
             first_step_current_stance: true,
             split_switching_steps: false,
             orbit_deviation_reference: false,
@@ -767,18 +768,22 @@ mod tests {
         let load = |name: &str| BraceConfig::load(Some(&root.join("config").join(name)), &root).unwrap().0;
         let d = BraceConfig::default();
         let c = load("steady-walking.toml");
-        // steady-walking.toml was measured on the previous defaults' five input blocks.
+        // steady-walking.toml was measured on the previous defaults' five input blocks, before the
+        // extra solve at a touchdown between MPC ticks.
         assert_eq!((d.mpc.input_blocks.len(), c.mpc.input_blocks.len()), (4, 5));
-        let c_blocks = MpcConfig { input_blocks: d.mpc.input_blocks.clone(), ..c.mpc.clone() };
+        assert!(d.mpc.solve_on_stance_switch && !c.mpc.solve_on_stance_switch);
+        let c_blocks =
+            MpcConfig { input_blocks: d.mpc.input_blocks.clone(), solve_on_stance_switch: true, ..c.mpc.clone() };
         assert_eq!((&c_blocks, &c.stepping, c.control.srb_stance), (&d.mpc, &d.stepping, d.control.srb_stance));
         assert_eq!(c.control.recovery, d.control.recovery);
-        // The previous defaults differ in the three gait changes and the blocks only.
+        // The previous defaults differ in the three gait changes, the blocks and the touchdown solve.
         let previous = load("previous-defaults.toml");
         assert_eq!(previous.control.srb_stance, SrbStanceConfig::BASELINE);
         assert!(!previous.mpc.first_step_current_stance && previous.stepping.speed_feedback_gain == 0.0);
         let mpc_on = MpcConfig {
             first_step_current_stance: true,
             input_blocks: d.mpc.input_blocks.clone(),
+            solve_on_stance_switch: true,
             ..previous.mpc.clone()
         };
         let stepping_on =
@@ -792,6 +797,20 @@ mod tests {
         let without = SrbStanceConfig { baseline_law_while_recovering: false, ..c.control.srb_stance };
         assert_eq!((without, &c.mpc, &c.stepping), (both.control.srb_stance, &both.mpc, &both.stepping));
         assert_eq!(c.control.recovery, both.control.recovery);
+    }
+
+    #[test]
+    fn the_paper_roll_band_config_changes_only_what_srb_mpc_hlip_reads() {
+        let root = crate::repo_root();
+        let load = |name: &str| BraceConfig::load(Some(&root.join("config").join(name)), &root).unwrap().0;
+        let (c, touchdown, d) = (load("paper-roll-band.toml"), load("touchdown-solve.toml"), BraceConfig::default());
+        assert!(touchdown.mpc.solve_on_stance_switch && c.mpc.solve_on_stance_switch);
+        assert_eq!(touchdown.mpc, d.mpc, "touchdown-solve.toml states the defaults since 2026-12-18 evening");
+        assert!(c.mpc.split_switching_steps && c.mpc.q[6] == 10.0 && c.control.srb_stance.swing_joint_velocity_targets);
+        // hlip's and stand's swing stays the paper's; srb-mpc-hlip's is lower.
+        assert_eq!((c.stepping.swing_apex_under("hlip"), c.stepping.swing_apex_under("srb-mpc-hlip")), (0.07, 0.05));
+        let stepping = SteppingConfig { srb_mpc_hlip_swing_apex_m: d.stepping.srb_mpc_hlip_swing_apex_m, ..c.stepping };
+        assert_eq!((stepping, &c.control.recovery), (d.stepping.clone(), &d.control.recovery));
     }
 
     #[test]
