@@ -21,7 +21,9 @@ use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{self, BaseState, JointCommand, StepPlan};
-use brace_core::node::{TickAction, TickReplay, TickSlot, decode, stay_alive_until_shutdown, tick_publisher};
+use brace_core::node::{
+    TickAction, TickReplay, TickSlot, decode, mpc_answers_tick, stay_alive_until_shutdown, tick_publisher,
+};
 use prost::Message;
 use tokio::sync::watch;
 use zenoh::{Session, Wait};
@@ -88,22 +90,6 @@ fn stance_wrench(
     };
     let (f, m) = (f?.to_vector(), m?.to_vector());
     (f.z > 1.0 && f.iter().chain(m.iter()).all(|v| v.is_finite())).then_some((f, m))
-}
-
-/// Whether the MPC answers `tick` (the rule of services/mpc's `MpcService::is_mpc_tick`): every
-/// `every`-th tick, and with `solve_on_stance_switch` a tick whose plan has another stance foot
-/// (`plan_stance`) than the newest answer was solved for (`newest_answer_stance`): a touchdown
-/// between MPC ticks.
-fn mpc_answers_tick(
-    tick: u64,
-    every: u64,
-    solve_on_stance_switch: bool,
-    plan_stance: Option<i32>,
-    newest_answer_stance: Option<i32>,
-) -> bool {
-    tick.is_multiple_of(every)
-        || (solve_on_stance_switch
-            && matches!((plan_stance, newest_answer_stance), (Some(plan), Some(answer)) if plan != answer))
 }
 
 fn tick_of(header: Option<brace_core::msg::Header>) -> u64 {

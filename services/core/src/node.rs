@@ -125,6 +125,22 @@ impl TickReplay {
     }
 }
 
+/// Whether the MPC answers `tick` (services/mpc answers by it, control in lockstep waits by it): every
+/// `every`-th tick, and with `solve_on_stance_switch` a tick whose plan has another stance foot
+/// (`plan_stance`) than the newest answer was solved for (`newest_answer_stance`): a touchdown
+/// between MPC ticks.
+pub fn mpc_answers_tick(
+    tick: u64,
+    every: u64,
+    solve_on_stance_switch: bool,
+    plan_stance: Option<i32>,
+    newest_answer_stance: Option<i32>,
+) -> bool {
+    tick.is_multiple_of(every)
+        || (solve_on_stance_switch
+            && matches!((plan_stance, newest_answer_stance), (Some(plan), Some(answer)) if plan != answer))
+}
+
 /// The newest message of one input of a per-tick join: a node that answers tick k from several
 /// inputs keeps one slot per input and answers once every slot holds tick k. Older ticks are dropped;
 /// tick 0 (a new run) always replaces.

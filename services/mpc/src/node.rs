@@ -12,7 +12,9 @@ use brace_core::RobotModel;
 use brace_core::config::MpcConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{self, BaseState, StepPlan, Vec3};
-use brace_core::node::{TickAction, TickReplay, TickSlot, decode, stay_alive_until_shutdown, tick_publisher};
+use brace_core::node::{
+    TickAction, TickReplay, TickSlot, decode, mpc_answers_tick, stay_alive_until_shutdown, tick_publisher,
+};
 use nalgebra::Vector3;
 use prost::Message;
 use tokio::sync::watch;
@@ -59,9 +61,9 @@ impl MpcService {
     /// `solve_on_stance_switch` a tick whose plan has another stance foot than the last answer's
     /// (and that tick again when it is re-sent).
     pub fn is_mpc_tick(&self, tick: u64, plan: &StepPlan) -> bool {
-        tick.is_multiple_of(self.every_ticks)
-            || (self.solve_on_stance_switch
-                && self.last_answer.is_some_and(|(t, stance)| t == tick || stance != plan.stance_foot))
+        let last = self.last_answer;
+        mpc_answers_tick(tick, self.every_ticks, self.solve_on_stance_switch, Some(plan.stance_foot), last.map(|a| a.1))
+            || (self.solve_on_stance_switch && last.is_some_and(|(t, _)| t == tick))
     }
 
     /// The answer for `state` and `plan` (the same tick) with the hands that brace on walls (slot 0
