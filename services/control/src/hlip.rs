@@ -211,10 +211,13 @@ impl HlipController {
                 plan.swing_reference_velocity_world_m_s,
             )
         {
-            // The swing IK's base is the estimated one, so its estimated motion carries the foot.
+            // The swing IK's base is the estimated one, so its estimated motion carries the foot. The
+            // foot's yaw target follows the heading, which turns at the commanded rate (a catch-up
+            // after a push, swing_yaw_target_rad's, is left to the position gains).
             let (v, w, foot_v) = (v.to_vector(), w.to_vector(), foot_v.to_vector());
-            if finite(&v) && finite(&w) && finite(&foot_v) {
-                let qd = crate::ik::leg_joint_velocities(model, &q_swing, &self.legs[swing], &v, &w, &foot_v);
+            if finite(&v) && finite(&w) && finite(&foot_v) && wz_command.is_finite() {
+                let leg = &self.legs[swing];
+                let qd = crate::ik::leg_joint_velocities(model, &q_swing, leg, &v, &w, &foot_v, wz_command);
                 for (c, &j) in self.legs[swing].joints.iter().enumerate() {
                     out.qd_des_rad_s[j] = qd[c];
                 }

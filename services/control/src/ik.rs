@@ -108,12 +108,14 @@ pub fn stance_joint_velocities(
         base_velocity_world_m_s,
         base_angular_velocity_world_rad_s,
         &Vector3::zeros(),
+        0.0,
     )
 }
 
-/// The leg's joint velocities, rad/s, that move its foot site at `foot_velocity_world_m_s` (its x
-/// axis not turning) while the base, at `qpos`, moves at `base_velocity_world_m_s` and turns at
-/// `base_angular_velocity_world_rad_s` (damped least squares: a stretched leg gets what it can).
+/// The leg's joint velocities, rad/s, that move its foot site at `foot_velocity_world_m_s` and turn
+/// its x axis about the world's vertical at `foot_yaw_rate_rad_s` while the base, at `qpos`, moves at
+/// `base_velocity_world_m_s` and turns at `base_angular_velocity_world_rad_s` (damped least squares:
+/// a stretched leg gets what it can).
 pub fn leg_joint_velocities(
     model: &RobotModel,
     qpos: &[f64],
@@ -121,6 +123,7 @@ pub fn leg_joint_velocities(
     base_velocity_world_m_s: &Vector3<f64>,
     base_angular_velocity_world_rad_s: &Vector3<f64>,
     foot_velocity_world_m_s: &Vector3<f64>,
+    foot_yaw_rate_rad_s: f64,
 ) -> SVector<f64, 5> {
     const DAMPING: f64 = 1e-3;
     let kin = Kinematics::new(model, qpos);
@@ -131,11 +134,12 @@ pub fn leg_joint_velocities(
     let perpendicular = Matrix3::identity() - a * a.transpose();
     let j = foot_task_jacobian(model, &kin, leg, &perpendicular);
     // The base's motion carries the foot at v + ω × (p − base) and turns its axis at ω; the leg's
-    // joints make up the difference to the foot's own velocity and cancel the turn.
+    // joints make up the difference to the foot's own velocity and turn (about its axis the foot is
+    // free: only the turn across it counts).
     let carried = base_velocity_world_m_s + base_angular_velocity_world_rad_s.cross(&(p - base));
     let relative = foot_velocity_world_m_s - carried;
-    let turned = perpendicular * base_angular_velocity_world_rad_s;
-    let e = SVector::<f64, 6>::new(relative.x, relative.y, relative.z, -turned.x, -turned.y, -turned.z);
+    let turn = perpendicular * (Vector3::z() * foot_yaw_rate_rad_s - base_angular_velocity_world_rad_s);
+    let e = SVector::<f64, 6>::new(relative.x, relative.y, relative.z, turn.x, turn.y, turn.z);
     let jtj = j.transpose() * j + SMatrix::<f64, 5, 5>::identity() * (DAMPING * DAMPING);
     jtj.cholesky().map(|c| c.solve(&(j.transpose() * e))).unwrap_or_else(SVector::zeros)
 }
@@ -163,8 +167,9 @@ mod tests {
         assert!((a - Vector3::x()).norm() < 1e-4, "foot stays flat and straight: {a:?}");
     }
 
-    /// The foot's velocity (world) and its axis' rate when the base at `q0` moves at `v` and turns
-    /// at `w` about z while the leg's joints move at `qd`, by a small finite step.
+    /// The foot's velocity (world), its x axis' rate (world) and that axis, when the base at `q0`
+    /// moves at `v` and turns at `w` about z while the leg's joints move at `qd`, by a small finite
+    /// step.
     fn foot_motion(
         model: &RobotModel,
         leg: &Leg,
@@ -172,7 +177,7 @@ mod tests {
         v: &Vector3<f64>,
         w: &Vector3<f64>,
         qd: &SVector<f64, 5>,
-    ) -> (Vector3<f64>, f64) {
+    ) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
         let foot = |q: &[f64]| {
             let kin = Kinematics::new(model, q);
             let site = &model.sites[leg.site];
@@ -192,7 +197,7 @@ mod tests {
             q1[model.joints[ji].qpos_index] += qd[c] * dt;
         }
         let ((p0, a0), (p1, a1)) = (foot(q0), foot(&q1));
-        ((p1 - p0) / dt, (a1 - a0).norm() / dt)
+        ((p1 - p0) / dt, (a1 - a0) / dt, a0)
     }
 
     #[test]
@@ -202,9 +207,9 @@ mod tests {
         let q0 = model.keyframe("nominal").unwrap().qpos.clone();
         let (v, w) = (Vector3::new(0.4, -0.15, 0.0), Vector3::new(0.0, 0.0, 0.3));
         let qd = stance_joint_velocities(&model, &q0, &leg, &v, &w);
-        let (foot_v, axis_rate) = foot_motion(&model, &leg, &q0, &v, &w, &qd);
+        let (foot_v, axis_rate, _) = foot_motion(&model, &leg, &q0, &v, &w, &qd);
         assert!(foot_v.norm() < 1e-3, "the foot moves at {foot_v:?} m/s (the base at {})", v.norm());
-        assert!(axis_rate < 1e-3, "the foot's axis turns at {axis_rate} rad/s");
+        assert!(axis_rate.norm() < 1e-3, "the foot's axis turns at {axis_rate:?}");
         // Without the joints' motion the base would carry the foot along.
         assert!(qd.norm() > 0.3, "{qd:?}");
     }
@@ -220,10 +225,14 @@ mod tests {
         solve_leg(&model, &mut q0, &leg, &target, &Vector3::x(), 20);
         let (v, w) = (Vector3::new(0.5, 0.1, 0.02), Vector3::new(0.0, 0.0, -0.2));
         let foot_v_wanted = Vector3::new(1.2, -0.1, -0.3);
-        let qd = leg_joint_velocities(&model, &q0, &leg, &v, &w, &foot_v_wanted);
-        let (foot_v, axis_rate) = foot_motion(&model, &leg, &q0, &v, &w, &qd);
-        assert!((foot_v - foot_v_wanted).norm() < 2e-3, "the foot moves at {foot_v:?}, not {foot_v_wanted:?}");
-        assert!(axis_rate < 2e-3, "the foot's axis turns at {axis_rate} rad/s");
+        for yaw_rate in [0.0, 0.5] {
+            let qd = leg_joint_velocities(&model, &q0, &leg, &v, &w, &foot_v_wanted, yaw_rate);
+            let (foot_v, axis_rate, axis) = foot_motion(&model, &leg, &q0, &v, &w, &qd);
+            assert!((foot_v - foot_v_wanted).norm() < 2e-3, "the foot moves at {foot_v:?}, not {foot_v_wanted:?}");
+            // A foot turning about the vertical at r moves its axis a at r z × a.
+            let wanted = Vector3::z().cross(&axis) * yaw_rate;
+            assert!((axis_rate - wanted).norm() < 2e-3, "its axis turns at {axis_rate:?}, not {wanted:?}");
+        }
     }
 }
 

@@ -186,8 +186,9 @@ pub struct SrbStanceConfig {
     /// The stance hip's roll torque also cancels the swing hip's (its reaction on the torso).
     pub cancel_swing_hip_roll: bool,
     /// The swing leg's joint velocity targets are those that move the foot at the plan's swing
-    /// reference velocity while the base moves at its estimate (false: zero, so the joint damping
-    /// drags the foot behind its reference and it lands late, still reaching for the ground).
+    /// reference velocity, turning with the heading, while the base moves at its estimate (false:
+    /// zero, so the joint damping drags the foot behind its reference and it lands late, still
+    /// reaching for the ground).
     pub swing_joint_velocity_targets: bool,
     /// While the recovery mode is not walking (a hand reaching, bracing or letting go), the legs run
     /// [`SrbStanceConfig::BASELINE`] instead of the keys above: the steadier walking law without the
