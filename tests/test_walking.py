@@ -88,6 +88,17 @@ def test_a_lateral_push_as_a_step_starts_is_stepped_out_by_both_controllers_side
     # The same table from the two directories afterwards.
     table = brace("compare", str(out_dir / "hlip"), str(out_dir / "srb-mpc-hlip")).stdout
     assert "1/1 100.0 %" in table and "hlip survived 0 trials that srb-mpc-hlip did not" in table, table
+    # Resumed with nothing left to run, the MPC's totals still cover the trial (trials.csv keeps them).
+    hlip, srb = both["sweeps"]
+    assert (hlip["mpc_solves"], hlip["mpc_counted_trials"]) == (None, 0), hlip
+    assert srb["mpc_solves"] > 1000 and srb["mpc_failed_solves"] == 0 and srb["mpc_counted_trials"] == 1, srb
+    again = brace(
+        *("sweep", "--grid", "paper", "--only", STEP_START_PUSH, "--controller", "hlip,srb-mpc-hlip"),
+        *("--jobs", "1", "--out", str(out_dir), "--no-plots"),
+    )
+    assert "1 already done, 0 to run" in again.stderr
+    resumed = json.loads(again.stdout)["sweeps"][1]
+    assert (resumed["mpc_solves"], resumed["mpc_counted_trials"]) == (srb["mpc_solves"], 1), resumed
 
 
 def test_a_sweep_filter_that_matches_nothing_is_refused(tmp_path):

@@ -301,7 +301,7 @@ mod tests {
             let error = if *failure == "error" { "stack died" } else { "" };
             let failure = if *failure == "error" { "" } else { failure };
             csv +=
-                &format!("{id},{force},left,-90,0.1,0.2,2,0,true,{survived},{failure},,0,0,0,0,1,1,{error},x.toml\n");
+                &format!("{id},{force},left,-90,0.1,0.2,2,0,true,{survived},{failure},,0,0,0,0,1,1,{error},x.toml,,\n");
         }
         csv += "paper-cut-short,30,left"; // an interrupted row
         std::fs::write(dir.join("trials.csv"), csv).unwrap();

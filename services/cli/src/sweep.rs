@@ -245,8 +245,15 @@ pub fn grid(name: &str) -> Result<Vec<Trial>> {
     }
 }
 
+/// `trials.csv`'s header: one row per finished trial. The MPC's solves and failed solves of the
+/// trial come last (empty under a controller without the MPC, or for an error).
 pub const CSV_HEADER: &str = "id,force_n,side,direction_deg,height_m,vx_m_s,push_t_s,phase,walls,survived,failure,t_fail_s,\
-max_abs_roll_rad,max_abs_pitch_rad,max_com_drop_m,hand_contact_s,wall_s,rtf,error,scenario_file";
+max_abs_roll_rad,max_abs_pitch_rad,max_com_drop_m,hand_contact_s,wall_s,rtf,error,scenario_file,mpc_solves,mpc_failed_solves";
+
+/// The header before the MPC columns (sweeps written before 2026-12-18): still read, resumed (in
+/// that format) and compared; their earlier rows carry no solve counts.
+pub const CSV_HEADER_WITHOUT_SOLVES: &str = "id,force_n,side,direction_deg,height_m,vx_m_s,push_t_s,phase,walls,survived,\
+failure,t_fail_s,max_abs_roll_rad,max_abs_pitch_rad,max_com_drop_m,hand_contact_s,wall_s,rtf,error,scenario_file";
 
 /// One finished trial, as `trials.csv` has it.
 #[derive(Debug, Clone)]
@@ -261,26 +268,42 @@ pub struct Outcome {
     /// The failure criterion of a trial that fell (empty for a survivor or an error).
     pub failure: String,
     pub error: bool,
+    /// The trial's MPC solves and failed solves (None: no MPC, an error, or a row without them).
+    pub mpc_counts: Option<(u64, u64)>,
+}
+
+/// A sweep's `trials.csv` as read: its rows, and whether its header has the solve columns.
+pub struct DoneTrials {
+    pub outcomes: Vec<Outcome>,
+    pub with_solves: bool,
 }
 
 /// Reads the finished trials of a sweep (an interrupted one, to resume; or any, to compare); no
 /// file is none.
 pub fn read_done(path: &Path) -> Result<Vec<Outcome>> {
-    let Ok(text) = std::fs::read_to_string(path) else { return Ok(vec![]) };
+    Ok(read_done_trials(path)?.outcomes)
+}
+
+/// [`read_done`] with the file's format: a missing or empty file is the current one.
+pub fn read_done_trials(path: &Path) -> Result<DoneTrials> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(DoneTrials { outcomes: vec![], with_solves: true }) };
     let mut lines = text.lines();
-    match lines.next() {
-        Some(h) if h == CSV_HEADER => {}
+    let with_solves = match lines.next() {
+        Some(h) if h == CSV_HEADER => true,
+        Some(h) if h == CSV_HEADER_WITHOUT_SOLVES => false,
         Some(_) => anyhow::bail!("{} has another header: remove it or use another --out", path.display()),
-        None => return Ok(vec![]),
-    }
-    let mut out = Vec::new();
+        None => true,
+    };
+    let columns = if with_solves { 22 } else { 20 };
+    let mut outcomes = Vec::new();
     for line in lines.filter(|l| !l.trim().is_empty()) {
         let cols: Vec<&str> = line.split(',').collect();
-        if cols.len() < 19 {
+        if cols.len() < columns {
             continue; // a row cut short by an interruption is run again
         }
         let num = |i: usize| cols[i].parse().unwrap_or(f64::NAN);
-        out.push(Outcome {
+        let count = |i: usize| cols[i].parse::<u64>().ok();
+        outcomes.push(Outcome {
             id: cols[0].to_string(),
             force_n: num(1),
             side: cols[2].to_string(),
@@ -289,9 +312,18 @@ pub fn read_done(path: &Path) -> Result<Vec<Outcome>> {
             survived: cols[9] == "true",
             failure: cols[10].to_string(),
             error: !cols[18].is_empty(),
+            mpc_counts: if with_solves { count(20).zip(count(21)) } else { None },
         });
     }
-    Ok(out)
+    Ok(DoneTrials { outcomes, with_solves })
+}
+
+/// The solves and failed solves summed over `outcomes`, and how many trials had counts (None: none).
+fn mpc_totals(outcomes: &[Outcome]) -> Option<(u64, u64, usize)> {
+    outcomes.iter().filter_map(|o| o.mpc_counts).fold(None, |acc, (solves, failed)| {
+        let (s, f, n) = acc.unwrap_or((0, 0, 0));
+        Some((s + solves, f + failed, n + 1))
+    })
 }
 
 #[derive(Debug, Serialize)]
@@ -313,9 +345,12 @@ pub struct SweepSummary {
     pub jobs: usize,
     /// In-place grid: the largest F such that every trial with force <= F survived, N.
     pub worst_case_all_direction_n: Option<f64>,
-    /// MPC controllers: solves and failed solves over the trials of this invocation.
+    /// MPC controllers: solves and failed solves over the trials that counted them
+    /// (`mpc_counted_trials`: all of them, but for rows resumed from a file written before the
+    /// count columns).
     pub mpc_solves: Option<u64>,
     pub mpc_failed_solves: Option<u64>,
+    pub mpc_counted_trials: usize,
 }
 
 pub fn worst_case_all_direction(outcomes: &[Outcome]) -> f64 {
@@ -364,12 +399,14 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
     let jobs = opts.jobs.max(1);
     std::fs::create_dir_all(opts.out.join("trials")).with_context(|| format!("create {}", opts.out.display()))?;
     let csv_path = opts.out.join("trials.csv");
-    let earlier = read_done(&csv_path)?;
+    let DoneTrials { outcomes: earlier, with_solves } = read_done_trials(&csv_path)?;
     let done_ids: HashSet<String> = earlier.iter().map(|o| o.id.clone()).collect();
     let mut csv = std::fs::OpenOptions::new().create(true).append(true).open(&csv_path)?;
     if earlier.is_empty() && std::fs::metadata(&csv_path)?.len() == 0 {
         writeln!(csv, "{CSV_HEADER}")?;
     }
+    // Rows go on in the file's own format, so an older sweep resumes as one table.
+    let csv = &mut CsvFile { file: csv, with_solves };
     let todo: Vec<Trial> = trials.iter().filter(|t| !done_ids.contains(&t.id)).cloned().collect();
     let wanted: HashSet<&str> = trials.iter().map(|t| t.id.as_str()).collect();
     let mut outcomes: Vec<Outcome> = earlier.into_iter().filter(|o| wanted.contains(o.id.as_str())).collect();
@@ -383,7 +420,6 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
         jobs
     );
     let started = Instant::now();
-    let mut mpc_totals: Option<(u64, u64)> = None;
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let spin_us = lockstep_spin_us(jobs, cores);
     let semaphore = Arc::new(Semaphore::new(jobs));
@@ -411,11 +447,11 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
         });
         // Collect whatever finished while we were starting this one.
         while let Some(done) = set.try_join_next() {
-            record(done?, &mut csv, &mut outcomes, &mut mpc_totals, trials.len(), started)?;
+            record(done?, csv, &mut outcomes, trials.len(), started)?;
         }
     }
     while let Some(done) = set.join_next().await {
-        record(done?, &mut csv, &mut outcomes, &mut mpc_totals, trials.len(), started)?;
+        record(done?, csv, &mut outcomes, trials.len(), started)?;
     }
     eprintln!();
     let survived = outcomes.iter().filter(|o| o.survived).count();
@@ -431,8 +467,9 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
         wall_s: started.elapsed().as_secs_f64(),
         jobs,
         worst_case_all_direction_n: (opts.grid == "in-place").then(|| worst_case_all_direction(&outcomes)),
-        mpc_solves: mpc_totals.map(|t| t.0),
-        mpc_failed_solves: mpc_totals.map(|t| t.1),
+        mpc_solves: mpc_totals(&outcomes).map(|t| t.0),
+        mpc_failed_solves: mpc_totals(&outcomes).map(|t| t.1),
+        mpc_counted_trials: mpc_totals(&outcomes).map_or(0, |t| t.2),
     };
     std::fs::write(opts.out.join("summary.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
     Ok(summary)
@@ -440,22 +477,21 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
 
 type Finished = (Trial, PathBuf, Result<runner::RunSummary>, f64);
 
+/// `trials.csv` open for appending, in the format its header has.
+struct CsvFile {
+    file: std::fs::File,
+    with_solves: bool,
+}
+
 fn record(
     done: Finished,
-    csv: &mut std::fs::File,
+    csv: &mut CsvFile,
     outcomes: &mut Vec<Outcome>,
-    mpc_totals: &mut Option<(u64, u64)>,
     total: usize,
     started: Instant,
 ) -> Result<()> {
     let (t, file, result, wall) = done;
-    if let Ok(s) = &result
-        && let (Some(solves), Some(failed)) = (s.mpc_solves, s.mpc_failed_solves)
-    {
-        let acc = mpc_totals.get_or_insert((0, 0));
-        acc.0 += solves;
-        acc.1 += failed;
-    }
+    let mpc_counts = result.as_ref().ok().and_then(|s| s.mpc_solves.zip(s.mpc_failed_solves));
     let (survived, failure, t_fail, roll, pitch, drop, hand, rtf, error) = match &result {
         Ok(s) => (
             !s.fell,
@@ -473,9 +509,14 @@ fn record(
     };
     let failure = failure.unwrap_or_default();
     let clean = |s: &str| s.replace([',', '\n', '"'], ";");
+    let counts = match (csv.with_solves, mpc_counts) {
+        (false, _) => String::new(),
+        (true, Some((solves, failed))) => format!(",{solves},{failed}"),
+        (true, None) => ",,".to_string(),
+    };
     writeln!(
-        csv,
-        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{},{},{}",
+        csv.file,
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{},{},{}{}",
         t.id,
         t.force_n,
         t.side,
@@ -495,9 +536,10 @@ fn record(
         wall,
         rtf,
         clean(&error),
-        file.display()
+        file.display(),
+        counts
     )?;
-    csv.flush()?;
+    csv.file.flush()?;
     if !error.is_empty() {
         eprintln!("\rbrace sweep: trial {} failed to run: {error}", t.id);
     }
@@ -510,6 +552,7 @@ fn record(
         survived,
         failure,
         error: !error.is_empty(),
+        mpc_counts: if csv.with_solves { mpc_counts } else { None },
     });
     let n = outcomes.len();
     let elapsed = started.elapsed().as_secs_f64();
@@ -573,9 +616,35 @@ mod tests {
             survived: ok,
             failure: String::new(),
             error: false,
+            mpc_counts: None,
         };
         assert_eq!(worst_case_all_direction(&[o(5.0, true), o(10.0, true), o(15.0, false), o(20.0, true)]), 10.0);
         assert_eq!(worst_case_all_direction(&[o(5.0, false), o(10.0, true)]), 0.0);
         assert_eq!(worst_case_all_direction(&[o(5.0, true), o(10.0, true)]), 10.0);
+    }
+
+    #[test]
+    fn solve_counts_are_read_back_so_a_resumed_sweep_totals_every_trial() {
+        let dir = std::env::temp_dir().join(format!("brace-sweep-counts-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("trials.csv");
+        let row =
+            |id: &str, tail: &str| format!("{id},30,left,-90,0.1,0.2,2,0,true,true,,,0,0,0,0,1,1,,x.toml{tail}\n");
+        // Two MPC trials and one without the MPC (hlip: empty counts), then a row cut short.
+        let text =
+            format!("{CSV_HEADER}\n{}{}{}paper-cut,30", row("a", ",1500,0"), row("b", ",1490,2"), row("c", ",,"));
+        std::fs::write(&path, text).unwrap();
+        let done = read_done_trials(&path).unwrap();
+        assert!(done.with_solves);
+        let counts: Vec<_> = done.outcomes.iter().map(|o| o.mpc_counts).collect();
+        assert_eq!(counts, [Some((1500, 0)), Some((1490, 2)), None]);
+        assert_eq!(mpc_totals(&done.outcomes), Some((2990, 2, 2)));
+        // A file from before the count columns still reads (and resumes in its own format).
+        let old = format!("{CSV_HEADER_WITHOUT_SOLVES}\n{}", row("a", ""));
+        std::fs::write(&path, old).unwrap();
+        let done = read_done_trials(&path).unwrap();
+        assert!(!done.with_solves && done.outcomes.len() == 1 && done.outcomes[0].mpc_counts.is_none());
+        assert_eq!(mpc_totals(&done.outcomes), None);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
