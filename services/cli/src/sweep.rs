@@ -250,10 +250,9 @@ pub fn grid(name: &str) -> Result<Vec<Trial>> {
 pub const CSV_HEADER: &str = "id,force_n,side,direction_deg,height_m,vx_m_s,push_t_s,phase,walls,survived,failure,t_fail_s,\
 max_abs_roll_rad,max_abs_pitch_rad,max_com_drop_m,hand_contact_s,wall_s,rtf,error,scenario_file,mpc_solves,mpc_failed_solves";
 
-/// The header before the MPC columns (sweeps written before 2026-12-18): still read, resumed (in
-/// that format) and compared; their earlier rows carry no solve counts.
-pub const CSV_HEADER_WITHOUT_SOLVES: &str = "id,force_n,side,direction_deg,height_m,vx_m_s,push_t_s,phase,walls,survived,\
-failure,t_fail_s,max_abs_roll_rad,max_abs_pitch_rad,max_com_drop_m,hand_contact_s,wall_s,rtf,error,scenario_file";
+/// The solve columns at the end of [`CSV_HEADER`]. A header without them (sweeps written before
+/// 2026-12-18) is still read, resumed (in that format) and compared; its rows carry no solve counts.
+const SOLVE_COLUMNS: &str = ",mpc_solves,mpc_failed_solves";
 
 /// One finished trial, as `trials.csv` has it.
 #[derive(Debug, Clone)]
@@ -288,13 +287,13 @@ pub fn read_done(path: &Path) -> Result<Vec<Outcome>> {
 pub fn read_done_trials(path: &Path) -> Result<DoneTrials> {
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(DoneTrials { outcomes: vec![], with_solves: true }) };
     let mut lines = text.lines();
-    let with_solves = match lines.next() {
-        Some(h) if h == CSV_HEADER => true,
-        Some(h) if h == CSV_HEADER_WITHOUT_SOLVES => false,
-        Some(_) => anyhow::bail!("{} has another header: remove it or use another --out", path.display()),
-        None => true,
+    let header = lines.next().unwrap_or(CSV_HEADER);
+    let with_solves = match header {
+        CSV_HEADER => true,
+        h if CSV_HEADER.strip_suffix(SOLVE_COLUMNS) == Some(h) => false,
+        _ => anyhow::bail!("{} has another header: remove it or use another --out", path.display()),
     };
-    let columns = if with_solves { 22 } else { 20 };
+    let columns = header.split(',').count();
     let mut outcomes = Vec::new();
     for line in lines.filter(|l| !l.trim().is_empty()) {
         let cols: Vec<&str> = line.split(',').collect();
@@ -455,6 +454,7 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
     }
     eprintln!();
     let survived = outcomes.iter().filter(|o| o.survived).count();
+    let mpc_totals = mpc_totals(&outcomes);
     let summary = SweepSummary {
         grid: opts.grid.clone(),
         only: opts.only.clone(),
@@ -467,9 +467,9 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
         wall_s: started.elapsed().as_secs_f64(),
         jobs,
         worst_case_all_direction_n: (opts.grid == "in-place").then(|| worst_case_all_direction(&outcomes)),
-        mpc_solves: mpc_totals(&outcomes).map(|t| t.0),
-        mpc_failed_solves: mpc_totals(&outcomes).map(|t| t.1),
-        mpc_counted_trials: mpc_totals(&outcomes).map_or(0, |t| t.2),
+        mpc_solves: mpc_totals.map(|t| t.0),
+        mpc_failed_solves: mpc_totals.map(|t| t.1),
+        mpc_counted_trials: mpc_totals.map_or(0, |t| t.2),
     };
     std::fs::write(opts.out.join("summary.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
     Ok(summary)
@@ -552,7 +552,7 @@ fn record(
         survived,
         failure,
         error: !error.is_empty(),
-        mpc_counts: if csv.with_solves { mpc_counts } else { None },
+        mpc_counts,
     });
     let n = outcomes.len();
     let elapsed = started.elapsed().as_secs_f64();
@@ -640,7 +640,7 @@ mod tests {
         assert_eq!(counts, [Some((1500, 0)), Some((1490, 2)), None]);
         assert_eq!(mpc_totals(&done.outcomes), Some((2990, 2, 2)));
         // A file from before the count columns still reads (and resumes in its own format).
-        let old = format!("{CSV_HEADER_WITHOUT_SOLVES}\n{}", row("a", ""));
+        let old = format!("{}\n{}", CSV_HEADER.strip_suffix(SOLVE_COLUMNS).unwrap(), row("a", ""));
         std::fs::write(&path, old).unwrap();
         let done = read_done_trials(&path).unwrap();
         assert!(!done.with_solves && done.outcomes.len() == 1 && done.outcomes[0].mpc_counts.is_none());

@@ -8,7 +8,6 @@
 //! forward speed feedback acts only under `[stepping] speed_feedback_controllers`, and the swing apex
 //! is `srb_mpc_hlip_swing_apex_m` under srb-mpc-hlip).
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use anyhow::Result;
@@ -41,6 +40,23 @@ struct PendingGait {
     hand_force_world_n: Vector3<f64>,
 }
 
+/// What the gait takes from the controller in force.
+#[derive(Debug, Clone, Copy)]
+struct ControllerGait {
+    /// The forward speed feedback acts (`[stepping] speed_feedback_controllers`).
+    speed_feedback: bool,
+    swing_apex_m: f64,
+}
+
+impl ControllerGait {
+    fn of(config: &SteppingConfig, controller: &str) -> Self {
+        ControllerGait {
+            speed_feedback: config.speed_feedback_controllers.iter().any(|c| c == controller),
+            swing_apex_m: config.swing_apex_under(controller),
+        }
+    }
+}
+
 /// Runs the stepping service until `shutdown` turns true; `controller` is the one in force at start.
 pub async fn run(
     session: Session,
@@ -52,12 +68,9 @@ pub async fn run(
     shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
     let planner = StepPlanner::new(model, StepParams::with_config(&config))?;
-    let (feedback_under, feedback_gain) = (config.speed_feedback_controllers.clone(), config.speed_feedback_gain);
-    // Whether the controller in force is one the speed feedback acts under (cmd/controller sets it;
-    // each tick hands it to the planner, for which an unchanged value is a no-op).
-    let speed_feedback = Arc::new(AtomicBool::new(feedback_under.contains(&controller)));
-    // The swing apex under the controller in force, m (f64 bits; cmd/controller sets it).
-    let swing_apex = Arc::new(AtomicU64::new(config.swing_apex_under(&controller).to_bits()));
+    // What the gait takes from the controller in force, not yet handed to the planner (the start
+    // controller's, then cmd/controller's).
+    let controller_gait = Arc::new(Mutex::new(Some(ControllerGait::of(&config, &controller))));
     let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
     // The newest gait command not yet handed to the planner.
     let gait: Arc<Mutex<Option<PendingGait>>> = Arc::new(Mutex::new(None));
@@ -70,8 +83,7 @@ pub async fn run(
     }));
     let key = keys.estimator_state.clone();
     let (cb_commands, cb_gait) = (commands.clone(), gait.clone());
-    let cb_speed_feedback = speed_feedback.clone();
-    let (cb_swing_apex, switch_swing_apex, apex_config) = (swing_apex.clone(), swing_apex, config.clone());
+    let cb_controller_gait = controller_gait.clone();
     let subscriber = session
         .declare_subscriber(keys.estimator_state.clone())
         .callback(move |sample| {
@@ -103,8 +115,12 @@ pub async fn run(
                         s.planner.clearances = g.clearances;
                         s.planner.hand_force_world_n = g.hand_force_world_n;
                     }
-                    s.planner.set_speed_feedback(cb_speed_feedback.load(Ordering::Relaxed));
-                    s.planner.params.swing_apex_m = f64::from_bits(cb_swing_apex.load(Ordering::Relaxed));
+                    if let Ok(mut c) = cb_controller_gait.lock()
+                        && let Some(c) = c.take()
+                    {
+                        s.planner.set_speed_feedback(c.speed_feedback);
+                        s.planner.params.swing_apex_m = c.swing_apex_m;
+                    }
                     let TickState { planner, plan, .. } = &mut *s;
                     if let Err(e) = planner.step(&estimate, command, plan) {
                         s.rejected_states += 1;
@@ -183,11 +199,12 @@ pub async fn run(
             if let Ok(c) = decode::<ControllerCommand>(&sample)
                 && brace_core::CONTROLLERS.contains(&c.name.as_str())
             {
-                let on = feedback_under.contains(&c.name);
-                let gain = if on { feedback_gain } else { 0.0 };
+                let gait = ControllerGait::of(&config, &c.name);
+                let gain = if gait.speed_feedback { config.speed_feedback_gain } else { 0.0 };
                 tracing::info!(key = %controller_key, speed_feedback_gain = gain, "controller {}", c.name);
-                speed_feedback.store(on, Ordering::Relaxed);
-                switch_swing_apex.store(apex_config.swing_apex_under(&c.name).to_bits(), Ordering::Relaxed);
+                if let Ok(mut pending) = controller_gait.lock() {
+                    *pending = Some(gait);
+                }
             }
         })
         .await
