@@ -95,12 +95,14 @@ function onFrame(f) {
   }
   const fo = f.forces;
   pushPoint(charts.forces, [f.t_s, fo.left_foot_n, fo.right_foot_n, fo.left_hand_n, fo.right_hand_n]);
-  // The recovery mode (reaching, bracing, releasing) shows as "recovering" while the robot walks.
+  // The recovery mode (reaching, bracing, releasing, stepping) shows as "recovering" while the robot
+  // walks; stepping uses no hand.
   const rec = f.recovery && f.recovery.mode !== "walking" ? f.recovery.mode : null;
   const mode = rec && f.mode === "walking" ? "recovering" : f.mode;
   pushPoint(charts.mpc, [f.t_s, Math.max(0, MODES.indexOf(mode)), f.mpc ? f.mpc.solve_us : null]);
   dirty = true;
-  $("mode").textContent = mode + (rec ? ` (${rec}, ${f.recovery.hand} hand)` : "") + (f.controller ? ` · ${f.controller}` : "");
+  const detail = rec === "stepping" ? " (stepping, no hand)" : rec ? ` (${rec}, ${f.recovery.hand} hand)` : "";
+  $("mode").textContent = mode + detail + (f.controller ? ` · ${f.controller}` : "");
   $("mode").dataset.mode = mode;
   $("clock").textContent = `t = ${f.t_s.toFixed(2)} s · tick ${f.tick}` + (f.scenario ? ` · ${f.scenario}` : "");
   $("fallen").hidden = !f.fallen;

@@ -52,12 +52,22 @@ def recovery_config(tmp_path: Path) -> tuple[Path, dict]:
 
 
 def run(
-    tmp_path: Path, config: Path, name: str, walls: str, push: str, duration_s: float = 6.0, vx: float = 0.5
+    tmp_path: Path,
+    config: Path,
+    name: str,
+    walls: str,
+    push: str,
+    duration_s: float = 6.0,
+    vx: float = 0.5,
+    mirror: bool = False,
 ) -> tuple[dict, list[dict]]:
     scenario = tmp_path / f"{name}.toml"
     scenario.write_text(WALK.format(name=name, walls=walls, push=push, duration=duration_s, vx=vx))
-    truth = tmp_path / f"{name}.csv"
-    out = brace("--config", str(config), "run", "--scenario", str(scenario), "--json", "--truth-csv", str(truth))
+    truth = tmp_path / f"{name}{'-mirror' if mirror else ''}.csv"
+    extra = ["--mirror"] if mirror else []
+    out = brace(
+        "--config", str(config), "run", "--scenario", str(scenario), *extra, "--json", "--truth-csv", str(truth)
+    )
     with truth.open() as f:
         return json.loads(out.stdout), list(csv.DictReader(f))
 
@@ -136,11 +146,94 @@ def test_fig5_braces_on_each_wall_in_turn_and_survives():
     assert touched("right", 12.0, 14.0) and not touched("left", 12.0, 14.0)
 
 
-def test_a_push_without_a_wall_raises_no_hand(tmp_path):
+def test_a_push_without_a_wall_raises_no_hand_and_is_met_by_stepping(tmp_path):
     config, thresholds = recovery_config(tmp_path)
-    r, _ = run(tmp_path, config, "open-push", "", PUSH_FROM_LEFT)
+    assert thresholds["step_without_wall"] is True
+    push = PUSH_FROM_LEFT.replace("-100.0", "-60.0")
+    r, _ = run(tmp_path, config, "open-push", "", push, vx=0.3)
     detectable = r["mpc_max_horizontal_velocity_deviation_m_s"] > thresholds["velocity_deviation_m_s"]
     assert detectable, "the push is detectable: " + json.dumps(r)
+    assert r["recovery_reaches"] == 0 and r["recoveries"] == 0, r
+    assert r["recovery_steps_without_wall"] == 1 and not r["fell"], r
+    assert r["recovery_mode_at_end"] == "walking", r
+
+
+def extremes(rows: list[dict], column: str) -> tuple[float, float]:
+    values = [float(row[column]) for row in rows]
+    return min(values), max(values)
+
+
+def test_a_pushed_braced_run_and_its_mirror_image_agree(tmp_path):
+    """`brace run --mirror` runs the scenario's mirror image (walls swap sides, the push's y flips) with
+    the gait starting on the other foot: the outcome mirrors. The two runs' sensor noise is not
+    mirrored, so they drift apart after the brace; hence the window (the push and the second after
+    it) and the tolerances (seen: roll within 0.012 rad, vy 0.03 m/s, y 0.007 m; the hand's peak
+    force, an impact, 348 against 223 N)."""
+    config, _ = recovery_config(tmp_path)
+    a, rows_a = run(tmp_path, config, "mirror-push", CORRIDOR, PUSH_FROM_LEFT)
+    b, rows_b = run(tmp_path, config, "mirror-push", CORRIDOR, PUSH_FROM_LEFT, mirror=True)
+    assert b["scenario"] == "mirror-push-mirror", b
+    for key in ("fell", "failure", "recoveries", "recovery_reaches", "recovery_mode_at_end"):
+        assert a[key] == b[key], (key, a, b)
+    assert not a["fell"] and a["recoveries"] == 1, a
+    # The hand used swaps: the right one on the right wall, then the left one on the left wall.
+    assert any(r["right_hand_wall"] == "1" for r in rows_a) and not any(r["left_hand_wall"] == "1" for r in rows_a)
+    assert any(r["left_hand_wall"] == "1" for r in rows_b) and not any(r["right_hand_wall"] == "1" for r in rows_b)
+
+    def window(rows: list[dict]) -> list[dict]:
+        return [row for row in rows if 2.0 <= float(row["t_s"]) <= 3.0]
+
+    for column, tolerance in (("roll_rad", 0.02), ("com_vy_m_s", 0.05), ("com_y_m", 0.03)):
+        (lo_a, hi_a), (lo_b, hi_b) = extremes(window(rows_a), column), extremes(window(rows_b), column)
+        assert abs(lo_a + hi_b) < tolerance and abs(hi_a + lo_b) < tolerance, (column, lo_a, hi_a, lo_b, hi_b)
+    force_a, force_b = a["max_hand_force_n"], b["max_hand_force_n"]
+    assert abs(force_a - force_b) < 0.5 * max(force_a, force_b), (force_a, force_b)
+
+
+def test_path_keeping_keeps_the_gait_on_the_line_it_started_on(tmp_path):
+    """Pure HLIP keeps no lateral position: the first step from standing leaves the robot about
+    0.14 m toward the first swing foot's side, nearer one wall than the other (pushes toward the far
+    wall then fell far more often). Path keeping (experiments/path-keeping.toml) walks it back to the
+    start line, from either first foot; without it (the defaults) the offset stays."""
+    defaults, _ = recovery_config(tmp_path)
+    config = REPO / "experiments" / "path-keeping.toml"
+
+    def mean_offset(rows: list[dict]) -> float:
+        late = [float(row["com_y_m"]) for row in rows if float(row["t_s"]) >= 3.0]
+        return sum(late) / len(late)
+
+    _, rows = run(tmp_path, config, "keep-line", CORRIDOR, "", vx=0.3)
+    assert abs(mean_offset(rows)) < 0.04, mean_offset(rows)
+    _, rows = run(tmp_path, config, "keep-line-mirror", CORRIDOR, "", vx=0.3, mirror=True)
+    assert abs(mean_offset(rows)) < 0.04, mean_offset(rows)
+    _, rows = run(tmp_path, defaults, "drift", CORRIDOR, "", vx=0.3)
+    assert mean_offset(rows) > 0.08, mean_offset(rows)
+
+
+def walls_toml(distance_m: float = 0.5, tilt_deg: float = 0.0, yaw_deg: tuple[float, float] = (0.0, 0.0)) -> str:
+    return "".join(
+        f'[[walls]]\nside = "{side}"\ndistance = {distance_m}\ntilt_deg = {tilt_deg}\nyaw_deg = {yaw}\n'
+        for side, yaw in zip(("left", "right"), yaw_deg, strict=True)
+    )
+
+
+@pytest.mark.parametrize(
+    "name,walls,vx",
+    [
+        ("tilted-in-10", walls_toml(tilt_deg=10.0), 0.5),
+        ("tilted-in-8", walls_toml(tilt_deg=8.0), 0.0),
+        ("tilted-away-10", walls_toml(tilt_deg=-10.0), 0.25),
+        ("narrow-0.40", walls_toml(distance_m=0.40), 0.5),
+        ("yawed-5", walls_toml(yaw_deg=(5.0, -5.0)), 0.3),
+    ],
+)
+def test_walking_between_tilted_narrow_or_yawed_walls_raises_no_hand(tmp_path, name, walls, vx):
+    """No push, no reach: walls leaning in or away, a corridor of half-width 0.40 m, and walls
+    turned 5 degrees."""
+    config, _ = recovery_config(tmp_path)
+    duration = 6.0 if name.startswith("yawed") else 10.0
+    r, _ = run(tmp_path, config, name, walls, "", duration_s=duration, vx=vx)
+    assert not r["fell"], r
     assert r["recovery_reaches"] == 0 and r["recoveries"] == 0, r
 
 

@@ -1,6 +1,6 @@
 """Figures of a sweep directory, like the paper's Fig. 4: `python -m brace_sim.sweep_plots DIR`.
 
-- paper / smoke grids: the safe set over push force x height, one panel per walking speed and push
+- paper, beyond, open and smoke grids: the safe set over push force x height, one panel per walking speed and push
   side; each cell is coloured by the fraction of its push times that were survived.
 - in-place grid: a polar plot of push direction x force, each point coloured by the fraction of the
   three gait phases survived, with the worst-case all-direction force drawn as a circle.
@@ -61,7 +61,7 @@ def plot_paper(rows: list[dict], summary: dict, out: Path) -> list[Path]:
                     ok, n = cells.get((side, vx, f, h), (0, 0))
                     if n:
                         ax.scatter([f], [h], s=120, marker="s", c=[CMAP(ok / n)], edgecolors="k", linewidths=0.3)
-            ax.set_title(f"push from {side}, vx {vx:.1f} m/s", fontsize=8)
+            ax.set_title(f"push from {side}, vx {vx:g} m/s", fontsize=8)
             ax.set_xticks(forces)
             ax.set_yticks(heights)
             ax.tick_params(labelsize=6)

@@ -142,6 +142,10 @@ struct RunArgs {
     /// Record every tick's estimate and step plan (length-delimited RecordedTick messages).
     #[arg(long)]
     record: Option<PathBuf>,
+    /// Run the scenario's mirror image about the x-z plane (walls swap sides; the y components of
+    /// pushes and commands and the yaw rate flip) with the gait starting on the other foot.
+    #[arg(long)]
+    mirror: bool,
 }
 
 #[derive(Subcommand)]
@@ -268,6 +272,10 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 .then(|| [args.vx.unwrap_or(0.0), args.vy.unwrap_or(0.0), args.wz.unwrap_or(0.0)]);
             runner::apply_overrides(&mut scenario, args.controller, args.duration, args.seed, velocity)?;
             check_controller(&scenario.controller)?;
+            if args.mirror {
+                scenario = brace_core::scenario::mirror(&scenario);
+                config.stepping.mirror_first_swing_foot();
+            }
             let summary = runner::run(runner::RunOptions {
                 root,
                 config,

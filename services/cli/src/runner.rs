@@ -65,7 +65,10 @@ pub struct RunSummary {
     pub recoveries: u64,
     /// Pushes detected with a wall in reach: reaches started (a hand raised), this run.
     pub recovery_reaches: u64,
-    /// The recovery mode's state at the run's last tick (walking, reaching, bracing, releasing);
+    /// Pushes detected with no wall in reach, met by stepping alone (no hand), this run.
+    pub recovery_steps_without_wall: u64,
+    /// The recovery mode's state at the run's last tick (walking, reaching, bracing, releasing,
+    /// stepping);
     /// null without the recovery mode.
     pub recovery_mode_at_end: Option<String>,
     pub max_hand_force_n: f64,
@@ -269,6 +272,7 @@ async fn drive(
     let (mut mpc_last_tick, mut mpc_counts, mut mpc_times) = (None::<u64>, None::<(u64, u64)>, Vec::new());
     let (mut dev_v, mut dev_w, mut max_hand_force_n, mut recoveries) = (None::<f64>, None::<f64>, 0.0f64, 0u64);
     let (mut dev_v_xy, mut dev_tilt, mut reaches) = (None::<f64>, None::<f64>, 0u64);
+    let mut steps_without_wall = 0u64;
     let mut last_mode: Option<(u64, String)> = None;
     loop {
         tokio::select! {
@@ -315,6 +319,7 @@ async fn drive(
                     last_mode = Some((tick, r.mode.clone()));
                 }
                 reaches = reaches.max(r.reaches);
+                steps_without_wall = steps_without_wall.max(r.steps_without_wall);
                 if let Some(rec) = recorder.as_deref_mut() {
                     rec.recovery.insert(r.header.map(|h| h.tick).unwrap_or(0), r);
                 }
@@ -422,6 +427,7 @@ async fn drive(
         mpc_max_tilt_rate_deviation_rad_s: dev_tilt,
         recoveries,
         recovery_reaches: reaches,
+        recovery_steps_without_wall: steps_without_wall,
         recovery_mode_at_end: last_mode.map(|(_, mode)| mode),
         max_hand_force_n,
         rtt_p50_us: rtt.p50_us,

@@ -7,6 +7,10 @@
 //! - `paper`: the paper's 1440 trials (REFERENCE.md §1): force 30..100 N step 10, both sides, height
 //!   0.1..0.5 m above the CoM, vx 0..0.5 m/s, push at 2.0 / 2.5 / 3.0 s for 0.2 s, in the default
 //!   corridor (walls at y = ±0.5 m). A push "from the left" pushes toward −y.
+//! - `beyond`: past the paper's forces, in the same corridor: 120..200 N step 20, both sides, 0.1,
+//!   0.3 and 0.5 m above the CoM, vx 0, 0.25 and 0.5 m/s, push at 2.0 / 2.5 / 3.0 s: 270 trials.
+//! - `open`: the same structure with no walls: 20..60 N step 10, 0 and 0.2 m above the CoM, vx 0,
+//!   0.3 and 0.5 m/s: 180 trials.
 //! - `in-place`: stepping in place, no walls, pushes at CoM height in 8 directions, 5..80 N step 5,
 //!   at three phases of the gait (push at 2.0 s + 0, 1/3, 2/3 of a step), 0.2 s.
 //! - `smoke`: 12 trials spread over the paper grid, for CI.
@@ -47,7 +51,7 @@ pub fn lockstep_spin_us(jobs: usize, cores: usize) -> Option<f64> {
     (2 * jobs > cores).then_some(0.0)
 }
 
-pub const GRIDS: &[&str] = &["paper", "in-place", "smoke", "corridor-push", "corridor-late"];
+pub const GRIDS: &[&str] = &["paper", "beyond", "open", "in-place", "smoke", "corridor-push", "corridor-late"];
 /// Step period of the default gait, s (the in-place grid's phases are fractions of it).
 const STEP_PERIOD_S: f64 = 1.0 / 3.0;
 
@@ -115,36 +119,95 @@ fn round(x: f64) -> f64 {
     (x * 1e6).round() / 1e6
 }
 
-pub fn paper_grid() -> Vec<Trial> {
-    let mut out = Vec::new();
-    for f in 0..8 {
-        let force = 30.0 + 10.0 * f as f64;
-        for side in ["left", "right"] {
-            for h in 1..=5 {
-                let height = round(0.1 * h as f64);
-                for v in 0..6 {
-                    let vx = round(0.1 * v as f64);
-                    for (phase, push_t) in [2.0, 2.5, 3.0].into_iter().enumerate() {
-                        // From the left pushes toward -y, from the right toward +y.
-                        let direction = if side == "left" { -90.0 } else { 90.0 };
-                        out.push(Trial {
-                            id: format!("paper-f{force:.0}-{side}-h{height:.1}-v{vx:.1}-t{push_t:.1}"),
-                            force_n: force,
-                            side: side.into(),
-                            direction_deg: direction,
-                            height_m: height,
-                            vx_m_s: vx,
-                            push_t_s: push_t,
-                            phase: phase as u32,
-                            walls: true,
-                            duration_s: TRIAL_DURATION_S,
-                        });
+/// The structure the paper grid and the grids past it share: lateral pushes from either side for
+/// `PUSH_DURATION_S` while walking straight, every combination of force, side, height above the
+/// CoM, walking speed and push time, in 6 s trials. Ids read
+/// `{prefix}-f{force}-{side}-h{height}-v{vx}-t{push_t}` (vx as written, e.g. `v0.25`).
+struct LateralGrid<'a> {
+    prefix: &'a str,
+    forces_n: &'a [f64],
+    heights_m: &'a [f64],
+    speeds_m_s: &'a [f64],
+    push_times_s: &'a [f64],
+    /// The default corridor (walls at y = ±0.5 m), or open ground.
+    walls: bool,
+}
+
+impl LateralGrid<'_> {
+    fn trials(&self) -> Vec<Trial> {
+        let mut out = Vec::new();
+        for &force in self.forces_n {
+            for side in ["left", "right"] {
+                for &height in self.heights_m {
+                    for &vx in self.speeds_m_s {
+                        for (phase, &push_t) in self.push_times_s.iter().enumerate() {
+                            // From the left pushes toward -y, from the right toward +y.
+                            let direction = if side == "left" { -90.0 } else { 90.0 };
+                            out.push(Trial {
+                                id: format!("{}-f{force:.0}-{side}-h{height:.1}-v{vx:?}-t{push_t:.1}", self.prefix),
+                                force_n: force,
+                                side: side.into(),
+                                direction_deg: direction,
+                                height_m: height,
+                                vx_m_s: vx,
+                                push_t_s: push_t,
+                                phase: phase as u32,
+                                walls: self.walls,
+                                duration_s: TRIAL_DURATION_S,
+                            });
+                        }
                     }
                 }
             }
         }
+        out
     }
-    out
+}
+
+/// The grid's push times, s (the `phase` of a trial is the index).
+const LATERAL_PUSH_TIMES_S: [f64; 3] = [2.0, 2.5, 3.0];
+
+pub fn paper_grid() -> Vec<Trial> {
+    let forces: Vec<f64> = (0..8).map(|f| 30.0 + 10.0 * f as f64).collect();
+    let heights: Vec<f64> = (1..=5).map(|h| round(0.1 * h as f64)).collect();
+    let speeds: Vec<f64> = (0..6).map(|v| round(0.1 * v as f64)).collect();
+    LateralGrid {
+        prefix: "paper",
+        forces_n: &forces,
+        heights_m: &heights,
+        speeds_m_s: &speeds,
+        push_times_s: &LATERAL_PUSH_TIMES_S,
+        walls: true,
+    }
+    .trials()
+}
+
+/// Past the paper's forces, in the default corridor: 120..200 N step 20 at 0.1, 0.3 and 0.5 m above
+/// the CoM, walking at 0, 0.25 and 0.5 m/s: 270 trials.
+pub fn beyond_grid() -> Vec<Trial> {
+    LateralGrid {
+        prefix: "beyond",
+        forces_n: &[120.0, 140.0, 160.0, 180.0, 200.0],
+        heights_m: &[0.1, 0.3, 0.5],
+        speeds_m_s: &[0.0, 0.25, 0.5],
+        push_times_s: &LATERAL_PUSH_TIMES_S,
+        walls: true,
+    }
+    .trials()
+}
+
+/// No wall in reach: open ground, 20..60 N step 10 at 0 and 0.2 m above the CoM, walking at 0, 0.3
+/// and 0.5 m/s: 180 trials.
+pub fn open_grid() -> Vec<Trial> {
+    LateralGrid {
+        prefix: "open",
+        forces_n: &[20.0, 30.0, 40.0, 50.0, 60.0],
+        heights_m: &[0.0, 0.2],
+        speeds_m_s: &[0.0, 0.3, 0.5],
+        push_times_s: &LATERAL_PUSH_TIMES_S,
+        walls: false,
+    }
+    .trials()
 }
 
 pub fn in_place_grid() -> Vec<Trial> {
@@ -237,6 +300,8 @@ fn corridor_pushes(prefix: &str, push_times_s: [f64; 3], duration_s: f64) -> Vec
 pub fn grid(name: &str) -> Result<Vec<Trial>> {
     match name {
         "paper" => Ok(paper_grid()),
+        "beyond" => Ok(beyond_grid()),
+        "open" => Ok(open_grid()),
         "in-place" => Ok(in_place_grid()),
         "smoke" => Ok(smoke_grid()),
         "corridor-push" => Ok(corridor_push_grid()),
@@ -350,6 +415,31 @@ pub struct SweepSummary {
     pub mpc_solves: Option<u64>,
     pub mpc_failed_solves: Option<u64>,
     pub mpc_counted_trials: usize,
+    /// Survival by push force, side the push came from, height above the CoM and walking speed.
+    pub by_force_n: Vec<SliceSurvival>,
+    pub by_side: Vec<SliceSurvival>,
+    pub by_height_m: Vec<SliceSurvival>,
+    pub by_vx_m_s: Vec<SliceSurvival>,
+}
+
+/// The trials of one value of a grid dimension (a force, a side, ...) and how many survived.
+#[derive(Debug, Serialize, PartialEq)]
+pub struct SliceSurvival {
+    pub value: String,
+    pub trials: usize,
+    pub survived: usize,
+}
+
+/// `outcomes` grouped by `key` (a sort order and the value's text), in the key's order.
+fn survival_by(outcomes: &[Outcome], key: impl Fn(&Outcome) -> (f64, String)) -> Vec<SliceSurvival> {
+    let mut groups: std::collections::BTreeMap<(i64, String), (usize, usize)> = Default::default();
+    for o in outcomes {
+        let (order, value) = key(o);
+        let g = groups.entry(((order * 1000.0).round() as i64, value)).or_default();
+        g.0 += 1;
+        g.1 += usize::from(o.survived);
+    }
+    groups.into_iter().map(|((_, value), (trials, survived))| SliceSurvival { value, trials, survived }).collect()
 }
 
 pub fn worst_case_all_direction(outcomes: &[Outcome]) -> f64 {
@@ -470,6 +560,10 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
         mpc_solves: mpc_totals.map(|t| t.0),
         mpc_failed_solves: mpc_totals.map(|t| t.1),
         mpc_counted_trials: mpc_totals.map_or(0, |t| t.2),
+        by_force_n: survival_by(&outcomes, |o| (o.force_n, format!("{}", o.force_n))),
+        by_side: survival_by(&outcomes, |o| (0.0, o.side.clone())),
+        by_height_m: survival_by(&outcomes, |o| (o.height_m, format!("{}", o.height_m))),
+        by_vx_m_s: survival_by(&outcomes, |o| (o.vx_m_s, format!("{}", o.vx_m_s))),
     };
     std::fs::write(opts.out.join("summary.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
     Ok(summary)
@@ -582,7 +676,10 @@ mod tests {
         assert!(smoke_grid().len() <= 16);
         assert_eq!(corridor_push_grid().len(), 18);
         assert_eq!(corridor_late_grid().len(), 18);
-        for g in [paper_grid(), in_place_grid(), corridor_push_grid(), corridor_late_grid()] {
+        assert_eq!(beyond_grid().len(), 270);
+        assert_eq!(open_grid().len(), 180);
+        for g in [paper_grid(), beyond_grid(), open_grid(), in_place_grid(), corridor_push_grid(), corridor_late_grid()]
+        {
             let ids: HashSet<_> = g.iter().map(|t| t.id.clone()).collect();
             assert_eq!(ids.len(), g.len());
             assert!(g.iter().all(|t| t.push_t_s + PUSH_DURATION_S + 2.8 <= t.duration_s + 1e-9));
@@ -595,6 +692,27 @@ mod tests {
         let s = p[0].scenario("hlip");
         assert_eq!(s.walls.len(), 2);
         assert_eq!(s.pushes[0].push.clone().unwrap().duration_s, 0.2);
+    }
+
+    #[test]
+    fn lateral_grids_name_their_trials_as_documented() {
+        let ids = |g: Vec<Trial>| g.into_iter().map(|t| t.id).collect::<Vec<_>>();
+        let paper = ids(paper_grid());
+        assert_eq!(paper[0], "paper-f30-left-h0.1-v0.0-t2.0");
+        assert!(paper.contains(&"paper-f100-right-h0.5-v0.5-t3.0".to_string()));
+        assert!(paper.contains(&"paper-f60-left-h0.3-v0.3-t2.5".to_string()));
+        let beyond = ids(beyond_grid());
+        assert_eq!(beyond[0], "beyond-f120-left-h0.1-v0.0-t2.0");
+        assert!(beyond.contains(&"beyond-f200-right-h0.5-v0.25-t3.0".to_string()));
+        let open = open_grid();
+        assert_eq!(open[0].id, "open-f20-left-h0.0-v0.0-t2.0");
+        assert!(open.iter().all(|t| !t.walls && t.scenario("hlip").walls.is_empty()));
+        assert!(beyond_grid().iter().all(|t| t.walls && t.duration_s == TRIAL_DURATION_S));
+        // Both sides of every other combination.
+        for g in [paper_grid(), beyond_grid(), open_grid()] {
+            let left = g.iter().filter(|t| t.side == "left" && t.direction_deg == -90.0).count();
+            assert_eq!(2 * left, g.len());
+        }
     }
 
     #[test]
@@ -621,6 +739,10 @@ mod tests {
         assert_eq!(worst_case_all_direction(&[o(5.0, true), o(10.0, true), o(15.0, false), o(20.0, true)]), 10.0);
         assert_eq!(worst_case_all_direction(&[o(5.0, false), o(10.0, true)]), 0.0);
         assert_eq!(worst_case_all_direction(&[o(5.0, true), o(10.0, true)]), 10.0);
+        let by_force =
+            survival_by(&[o(100.0, true), o(20.0, false), o(100.0, false)], |o| (o.force_n, o.force_n.to_string()));
+        let slice = |value: &str, trials, survived| SliceSurvival { value: value.into(), trials, survived };
+        assert_eq!(by_force, [slice("20", 1, 0), slice("100", 2, 1)], "numeric order");
     }
 
     #[test]

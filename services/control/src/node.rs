@@ -189,6 +189,7 @@ impl Bracing {
             fast_steps,
             recoveries: self.recovery.recoveries,
             reaches: self.recovery.reaches,
+            steps_without_wall: self.recovery.steps_without_wall,
             ..Default::default()
         }
     }

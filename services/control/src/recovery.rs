@@ -8,6 +8,9 @@
 //! bracing --no hand force for contact_lost_s (the body moved off the wall)--> releasing
 //! bracing --no hand force for contact_felt_within_s, a push toward the other wall--> reaching (that hand)
 //! releasing --release_s--> walking
+//! walking --push detected, no wall in reach on the fall side--> stepping (with `step_without_wall`)
+//! stepping --a push toward a wall in reach--> reaching
+//! stepping --calm for settle_s after min_hold_s, or max_hold_s--> walking
 //!
 //! Fast steps from the push until walking again; the gait holds still while reaching (unless
 //! `hold_still_while_reaching` is off) and bracing; with `hand_force_in_steps` the steps are
@@ -59,6 +62,8 @@ pub struct RecoveryParams {
     pub foothold_wall_margin_m: f64,
     /// The stepping predicts with the bracing hand's wall force (`Output::hand_force_world_n`).
     pub hand_force_in_steps: bool,
+    /// A push with no wall in reach recovers by stepping alone (`Mode::Stepping`).
+    pub step_without_wall: bool,
 }
 
 impl Default for RecoveryParams {
@@ -93,6 +98,7 @@ impl RecoveryParams {
             hold_still_while_reaching: c.hold_still_while_reaching,
             foothold_wall_margin_m: c.foothold_wall_margin_m,
             hand_force_in_steps: c.hand_force_in_steps,
+            step_without_wall: c.step_without_wall,
         }
     }
 }
@@ -100,9 +106,22 @@ impl RecoveryParams {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Mode {
     Walking,
-    Reaching { since_s: f64 },
-    Bracing { since_s: f64, settled_since_s: Option<f64>, touched_s: f64 },
-    Releasing { since_s: f64 },
+    Reaching {
+        since_s: f64,
+    },
+    Bracing {
+        since_s: f64,
+        settled_since_s: Option<f64>,
+        touched_s: f64,
+    },
+    Releasing {
+        since_s: f64,
+    },
+    /// A push with no wall in reach: fast steps, no hand.
+    Stepping {
+        since_s: f64,
+        settled_since_s: Option<f64>,
+    },
 }
 
 impl Mode {
@@ -112,6 +131,7 @@ impl Mode {
             Mode::Reaching { .. } => "reaching",
             Mode::Bracing { .. } => "bracing",
             Mode::Releasing { .. } => "releasing",
+            Mode::Stepping { .. } => "stepping",
         }
     }
 }
@@ -175,6 +195,8 @@ pub struct Recovery {
     pub recoveries: u64,
     /// Reaches started (a push detected with a wall in reach), this run.
     pub reaches: u64,
+    /// Pushes detected with no wall in reach, met by stepping alone, this run.
+    pub steps_without_wall: u64,
 }
 
 /// The wall's unit normal toward the robot, world frame, as perception gives it (else, from an
@@ -201,7 +223,7 @@ fn wall_normal_turned_by_gait_heading(w: &WallEstimate, heading_rad: f64) -> Opt
 
 impl Recovery {
     pub fn new(params: RecoveryParams) -> Self {
-        Recovery { params, mode: Mode::Walking, brace: None, recoveries: 0, reaches: 0 }
+        Recovery { params, mode: Mode::Walking, brace: None, recoveries: 0, reaches: 0, steps_without_wall: 0 }
     }
 
     /// A new run: walking, no brace, the counts at zero.
@@ -210,6 +232,7 @@ impl Recovery {
         self.brace = None;
         self.recoveries = 0;
         self.reaches = 0;
+        self.steps_without_wall = 0;
     }
 
     /// The controller left srb-mpc-hlip: walking, no brace (a hand on the wall is let go at once),
@@ -229,12 +252,26 @@ impl Recovery {
     /// wall in reach of the fall side's hand: that hand's brace. The fall side is where the CoM is
     /// heading sideways.
     fn push_toward_a_wall(&self, inp: &Inputs) -> Option<Brace> {
+        self.pushed(inp).then(|| self.plan_brace(self.fall_side(inp), inp)).flatten()
+    }
+
+    /// The deviations are over the thresholds, not on the gait's first step.
+    fn pushed(&self, inp: &Inputs) -> bool {
         let p = &self.params;
-        let pushed = !inp.gait_starting
+        !inp.gait_starting
             && (inp.velocity_deviation_m_s > p.velocity_deviation_m_s
-                || inp.angular_deviation_rad_s > p.angular_deviation_rad_s);
-        let side = if inp.com_velocity_heading_m_s.y >= 0.0 { 0 } else { 1 };
-        pushed.then(|| self.plan_brace(side, inp)).flatten()
+                || inp.angular_deviation_rad_s > p.angular_deviation_rad_s)
+    }
+
+    /// The side the CoM moves toward (heading frame y velocity): 0 left, 1 right.
+    fn fall_side(&self, inp: &Inputs) -> Side {
+        if inp.com_velocity_heading_m_s.y >= 0.0 { 0 } else { 1 }
+    }
+
+    /// Back near the reference: both deviations under the settle thresholds.
+    fn settled(&self, inp: &Inputs) -> bool {
+        inp.velocity_deviation_m_s < self.params.settle_velocity_m_s
+            && inp.angular_deviation_rad_s < self.params.settle_angular_rad_s
     }
 
     /// The hand's target on the nearest wall of `side` in reach, if any.
@@ -276,8 +313,26 @@ impl Recovery {
                     self.reaches += 1;
                     Mode::Reaching { since_s: t }
                 }
+                None if p.step_without_wall && self.pushed(inp) => {
+                    self.steps_without_wall += 1;
+                    Mode::Stepping { since_s: t, settled_since_s: None }
+                }
                 None => Mode::Walking,
             },
+            Mode::Stepping { since_s, settled_since_s } => {
+                let settled_since_s = if self.settled(inp) { settled_since_s.or(Some(t)) } else { None };
+                let calm = settled_since_s.is_some_and(|s0| t - s0 >= p.settle_s);
+                let held = t - since_s;
+                if let Some(b) = self.push_toward_a_wall(inp) {
+                    self.brace = Some(b);
+                    self.reaches += 1;
+                    Mode::Reaching { since_s: t }
+                } else if (held >= p.min_hold_s && calm) || held >= p.max_hold_s {
+                    Mode::Walking
+                } else {
+                    Mode::Stepping { since_s, settled_since_s }
+                }
+            }
             Mode::Reaching { since_s } => {
                 let side = self.brace.map(|b| b.side).unwrap_or(0);
                 if inp.hand_forces_n[side] > p.contact_force_n {
@@ -302,9 +357,7 @@ impl Recovery {
                     let hand = inp.hands_world_m[b.side];
                     b.wall_point_world_m = hand - b.normal_world * (hand - b.wall_point_world_m).dot(&b.normal_world);
                 }
-                let settled = inp.velocity_deviation_m_s < p.settle_velocity_m_s
-                    && inp.angular_deviation_rad_s < p.settle_angular_rad_s;
-                let settled_since_s = if settled { settled_since_s.or(Some(t)) } else { None };
+                let settled_since_s = if self.settled(inp) { settled_since_s.or(Some(t)) } else { None };
                 let held = t - since_s;
                 let calm = settled_since_s.is_some_and(|s0| t - s0 >= p.settle_s);
                 let side = self.brace.map(|b| b.side).unwrap_or(0);
@@ -365,7 +418,7 @@ impl Recovery {
                 && match self.mode {
                     Mode::Reaching { .. } => self.params.hold_still_while_reaching,
                     Mode::Bracing { .. } => true,
-                    Mode::Walking | Mode::Releasing { .. } => false,
+                    Mode::Walking | Mode::Releasing { .. } | Mode::Stepping { .. } => false,
                 },
             foothold_clearances,
             hand_force_world_n,
@@ -431,7 +484,7 @@ mod tests {
 
     #[test]
     fn no_wall_in_reach_or_on_the_fall_side_means_no_reach() {
-        let mut r = Recovery::new(RecoveryParams::default());
+        let mut r = Recovery::new(RecoveryParams { step_without_wall: false, ..RecoveryParams::default() });
         assert_eq!(r.step(&inputs(0.0, 0.9, 0.5, &[], 0.0)).mode, Mode::Walking, "no wall");
         let far = [left_wall(0.9)];
         assert_eq!(r.step(&inputs(0.0, 0.9, 0.5, &far, 0.0)).mode, Mode::Walking, "out of reach");
@@ -441,6 +494,28 @@ mod tests {
         let starting = Inputs { gait_starting: true, ..inputs(0.0, 0.9, 0.5, &near, 0.0) };
         assert_eq!(r.step(&starting).mode, Mode::Walking, "the gait's first step");
         assert_eq!(r.reaches, 0, "no hand raised");
+    }
+
+    #[test]
+    fn a_push_with_no_wall_in_reach_is_met_by_stepping_alone_until_calm() {
+        let mut r = Recovery::new(RecoveryParams::default());
+        let o = r.step(&inputs(1.0, 0.9, 0.5, &[], 0.0));
+        assert!(matches!(o.mode, Mode::Stepping { .. }) && o.fast_steps && !o.hold_still && o.brace.is_none(), "{o:?}");
+        assert_eq!((r.reaches, r.steps_without_wall), (0, 1));
+        // Calm at once, but stepping at least min_hold_s, then settle_s calm.
+        assert!(matches!(r.step(&inputs(1.1, 0.05, 0.0, &[], 0.0)).mode, Mode::Stepping { .. }));
+        assert!(matches!(r.step(&inputs(1.45, 0.05, 0.0, &[], 0.0)).mode, Mode::Stepping { .. }));
+        let o = r.step(&inputs(1.5, 0.05, 0.0, &[], 0.0));
+        assert_eq!((o.mode, o.fast_steps), (Mode::Walking, false));
+        // A wall only on the other side: stepping; then a push toward a wall in reach: that hand.
+        let walls = [left_wall(0.5)];
+        assert!(matches!(r.step(&inputs(2.0, 0.9, -0.5, &walls, 0.0)).mode, Mode::Stepping { .. }));
+        let o = r.step(&inputs(2.1, 0.9, 0.5, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Reaching { .. }) && o.brace.is_some_and(|b| b.side == 0), "{o:?}");
+        assert_eq!((r.reaches, r.steps_without_wall), (1, 2));
+        // Off, such a push leaves the gait walking.
+        let mut off = Recovery::new(RecoveryParams { step_without_wall: false, ..RecoveryParams::default() });
+        assert_eq!(off.step(&inputs(1.0, 0.9, 0.5, &[], 0.0)).mode, Mode::Walking);
     }
 
     #[test]

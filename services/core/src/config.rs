@@ -72,6 +72,9 @@ pub struct SteppingConfig {
     /// front of the stance foot's leg) and at most, m.
     pub min_step_lateral_m: f64,
     pub max_step_lateral_m: f64,
+    /// The same maximum while the gait steps fast (the recovery mode, from a detected push until it
+    /// walks again), m: a sideways push on open ground needs wider steps than walking does.
+    pub fast_step_max_lateral_m: f64,
     /// A step's forward (or backward) distance from the stance foot at most, m.
     pub max_step_forward_m: f64,
     /// Per step, the fraction of the step's relative forward speed error added to the correction of
@@ -94,6 +97,20 @@ pub struct SteppingConfig {
     /// The same under srb-mpc-hlip. The swing foot meets the ground with a vertical speed
     /// proportional to the apex (about 0.26 m/s at 0.07), and that impact rolls the torso.
     pub srb_mpc_hlip_swing_apex_m: f64,
+    /// Path keeping: the gait walks back to the line its followed command traces from the start
+    /// (heading frame, lateral only): HLIP's lateral orbit is planned for the commanded vy minus
+    /// this gain times the CoM's mean lateral offset from that line over the last two steps, 1/s
+    /// (0, the default: off; pure HLIP keeps no position and the first step from standing leaves
+    /// the robot about 0.14 m toward the first swing foot's side, nearer one wall of a corridor than
+    /// the other). The line starts again where a recovery ends.
+    pub path_keeping_gain_per_s: f64,
+    /// The path keeping's velocity at most, m/s.
+    pub path_keeping_max_m_s: f64,
+    /// The controllers under which the path keeping acts (the one in force).
+    pub path_keeping_controllers: Vec<String>,
+    /// The foot that takes the gait's first step: "left" or "right" (`brace run --mirror` starts
+    /// on the other one, so a mirrored scenario's whole run is the mirror image).
+    pub first_swing_foot: String,
 }
 
 impl Default for SteppingConfig {
@@ -102,6 +119,7 @@ impl Default for SteppingConfig {
             step_width_m: 0.20,
             min_step_lateral_m: 0.10,
             max_step_lateral_m: 0.4,
+            fast_step_max_lateral_m: 0.6,
             max_step_forward_m: 0.5,
             speed_feedback_gain: 0.3,
             speed_feedback_controllers: vec!["srb-mpc-hlip".to_string()],
@@ -110,6 +128,10 @@ impl Default for SteppingConfig {
             speed_feedback_min_command_m_s: 0.1,
             swing_apex_m: 0.07,
             srb_mpc_hlip_swing_apex_m: 0.07,
+            path_keeping_gain_per_s: 0.0,
+            path_keeping_max_m_s: 0.1,
+            path_keeping_controllers: vec!["srb-mpc-hlip".to_string()],
+            first_swing_foot: "left".to_string(),
         }
     }
 }
@@ -117,6 +139,11 @@ impl Default for SteppingConfig {
 impl SteppingConfig {
     /// The swing apex under `controller`, m: `srb_mpc_hlip_swing_apex_m` under srb-mpc-hlip,
     /// `swing_apex_m` under the others (`hlip`, the paper's baseline, and `stand`).
+    /// The other foot takes the first step.
+    pub fn mirror_first_swing_foot(&mut self) {
+        self.first_swing_foot = if self.first_swing_foot == "left" { "right" } else { "left" }.to_string();
+    }
+
     pub fn swing_apex_under(&self, controller: &str) -> f64 {
         if controller == "srb-mpc-hlip" { self.srb_mpc_hlip_swing_apex_m } else { self.swing_apex_m }
     }
@@ -126,6 +153,7 @@ impl SteppingConfig {
             ("step_width_m", self.step_width_m, 0.05, 0.5),
             ("min_step_lateral_m", self.min_step_lateral_m, 0.0, 0.5),
             ("max_step_lateral_m", self.max_step_lateral_m, 0.05, 0.8),
+            ("fast_step_max_lateral_m", self.fast_step_max_lateral_m, 0.05, 0.8),
             ("max_step_forward_m", self.max_step_forward_m, 0.05, 1.0),
             ("speed_feedback_gain", self.speed_feedback_gain, 0.0, 1.0),
             ("speed_correction_max", self.speed_correction_max, 0.0, 1.0),
@@ -133,15 +161,29 @@ impl SteppingConfig {
             ("speed_feedback_min_command_m_s", self.speed_feedback_min_command_m_s, 0.01, 2.0),
             ("swing_apex_m", self.swing_apex_m, 0.02, 0.2),
             ("srb_mpc_hlip_swing_apex_m", self.srb_mpc_hlip_swing_apex_m, 0.02, 0.2),
+            ("path_keeping_gain_per_s", self.path_keeping_gain_per_s, 0.0, 10.0),
+            ("path_keeping_max_m_s", self.path_keeping_max_m_s, 0.0, 0.5),
         ];
         check_ranges("stepping", &values)?;
-        if let Some(unknown) =
-            self.speed_feedback_controllers.iter().find(|c| !crate::CONTROLLERS.contains(&c.as_str()))
-        {
+        for (key, list) in [
+            ("speed_feedback_controllers", &self.speed_feedback_controllers),
+            ("path_keeping_controllers", &self.path_keeping_controllers),
+        ] {
+            if let Some(unknown) = list.iter().find(|c| !crate::CONTROLLERS.contains(&c.as_str())) {
+                return Err(format!(
+                    "stepping.{key}: unknown controller {unknown:?}; known: {}",
+                    crate::CONTROLLERS.join(", ")
+                ));
+            }
+        }
+        if !matches!(self.first_swing_foot.as_str(), "left" | "right") {
             return Err(format!(
-                "stepping.speed_feedback_controllers: unknown controller {unknown:?}; known: {}",
-                crate::CONTROLLERS.join(", ")
+                "stepping.first_swing_foot = {:?} must be \"left\" or \"right\"",
+                self.first_swing_foot
             ));
+        }
+        if self.fast_step_max_lateral_m < self.min_step_lateral_m {
+            return Err("stepping: fast_step_max_lateral_m must be >= min_step_lateral_m".into());
         }
         if !(self.min_step_lateral_m <= self.step_width_m && self.step_width_m <= self.max_step_lateral_m) {
             return Err(format!(
@@ -286,6 +328,10 @@ pub struct RecoveryConfig {
     /// on the robot (the MPC's hand force): the steps take the share of the push the hand does not,
     /// instead of the whole of it.
     pub hand_force_in_steps: bool,
+    /// A push detected with no wall in reach of the fall side's hand recovers by stepping alone:
+    /// fast steps and the recovery's stance law, no hand, until calm (as a brace settles) or
+    /// `max_hold_s`. Off, such a push leaves the gait as it walks.
+    pub step_without_wall: bool,
 }
 
 impl Default for RecoveryConfig {
@@ -311,6 +357,7 @@ impl Default for RecoveryConfig {
             contact_lost_s: 0.1,
             contact_felt_within_s: 0.1,
             hand_force_in_steps: false,
+            step_without_wall: true,
         }
     }
 }
@@ -734,17 +781,19 @@ mod tests {
     }
 
     #[test]
-    fn every_config_file_shipped_in_config_loads_and_validates() {
+    fn every_config_file_shipped_in_config_or_experiments_loads_and_validates() {
         let root = crate::repo_root();
         let mut loaded = Vec::new();
-        for entry in std::fs::read_dir(root.join("config")).unwrap() {
-            let path = entry.unwrap().path();
-            if path.extension().is_some_and(|e| e == "toml") {
-                BraceConfig::load(Some(&path), &root).unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
-                loaded.push(path);
+        for dir in ["config", "experiments"] {
+            for entry in std::fs::read_dir(root.join(dir)).into_iter().flatten() {
+                let path = entry.unwrap().path();
+                if path.extension().is_some_and(|e| e == "toml") {
+                    BraceConfig::load(Some(&path), &root).unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
+                    loaded.push(path);
+                }
             }
         }
-        assert!(loaded.len() >= 9, "{loaded:?}");
+        assert!(loaded.len() >= 10, "{loaded:?}");
         let (rebound, _) = BraceConfig::load(Some(&root.join("config/paper-detection-rebound.toml")), &root).unwrap();
         let r = &rebound.control.recovery;
         assert!(r.contact_felt_within_s < r.contact_lost_s, "the handover can happen");

@@ -303,6 +303,33 @@ pub fn velocity_out_of_limits(v: [f64; 3]) -> Option<(usize, f64, f64)> {
     (0..3).find(|&i| !(v[i].is_finite() && v[i].abs() <= limits::VELOCITY[i])).map(|i| (i, v[i], limits::VELOCITY[i]))
 }
 
+/// The scenario's mirror image about the world's x–z plane (y → −y): each wall moves to the other
+/// side (its distance, yaw and tilt are measured toward the robot, so they stay), pushes and commands
+/// flip their y components and the yaw rate. The name gets `-mirror`. With the gait started on the
+/// other foot (`[stepping] first_swing_foot`) the whole run is the mirror image.
+pub fn mirror(s: &msg::Scenario) -> msg::Scenario {
+    let other = |side: i32| {
+        if side == msg::WallSide::Left as i32 { msg::WallSide::Right as i32 } else { msg::WallSide::Left as i32 }
+    };
+    let mut m = s.clone();
+    m.name = format!("{}-mirror", s.name);
+    for w in &mut m.walls {
+        w.side = other(w.side);
+    }
+    for c in &mut m.commands {
+        if let Some(v) = c.command.as_mut() {
+            v.vy_m_s = -v.vy_m_s;
+            v.wz_rad_s = -v.wz_rad_s;
+        }
+    }
+    for p in &mut m.pushes {
+        if let Some(f) = p.push.as_mut().and_then(|p| p.force_world_n.as_mut()) {
+            f.y = -f.y;
+        }
+    }
+    m
+}
+
 /// Writes a scenario in the file format (the inverse of [`parse`]; floats in Rust's shortest
 /// round-trip form, so parsing the text gives the same values).
 pub fn to_toml(s: &msg::Scenario) -> String {
@@ -405,6 +432,26 @@ duration = 0.2
         let again = parse(&to_toml(&s), "again.toml", "y").unwrap();
         // Push ids are positional ("scenario-<i>") in both.
         assert_eq!(s, again);
+    }
+
+    #[test]
+    fn the_mirror_swaps_walls_and_flips_lateral_motion_and_twice_is_the_original() {
+        let text = EXAMPLE.replace(
+            "[[commands]]\nt = 0.0\nvx = 0.3\nvy = 0.0\nwz = 0.0",
+            "[[commands]]\nt = 0.0\nvx = 0.3\nvy = 0.1\nwz = -0.4",
+        );
+        let s = parse(&text, "example.toml", "x").unwrap();
+        let m = mirror(&s);
+        assert_eq!(m.name, "example-mirror");
+        assert_eq!(m.walls[0].side, msg::WallSide::Right as i32);
+        assert_eq!((m.walls[0].distance_m, m.walls[0].tilt_deg), (0.5, 5.0), "measured toward the robot");
+        let c = m.commands[0].command.unwrap();
+        assert_eq!((c.vx_m_s, c.vy_m_s, c.wz_rad_s), (0.3, -0.1, 0.4));
+        let f = m.pushes[0].push.clone().unwrap().force_world_n.unwrap();
+        assert_eq!((f.x, f.y, f.z), (-20.0, -30.0, 0.0));
+        let mut twice = mirror(&m);
+        twice.name = s.name.clone();
+        assert_eq!(twice, s);
     }
 
     #[test]

@@ -362,6 +362,7 @@ impl Live {
             "fast_steps": r.fast_steps,
             "reaches": r.reaches,
             "recoveries": r.recoveries,
+            "steps_without_wall": r.steps_without_wall,
         })
     }
 

@@ -45,6 +45,8 @@ struct PendingGait {
 struct ControllerGait {
     /// The forward speed feedback acts (`[stepping] speed_feedback_controllers`).
     speed_feedback: bool,
+    /// The path keeping acts (`[stepping] path_keeping_controllers`).
+    path_keeping: bool,
     swing_apex_m: f64,
 }
 
@@ -52,6 +54,7 @@ impl ControllerGait {
     fn of(config: &SteppingConfig, controller: &str) -> Self {
         ControllerGait {
             speed_feedback: config.speed_feedback_controllers.iter().any(|c| c == controller),
+            path_keeping: config.path_keeping_controllers.iter().any(|c| c == controller),
             swing_apex_m: config.swing_apex_under(controller),
         }
     }
@@ -119,6 +122,7 @@ pub async fn run(
                         && let Some(c) = c.take()
                     {
                         s.planner.set_speed_feedback(c.speed_feedback);
+                        s.planner.path_keeping_on = c.path_keeping;
                         s.planner.params.swing_apex_m = c.swing_apex_m;
                     }
                     let TickState { planner, plan, .. } = &mut *s;

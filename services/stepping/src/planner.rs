@@ -79,6 +79,12 @@ impl StepParams {
             stepping: stepping.clone(),
         }
     }
+
+    /// The stance of the gait's first step (0 left, 1 right): the other foot than
+    /// `first_swing_foot`.
+    pub fn initial_stance(&self) -> usize {
+        if self.stepping.first_swing_foot == "right" { 0 } else { 1 }
+    }
 }
 
 /// The velocity command in the heading frame: vx, vy (m/s), wz (rad/s).
@@ -134,6 +140,22 @@ pub struct StepPlanner {
     step_command_changed: bool,
     /// The gait's first step from standing (until the first stance switch).
     starting_step: bool,
+    /// The path keeping acts (the controller in force is one of `path_keeping_controllers`).
+    pub path_keeping_on: bool,
+    /// Where the line the followed command traces is now (world, horizontal; None before the first
+    /// tick).
+    path_point_world_m: Option<Vector2<f64>>,
+    /// The CoM's lateral offset from the path line (heading frame, m) summed over the current step
+    /// and the one before, with their sample counts.
+    path_offset_sums: [(f64, u32); 2],
+    /// The lateral velocity the path keeping adds to the command this step, m/s.
+    pub path_correction_m_s: f64,
+}
+
+/// The path keeping's lateral velocity for a mean lateral offset `offset_m` from the path line:
+/// back toward it at `gain_per_s` times the offset, at most `max_m_s`.
+pub fn path_keeping_velocity(offset_m: f64, gain_per_s: f64, max_m_s: f64) -> f64 {
+    (-gain_per_s * offset_m).clamp(-max_m_s, max_m_s)
 }
 
 impl StepPlanner {
@@ -141,12 +163,13 @@ impl StepPlanner {
         let z0_m = brace_core::kinematics::NominalStance::of(&model)?.com_above_soles_m;
         let mass_kg = model.total_mass_kg();
         let step_period_s = params.t_ssp_s;
+        let stance = params.initial_stance();
         Ok(StepPlanner {
             model,
             params,
             z0_m,
             mass_kg,
-            stance: 1,
+            stance,
             step_start_s: 0.0,
             step_period_s,
             touchdown_fraction: 1.0,
@@ -163,6 +186,10 @@ impl StepPlanner {
             step_speed_sum: (0.0, 0),
             step_command_changed: false,
             starting_step: true,
+            path_keeping_on: true,
+            path_point_world_m: None,
+            path_offset_sums: [(0.0, 0); 2],
+            path_correction_m_s: 0.0,
         })
     }
 
@@ -175,17 +202,20 @@ impl StepPlanner {
         }
     }
 
-    /// A new run: the first swing is the left foot again.
+    /// A new run: the first swing is `[stepping] first_swing_foot` again.
     pub fn reset(&mut self) {
         self.last_time_s = None;
         self.command_followed = [0.0; 3];
-        self.stance = 1;
+        self.stance = self.params.initial_stance();
         self.step_start_s = 0.0;
         self.step_period_s = self.params.t_ssp_s;
         self.touchdown_fraction = 1.0;
         self.speed_correction = 0.0;
         self.step_speed_sum = (0.0, 0);
         self.step_command_changed = false;
+        self.path_point_world_m = None;
+        self.path_offset_sums = [(0.0, 0); 2];
+        self.path_correction_m_s = 0.0;
     }
 
     /// The current stance foot (0 left, 1 right) and the phase of the step in [0, 1].
@@ -229,6 +259,18 @@ impl StepPlanner {
         }
         let command = self.command_followed;
         self.heading_rad += command[2] * dt;
+        let (sh, ch) = self.heading_rad.sin_cos();
+        // The line starts where the CoM is at the run's first tick, and again where it is when a
+        // recovery ends: the gait keeps to its line, but does not walk back across a corridor to
+        // where a push took it from.
+        let recovering = self.fast_steps || self.hold_still;
+        if recovering {
+            self.path_point_world_m = None;
+            self.path_offset_sums = [(0.0, 0); 2];
+        }
+        let path_point = self.path_point_world_m.get_or_insert(com.xy());
+        *path_point += Vector2::new(ch * command[0] - sh * command[1], sh * command[0] + ch * command[1]) * dt;
+        let path_offset_m = -sh * (com.x - path_point.x) + ch * (com.y - path_point.y);
 
         // Gait clock: switch stance at the end of each single-support phase, or at an early touchdown.
         let swing_contact = if self.stance == 0 { state.right_foot_contact } else { state.left_foot_contact };
@@ -256,6 +298,16 @@ impl StepPlanner {
             }
             self.step_speed_sum = (0.0, 0);
             self.step_command_changed = false;
+            // Over two steps the CoM's sway between the feet averages out.
+            let [(s0, n0), (s1, n1)] = self.path_offset_sums;
+            self.path_correction_m_s = if self.path_keeping_on && !recovering && n0 + n1 > 0 {
+                let mean = (s0 + s1) / f64::from(n0 + n1);
+                let p = &self.params.stepping;
+                path_keeping_velocity(mean, p.path_keeping_gain_per_s, p.path_keeping_max_m_s)
+            } else {
+                0.0
+            };
+            self.path_offset_sums = [self.path_offset_sums[1], (0.0, 0)];
             self.stance = 1 - self.stance;
             self.starting_step = false;
             self.step_start_s = t;
@@ -278,6 +330,8 @@ impl StepPlanner {
         let vel = heading.inverse() * torso_com_v;
         self.step_speed_sum.0 += vel.x;
         self.step_speed_sum.1 += 1;
+        self.path_offset_sums[1].0 += path_offset_m;
+        self.path_offset_sums[1].1 += 1;
         let hlip = Hlip::new(self.z0_m, -self.model.gravity_m_s2.z, t_hlip, 0.0).expect("valid HLIP parameters");
         let gain = hlip.deadbeat_gain();
         // A bracing hand's wall force takes its share of the push: the LIP predicts with it.
@@ -289,13 +343,14 @@ impl StepPlanner {
         // Left swing (right stance) steps to +y: u_L = w + vy T; right swing: u_R = −w + vy T.
         let p = &self.params;
         let limits = &p.stepping;
-        let lateral = hlip.lateral_orbit(command[1], limits.step_width_m, swing == 0);
+        let lateral = hlip.lateral_orbit(command[1] + self.path_correction_m_s, limits.step_width_m, swing == 0);
         let mut u_y = hlip.step_length(y_pre, &lateral, &gain);
         u_x = u_x.clamp(-limits.max_step_forward_m, limits.max_step_forward_m);
+        let max_lateral = if self.fast_steps { limits.fast_step_max_lateral_m } else { limits.max_step_lateral_m };
         u_y = if swing == 0 {
-            u_y.clamp(limits.min_step_lateral_m, limits.max_step_lateral_m)
+            u_y.clamp(limits.min_step_lateral_m, max_lateral)
         } else {
-            u_y.clamp(-limits.max_step_lateral_m, -limits.min_step_lateral_m)
+            u_y.clamp(-max_lateral, -limits.min_step_lateral_m)
         };
         self.last_step_m = [u_x, u_y];
         tracing::trace!(t, stance = self.stance, tau, rel_x = rel.x, rel_y = rel.y, vx = vel.x, vy = vel.y, u_x, u_y);
@@ -358,6 +413,14 @@ impl StepPlanner {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn path_keeping_walks_back_toward_the_line_at_a_bounded_speed() {
+        assert_eq!(path_keeping_velocity(0.05, 1.0, 0.1), -0.05, "left of the line: toward -y");
+        assert_eq!(path_keeping_velocity(-0.05, 1.0, 0.1), 0.05);
+        assert_eq!(path_keeping_velocity(0.3, 1.0, 0.1), -0.1, "bounded");
+        assert_eq!(path_keeping_velocity(0.3, 0.0, 0.1), 0.0, "off");
+    }
     use brace_core::Kinematics;
     use brace_core::msg::{Header, Quat};
 
