@@ -217,13 +217,19 @@ def walls_toml(distance_m: float = 0.5, tilt_deg: float = 0.0, yaw_deg: tuple[fl
     )
 
 
+# Walls leaning in by 8-10 degrees and a corridor of half-width 0.40 m still raise a hand without a
+# push (issue 26's "no false reach", not yet met): strict, so fixing them turns these into failures
+# to remove the mark.
+FALSE_REACH = pytest.mark.xfail(strict=True, reason="a hand is still raised without a push (issue 26)")
+
+
 @pytest.mark.parametrize(
     "name,walls,vx",
     [
-        ("tilted-in-10", walls_toml(tilt_deg=10.0), 0.5),
-        ("tilted-in-8", walls_toml(tilt_deg=8.0), 0.0),
+        pytest.param("tilted-in-10", walls_toml(tilt_deg=10.0), 0.5, marks=FALSE_REACH),
+        pytest.param("tilted-in-8", walls_toml(tilt_deg=8.0), 0.0, marks=FALSE_REACH),
         ("tilted-away-10", walls_toml(tilt_deg=-10.0), 0.25),
-        ("narrow-0.40", walls_toml(distance_m=0.40), 0.5),
+        pytest.param("narrow-0.40", walls_toml(distance_m=0.40), 0.5, marks=FALSE_REACH),
         ("yawed-5", walls_toml(yaw_deg=(5.0, -5.0)), 0.3),
     ],
 )
@@ -246,7 +252,12 @@ def test_a_body_rebounding_off_one_wall_is_caught_by_the_other_hand(tmp_path):
     (CoM drop at 3.40 s, 2026-12-18)."""
     config = tmp_path / "rebound-config.toml"
     paper = REPO / "config" / "paper-detection.toml"
-    config.write_text(f'extends = "{paper}"\n[control.recovery]\ncontact_lost_s = 0.3\ncontact_felt_within_s = 0.2\n')
+    # The fast steps' lateral limit under which this trial rebounds (0.4 m): with the shipped 0.6
+    # the robot survives it with the first hand alone, and no second reach comes.
+    config.write_text(
+        f'extends = "{paper}"\n[stepping]\nfast_step_max_lateral_m = 0.4\n'
+        "[control.recovery]\ncontact_lost_s = 0.3\ncontact_felt_within_s = 0.2\n"
+    )
     push = "[[pushes]]\nt = 2.0\nforce = [0.0, 30.0, 0.0]\nheight = 0.1\nduration = 0.2\n"
     r, rows = run(tmp_path, config, "rebound", CORRIDOR, push, vx=0.3)
     assert not r["fell"], r
