@@ -307,18 +307,19 @@ impl Recovery {
         let p = &self.params;
         let t = inp.t_s;
         self.mode = match self.mode {
-            Mode::Walking => match self.push_toward_a_wall(inp) {
+            Mode::Walking if self.pushed(inp) => match self.plan_brace(self.fall_side(inp), inp) {
                 Some(b) => {
                     self.brace = Some(b);
                     self.reaches += 1;
                     Mode::Reaching { since_s: t }
                 }
-                None if p.step_without_wall && self.pushed(inp) => {
+                None if p.step_without_wall => {
                     self.steps_without_wall += 1;
                     Mode::Stepping { since_s: t, settled_since_s: None }
                 }
                 None => Mode::Walking,
             },
+            Mode::Walking => Mode::Walking,
             Mode::Stepping { since_s, settled_since_s } => {
                 let settled_since_s = if self.settled(inp) { settled_since_s.or(Some(t)) } else { None };
                 let calm = settled_since_s.is_some_and(|s0| t - s0 >= p.settle_s);
