@@ -158,6 +158,18 @@ def test_a_push_without_a_wall_raises_no_hand_and_is_met_by_stepping(tmp_path):
     assert r["recovery_mode_at_end"] == "walking", r
 
 
+def test_without_the_reach_a_push_toward_a_wall_is_met_by_steps_and_no_hand_is_raised(tmp_path):
+    """experiments/steps-only.toml (reach_m = 0): the issue's 100 N push toward the right wall is met
+    by the recovery's steps alone; the hands stay at the nominal pose and touch the wall only
+    passively (seen: 44 N at most, against 270 N for a reaching hand)."""
+    config = REPO / "experiments" / "steps-only.toml"
+    r, _ = run(tmp_path, config, "steps-only-push", CORRIDOR, PUSH_FROM_LEFT)
+    assert not r["fell"], r
+    assert r["recovery_reaches"] == 0 and r["recoveries"] == 0, r
+    assert r["recovery_steps_without_wall"] >= 1, r
+    assert r["max_hand_force_n"] < 100.0, r
+
+
 def extremes(rows: list[dict], column: str) -> tuple[float, float]:
     values = [float(row[column]) for row in rows]
     return min(values), max(values)
@@ -217,8 +229,9 @@ def walls_toml(distance_m: float = 0.5, tilt_deg: float = 0.0, yaw_deg: tuple[fl
     )
 
 
-# Walls leaning in by 8-10 degrees and a corridor of half-width 0.40 m still raise a hand without a
-# push (issue 26's "no false reach", not yet met): strict, so fixing them turns these into failures
+# Walls leaning in by 8-10 degrees still raise a hand without a push (issue 26's "no false reach",
+# not yet met: the shoulder meets the wall in the first steps' sway, before a hand touches it, and
+# the scan, at one height, does not see the lean): strict, so fixing them turns these into failures
 # to remove the mark.
 FALSE_REACH = pytest.mark.xfail(strict=True, reason="a hand is still raised without a push (issue 26)")
 
@@ -228,8 +241,11 @@ FALSE_REACH = pytest.mark.xfail(strict=True, reason="a hand is still raised with
     [
         pytest.param("tilted-in-10", walls_toml(tilt_deg=10.0), 0.5, marks=FALSE_REACH),
         pytest.param("tilted-in-8", walls_toml(tilt_deg=8.0), 0.0, marks=FALSE_REACH),
+        # Walking at 0.25 m/s the false reach ends in a fall (com_drop at 2.0 s); without the reach
+        # (experiments/steps-only.toml) the same walk survives.
+        pytest.param("tilted-in-8-walking", walls_toml(tilt_deg=8.0), 0.25, marks=FALSE_REACH),
         ("tilted-away-10", walls_toml(tilt_deg=-10.0), 0.25),
-        pytest.param("narrow-0.40", walls_toml(distance_m=0.40), 0.5, marks=FALSE_REACH),
+        ("narrow-0.40", walls_toml(distance_m=0.40), 0.5),
         ("yawed-5", walls_toml(yaw_deg=(5.0, -5.0)), 0.3),
     ],
 )

@@ -248,7 +248,11 @@ impl Bracing {
                 mpc.and_then(|m| m.right_hand_force_world_n).map(|f| f.to_vector()).unwrap_or_default(),
             ],
         };
+        let before = self.recovery.mode().name();
         let o = self.recovery.step(&inputs);
+        if o.mode.name() != before {
+            tracing::debug!(t_s = h.sim_time_s, tick = h.tick, "recovery: {before} -> {}", o.mode.name());
+        }
         let v3 = |v: &Vector3<f64>| msg::Vec3 { x: v.x, y: v.y, z: v.z };
         let mut rec = self.state_message(state.header, o.mode, o.fast_steps);
         if let Some(brace) = o.brace {

@@ -2,14 +2,17 @@
 //! deviations, the walls perception found, the hands' contact sensors and positions in; the mode, the
 //! hand's target and contact, and the step period out.
 //!
-//! walking --push detected and a wall in reach on the fall side--> reaching
+//! walking --push detected and a wall in reach on the fall side--> reaching (stepping if the CoM
+//!     already moves sideways faster than reach_max_approach_m_s)
 //! reaching --hand contact--> bracing          reaching --no contact in reach_timeout_s--> releasing
 //! bracing --state back near the reference for settle_s, after min_hold_s (or max_hold_s)--> releasing
 //! bracing --no hand force for contact_lost_s (the body moved off the wall)--> releasing
 //! bracing --no hand force for contact_felt_within_s, a push toward the other wall--> reaching (that hand)
 //! releasing --release_s--> walking
 //! walking --push detected, no wall in reach on the fall side--> stepping (with `step_without_wall`)
-//! stepping --a push toward a wall in reach--> reaching
+//! walking --push detected within wall_touch_window_s of a hand touching a wall while walking--> stepping
+//! stepping --still pushed toward a wall in reach, sideways under reach_max_approach_m_s, out of
+//!     wall_touch_window_s--> reaching
 //! stepping --calm for settle_s after min_hold_s, or max_hold_s--> walking
 //!
 //! Fast steps from the push until walking again; the gait holds still while reaching (unless
@@ -64,6 +67,11 @@ pub struct RecoveryParams {
     pub hand_force_in_steps: bool,
     /// A push with no wall in reach recovers by stepping alone (`Mode::Stepping`).
     pub step_without_wall: bool,
+    /// A hand reaches only while the CoM approaches the wall at most this fast, m/s.
+    pub reach_max_approach_m_s: f64,
+    /// A push detected within this long after a hand touched a wall while walking is the wall's:
+    /// stepping, no reach, s (0: off).
+    pub wall_touch_window_s: f64,
 }
 
 impl Default for RecoveryParams {
@@ -99,6 +107,8 @@ impl RecoveryParams {
             foothold_wall_margin_m: c.foothold_wall_margin_m,
             hand_force_in_steps: c.hand_force_in_steps,
             step_without_wall: c.step_without_wall,
+            reach_max_approach_m_s: c.reach_max_approach_m_s,
+            wall_touch_window_s: c.wall_touch_window_s,
         }
     }
 }
@@ -197,6 +207,8 @@ pub struct Recovery {
     pub reaches: u64,
     /// Pushes detected with no wall in reach, met by stepping alone, this run.
     pub steps_without_wall: u64,
+    /// When a hand last felt a wall while walking (either hand), s.
+    walking_touch_s: Option<f64>,
 }
 
 /// The wall's unit normal toward the robot, world frame, as perception gives it (else, from an
@@ -223,7 +235,15 @@ fn wall_normal_turned_by_gait_heading(w: &WallEstimate, heading_rad: f64) -> Opt
 
 impl Recovery {
     pub fn new(params: RecoveryParams) -> Self {
-        Recovery { params, mode: Mode::Walking, brace: None, recoveries: 0, reaches: 0, steps_without_wall: 0 }
+        Recovery {
+            params,
+            mode: Mode::Walking,
+            brace: None,
+            recoveries: 0,
+            reaches: 0,
+            steps_without_wall: 0,
+            walking_touch_s: None,
+        }
     }
 
     /// A new run: walking, no brace, the counts at zero.
@@ -233,6 +253,7 @@ impl Recovery {
         self.recoveries = 0;
         self.reaches = 0;
         self.steps_without_wall = 0;
+        self.walking_touch_s = None;
     }
 
     /// The controller left srb-mpc-hlip: walking, no brace (a hand on the wall is let go at once),
@@ -252,7 +273,15 @@ impl Recovery {
     /// wall in reach of the fall side's hand: that hand's brace. The fall side is where the CoM is
     /// heading sideways.
     fn push_toward_a_wall(&self, inp: &Inputs) -> Option<Brace> {
-        self.pushed(inp).then(|| self.plan_brace(self.fall_side(inp), inp)).flatten()
+        self.pushed(inp)
+            .then(|| self.plan_brace(self.fall_side(inp), inp))
+            .flatten()
+            .filter(|_| self.slow_enough(inp) && !self.touched_a_wall_walking(inp.t_s))
+    }
+
+    /// The CoM moves sideways (toward the fall side's wall) at most `reach_max_approach_m_s`.
+    fn slow_enough(&self, inp: &Inputs) -> bool {
+        inp.com_velocity_heading_m_s.y.abs() <= self.params.reach_max_approach_m_s
     }
 
     /// The deviations are over the thresholds, not on the gait's first step.
@@ -303,11 +332,23 @@ impl Recovery {
             })
     }
 
+    /// A hand felt a wall while walking within `wall_touch_window_s`.
+    fn touched_a_wall_walking(&self, t: f64) -> bool {
+        let window = self.params.wall_touch_window_s;
+        window > 0.0 && self.walking_touch_s.is_some_and(|s0| t - s0 <= window)
+    }
+
     pub fn step(&mut self, inp: &Inputs) -> Output {
-        let p = &self.params;
         let t = inp.t_s;
+        if self.mode == Mode::Walking && inp.hand_forces_n.iter().any(|&f| f > self.params.contact_force_n) {
+            self.walking_touch_s = Some(t);
+        }
+        let p = &self.params;
         self.mode = match self.mode {
             Mode::Walking if self.pushed(inp) => match self.plan_brace(self.fall_side(inp), inp) {
+                Some(_) if !self.slow_enough(inp) || self.touched_a_wall_walking(t) => {
+                    Mode::Stepping { since_s: t, settled_since_s: None }
+                }
                 Some(b) => {
                     self.brace = Some(b);
                     self.reaches += 1;
@@ -517,6 +558,54 @@ mod tests {
         // Off, such a push leaves the gait walking.
         let mut off = Recovery::new(RecoveryParams { step_without_wall: false, ..RecoveryParams::default() });
         assert_eq!(off.step(&inputs(1.0, 0.9, 0.5, &[], 0.0)).mode, Mode::Walking);
+    }
+
+    #[test]
+    fn a_push_detected_with_the_body_already_fast_is_met_by_steps_and_the_hand_reaches_once_slower() {
+        let walls = [left_wall(0.5)];
+        let params = RecoveryParams { reach_max_approach_m_s: 0.5, ..RecoveryParams::default() };
+        let mut r = Recovery::new(params.clone());
+        let o = r.step(&inputs(1.0, 0.9, 0.8, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Stepping { .. }) && o.fast_steps && o.brace.is_none(), "{o:?}");
+        assert!(matches!(r.step(&inputs(1.1, 0.9, 0.6, &walls, 0.0)).mode, Mode::Stepping { .. }), "still fast");
+        let o = r.step(&inputs(1.2, 0.9, 0.4, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Reaching { .. }) && o.brace.is_some_and(|b| b.side == 0), "{o:?}");
+        assert_eq!((r.reaches, r.steps_without_wall), (1, 0), "a wall was in reach: not a push without one");
+        // Slow at the push: the hand reaches at once.
+        let mut r = Recovery::new(params.clone());
+        assert!(matches!(r.step(&inputs(1.0, 0.9, 0.3, &walls, 0.0)).mode, Mode::Reaching { .. }));
+        // The steps alone caught the body: no hand, walking again once calm.
+        let mut r = Recovery::new(params);
+        r.step(&inputs(1.0, 0.9, 0.8, &walls, 0.0));
+        for t in [1.1, 1.2, 1.4] {
+            assert!(matches!(r.step(&inputs(t, 0.05, 0.0, &walls, 0.0)).mode, Mode::Stepping { .. }), "{t}");
+        }
+        assert_eq!(r.step(&inputs(1.55, 0.05, 0.0, &walls, 0.0)).mode, Mode::Walking);
+        assert_eq!(r.reaches, 0);
+    }
+
+    #[test]
+    fn a_push_detected_soon_after_a_hand_touched_a_wall_while_walking_is_the_walls_and_raises_no_hand() {
+        let walls = [left_wall(0.5)];
+        let params = RecoveryParams { wall_touch_window_s: 1.0, ..RecoveryParams::default() };
+        let mut r = Recovery::new(params.clone());
+        // Walking, the left hand brushes the wall (a narrow corridor); 0.5 s later the body rolls over
+        // the thresholds toward it: steps, no hand.
+        assert_eq!(r.step(&inputs(1.0, 0.1, 0.2, &walls, 20.0)).mode, Mode::Walking);
+        let o = r.step(&inputs(1.5, 0.9, 0.5, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Stepping { .. }) && o.brace.is_none(), "{o:?}");
+        assert!(matches!(r.step(&inputs(1.9, 0.9, 0.5, &walls, 0.0)).mode, Mode::Stepping { .. }), "in the window");
+        // Past the window, still pushed toward the wall: the hand reaches.
+        let o = r.step(&inputs(2.05, 0.9, 0.5, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Reaching { .. }), "{o:?}");
+        assert_eq!((r.reaches, r.steps_without_wall), (1, 0));
+        // A push long after the touch, or with the window off: the hand reaches at once.
+        let mut r = Recovery::new(params);
+        r.step(&inputs(1.0, 0.1, 0.2, &walls, 20.0));
+        assert!(matches!(r.step(&inputs(2.1, 0.9, 0.5, &walls, 0.0)).mode, Mode::Reaching { .. }));
+        let mut off = Recovery::new(RecoveryParams::default());
+        off.step(&inputs(1.0, 0.1, 0.2, &walls, 20.0));
+        assert!(matches!(off.step(&inputs(1.0, 0.9, 0.5, &walls, 20.0)).mode, Mode::Reaching { .. }), "off");
     }
 
     #[test]

@@ -332,6 +332,17 @@ pub struct RecoveryConfig {
     /// fast steps and the recovery's stance law, no hand, until calm (as a brace settles) or
     /// `max_hold_s`. Off, such a push leaves the gait as it walks.
     pub step_without_wall: bool,
+    /// A hand reaches for a wall only while the CoM approaches it (its heading-frame lateral
+    /// speed) at most this fast, m/s. A push detected with the body already moving faster is met by
+    /// stepping alone (`step_without_wall`'s mode), and the hand reaches if the body is still pushed
+    /// toward the wall once the steps have slowed it under this. An arm held out into a wall the
+    /// body meets at speed strikes it, and the wall's friction on the hand yaws the body.
+    pub reach_max_approach_m_s: f64,
+    /// A push detected within this long after a hand touched a wall while walking is the wall's
+    /// (a hand brushing the wall of a narrow corridor rolls the body over the detection
+    /// thresholds): it is met by stepping, and no hand reaches until the window has passed, s
+    /// (0: off).
+    pub wall_touch_window_s: f64,
 }
 
 impl Default for RecoveryConfig {
@@ -358,6 +369,8 @@ impl Default for RecoveryConfig {
             contact_felt_within_s: 0.1,
             hand_force_in_steps: false,
             step_without_wall: true,
+            reach_max_approach_m_s: 10.0,
+            wall_touch_window_s: 1.0,
         }
     }
 }
@@ -380,6 +393,8 @@ impl RecoveryConfig {
             ("release_s", self.release_s, 0.0, 10.0),
             ("contact_lost_s", self.contact_lost_s, 0.0, 10.0),
             ("contact_felt_within_s", self.contact_felt_within_s, 0.0, 10.0),
+            ("reach_max_approach_m_s", self.reach_max_approach_m_s, 0.0, 10.0),
+            ("wall_touch_window_s", self.wall_touch_window_s, 0.0, 10.0),
         ];
         check_ranges("control.recovery", &checks)?;
         if self.min_hold_s > self.max_hold_s {
