@@ -603,7 +603,7 @@ mod tests {
         let mut r = Recovery::new(params);
         r.step(&inputs(1.0, 0.1, 0.2, &walls, 20.0));
         assert!(matches!(r.step(&inputs(2.1, 0.9, 0.5, &walls, 0.0)).mode, Mode::Reaching { .. }));
-        let mut off = Recovery::new(RecoveryParams::default());
+        let mut off = Recovery::new(RecoveryParams { wall_touch_window_s: 0.0, ..RecoveryParams::default() });
         off.step(&inputs(1.0, 0.1, 0.2, &walls, 20.0));
         assert!(matches!(off.step(&inputs(1.0, 0.9, 0.5, &walls, 20.0)).mode, Mode::Reaching { .. }), "off");
     }
