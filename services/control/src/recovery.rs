@@ -72,6 +72,9 @@ pub struct RecoveryParams {
     /// A push detected within this long after a hand touched a wall while walking is the wall's:
     /// stepping, no reach, s (0: off).
     pub wall_touch_window_s: f64,
+    /// A push detected while the CoM accelerates sideways faster than this is met by steps alone
+    /// until walking again, m/s².
+    pub reach_max_lateral_accel_m_s2: f64,
 }
 
 impl Default for RecoveryParams {
@@ -109,6 +112,7 @@ impl RecoveryParams {
             step_without_wall: c.step_without_wall,
             reach_max_approach_m_s: c.reach_max_approach_m_s,
             wall_touch_window_s: c.wall_touch_window_s,
+            reach_max_lateral_accel_m_s2: c.reach_max_lateral_accel_m_s2,
         }
     }
 }
@@ -209,7 +213,14 @@ pub struct Recovery {
     pub steps_without_wall: u64,
     /// When a hand last felt a wall while walking (either hand), s.
     walking_touch_s: Option<f64>,
+    /// The CoM's heading-frame lateral velocity over the last LATERAL_ACCEL_WINDOW_S: (t s, m/s).
+    lateral_velocity_history: std::collections::VecDeque<(f64, f64)>,
+    /// This recovery began with a push too strong for the hand: steps alone until walking again.
+    too_strong_for_the_hand: bool,
 }
+
+/// The lateral acceleration is the velocity's change over this window, s.
+const LATERAL_ACCEL_WINDOW_S: f64 = 0.02;
 
 /// The wall's unit normal toward the robot, world frame, as perception gives it (else, from an
 /// older perception, the heading-frame normal turned back with `heading_rad`).
@@ -243,6 +254,8 @@ impl Recovery {
             reaches: 0,
             steps_without_wall: 0,
             walking_touch_s: None,
+            lateral_velocity_history: std::collections::VecDeque::new(),
+            too_strong_for_the_hand: false,
         }
     }
 
@@ -254,6 +267,8 @@ impl Recovery {
         self.reaches = 0;
         self.steps_without_wall = 0;
         self.walking_touch_s = None;
+        self.lateral_velocity_history.clear();
+        self.too_strong_for_the_hand = false;
     }
 
     /// The controller left srb-mpc-hlip: walking, no brace (a hand on the wall is let go at once),
@@ -276,7 +291,15 @@ impl Recovery {
         self.pushed(inp)
             .then(|| self.plan_brace(self.fall_side(inp), inp))
             .flatten()
-            .filter(|_| self.slow_enough(inp) && !self.touched_a_wall_walking(inp.t_s))
+            .filter(|_| self.slow_enough(inp) && !self.touched_a_wall_walking(inp.t_s) && !self.too_strong_for_the_hand)
+    }
+
+    /// The CoM's lateral acceleration over the last LATERAL_ACCEL_WINDOW_S (0 until it is filled).
+    fn lateral_accel_m_s2(&self) -> f64 {
+        match (self.lateral_velocity_history.front(), self.lateral_velocity_history.back()) {
+            (Some(&(t0, v0)), Some(&(t1, v1))) if t1 - t0 >= 0.5 * LATERAL_ACCEL_WINDOW_S => (v1 - v0) / (t1 - t0),
+            _ => 0.0,
+        }
     }
 
     /// The CoM moves sideways (toward the fall side's wall) at most `reach_max_approach_m_s`.
@@ -343,9 +366,21 @@ impl Recovery {
         if self.mode == Mode::Walking && inp.hand_forces_n.iter().any(|&f| f > self.params.contact_force_n) {
             self.walking_touch_s = Some(t);
         }
+        let history = &mut self.lateral_velocity_history;
+        history.push_back((t, inp.com_velocity_heading_m_s.y));
+        while history.front().is_some_and(|&(t0, _)| t - t0 > LATERAL_ACCEL_WINDOW_S) {
+            history.pop_front();
+        }
+        if self.mode == Mode::Walking {
+            self.too_strong_for_the_hand = false;
+        }
         let p = &self.params;
         self.mode = match self.mode {
             Mode::Walking if self.pushed(inp) => match self.plan_brace(self.fall_side(inp), inp) {
+                Some(_) if self.lateral_accel_m_s2().abs() > p.reach_max_lateral_accel_m_s2 => {
+                    self.too_strong_for_the_hand = true;
+                    Mode::Stepping { since_s: t, settled_since_s: None }
+                }
                 Some(_) if !self.slow_enough(inp) || self.touched_a_wall_walking(t) => {
                     Mode::Stepping { since_s: t, settled_since_s: None }
                 }
@@ -606,6 +641,37 @@ mod tests {
         let mut off = Recovery::new(RecoveryParams { wall_touch_window_s: 0.0, ..RecoveryParams::default() });
         off.step(&inputs(1.0, 0.1, 0.2, &walls, 20.0));
         assert!(matches!(off.step(&inputs(1.0, 0.9, 0.5, &walls, 20.0)).mode, Mode::Reaching { .. }), "off");
+    }
+
+    #[test]
+    fn a_push_that_accelerates_the_body_past_the_limit_is_met_by_steps_alone_until_walking_again() {
+        let walls = [left_wall(0.5)];
+        let params = RecoveryParams { reach_max_lateral_accel_m_s2: 8.0, ..RecoveryParams::default() };
+        // Walking, then the CoM's lateral velocity climbs at `accel` m/s² for 20 ms before detection.
+        let pushed_at = |accel: f64| {
+            let mut r = Recovery::new(params.clone());
+            for i in 0..=10 {
+                let t = 1.0 + 0.002 * i as f64;
+                assert_eq!(r.step(&inputs(t, 0.1, accel * (t - 1.0), &walls, 0.0)).mode, Mode::Walking);
+            }
+            let t = 1.022;
+            let o = r.step(&inputs(t, 0.9, accel * (t - 1.0), &walls, 0.0));
+            (r, o)
+        };
+        let (_, o) = pushed_at(6.0);
+        assert!(matches!(o.mode, Mode::Reaching { .. }), "6 m/s²: the hand reaches: {o:?}");
+        let (mut r, o) = pushed_at(10.0);
+        assert!(matches!(o.mode, Mode::Stepping { .. }) && o.brace.is_none(), "10 m/s²: steps: {o:?}");
+        // Still pushed toward the wall, slower now: still steps alone.
+        let o = r.step(&inputs(1.2, 0.9, 0.3, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Stepping { .. }) && r.reaches == 0, "{o:?}");
+        // Walking again, a new push at a moderate rate gets the hand.
+        for t in [1.3, 1.45, 1.6, 1.8] {
+            r.step(&inputs(t, 0.05, 0.0, &walls, 0.0));
+        }
+        assert_eq!(r.mode(), Mode::Walking);
+        let o = r.step(&inputs(2.0, 0.9, 0.0, &walls, 0.0));
+        assert!(matches!(o.mode, Mode::Reaching { .. }), "{o:?}");
     }
 
     #[test]

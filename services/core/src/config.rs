@@ -343,6 +343,10 @@ pub struct RecoveryConfig {
     /// thresholds): it is met by stepping, and no hand reaches until the window has passed, s
     /// (0: off).
     pub wall_touch_window_s: f64,
+    /// A push detected while the CoM accelerates sideways faster than this (over the last 20 ms;
+    /// 100 N at 0.1 m above the CoM gives about 8 m/s² on this robot, 120 N about 9) is too strong
+    /// for the hand: it is met by steps alone until walking again, m/s² (100: no limit).
+    pub reach_max_lateral_accel_m_s2: f64,
 }
 
 impl Default for RecoveryConfig {
@@ -371,6 +375,7 @@ impl Default for RecoveryConfig {
             step_without_wall: true,
             reach_max_approach_m_s: 10.0,
             wall_touch_window_s: 1.0,
+            reach_max_lateral_accel_m_s2: 100.0,
         }
     }
 }
@@ -395,6 +400,7 @@ impl RecoveryConfig {
             ("contact_felt_within_s", self.contact_felt_within_s, 0.0, 10.0),
             ("reach_max_approach_m_s", self.reach_max_approach_m_s, 0.0, 10.0),
             ("wall_touch_window_s", self.wall_touch_window_s, 0.0, 10.0),
+            ("reach_max_lateral_accel_m_s2", self.reach_max_lateral_accel_m_s2, 0.0, 100.0),
         ];
         check_ranges("control.recovery", &checks)?;
         if self.min_hold_s > self.max_hold_s {
