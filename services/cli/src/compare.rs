@@ -161,18 +161,12 @@ pub fn compare(mut sweeps: Vec<SweepResult>) -> Result<Comparison> {
         })
         .collect();
     let slices = |key: &dyn Fn(&Outcome) -> (f64, String)| -> Vec<Slice> {
-        // Sorted by the numeric key (then the text), so 100 N comes after 90 N.
-        let mut groups: BTreeMap<(i64, String), Vec<&String>> = BTreeMap::new();
-        for id in &shared {
-            let (order, value) = key(&sweeps[0].trials[*id]);
-            groups.entry(((order * 1000.0).round() as i64, value)).or_default().push(id);
-        }
-        groups
+        crate::sweep::group_sorted(&shared, |id| key(&sweeps[0].trials[*id]))
             .into_iter()
-            .map(|((_, value), ids)| Slice {
+            .map(|(value, ids)| Slice {
                 value,
                 trials: ids.len(),
-                survived: sweeps.iter().map(|s| ids.iter().filter(|id| s.trials[**id].survived).count()).collect(),
+                survived: sweeps.iter().map(|s| ids.iter().filter(|id| s.trials[***id].survived).count()).collect(),
             })
             .collect()
     };

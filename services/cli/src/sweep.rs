@@ -432,14 +432,28 @@ pub struct SliceSurvival {
 
 /// `outcomes` grouped by `key` (a sort order and the value's text), in the key's order.
 fn survival_by(outcomes: &[Outcome], key: impl Fn(&Outcome) -> (f64, String)) -> Vec<SliceSurvival> {
-    let mut groups: std::collections::BTreeMap<(i64, String), (usize, usize)> = Default::default();
-    for o in outcomes {
-        let (order, value) = key(o);
-        let g = groups.entry(((order * 1000.0).round() as i64, value)).or_default();
-        g.0 += 1;
-        g.1 += usize::from(o.survived);
+    group_sorted(outcomes, key)
+        .into_iter()
+        .map(|(value, group)| SliceSurvival {
+            value,
+            trials: group.len(),
+            survived: group.iter().filter(|o| o.survived).count(),
+        })
+        .collect()
+}
+
+/// The items grouped by `key`'s text, the groups sorted by its number (then the text), so 100 N
+/// comes after 90 N.
+pub fn group_sorted<'a, T>(
+    items: impl IntoIterator<Item = &'a T>,
+    key: impl Fn(&T) -> (f64, String),
+) -> Vec<(String, Vec<&'a T>)> {
+    let mut groups: std::collections::BTreeMap<(i64, String), Vec<&'a T>> = Default::default();
+    for item in items {
+        let (order, value) = key(item);
+        groups.entry(((order * 1000.0).round() as i64, value)).or_default().push(item);
     }
-    groups.into_iter().map(|((_, value), (trials, survived))| SliceSurvival { value, trials, survived }).collect()
+    groups.into_iter().map(|((_, value), group)| (value, group)).collect()
 }
 
 pub fn worst_case_all_direction(outcomes: &[Outcome]) -> f64 {
