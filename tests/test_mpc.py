@@ -86,9 +86,9 @@ def test_srb_mpc_hlip_walks_10_s_at_0_3_m_s_steadily_with_every_solve_answered(t
     assert s["fell"] is False, s
     assert s["controller"] == "srb-mpc-hlip"
     assert s["vx_rmse_m_s"] < 0.1, s
-    # The steadier stance leg and the touchdown solve (the defaults since 2026-12-18): the settled
-    # roll-rate band was -0.038 .. +0.038 rad/s here (-0.038 .. +0.054 without the touchdown solve),
-    # -0.31 .. +0.30 with hlip's baseline law (config/previous-defaults.toml).
+    # The steadier stance leg and the touchdown solve: the settled roll-rate band was -0.038 ..
+    # +0.038 rad/s here (-0.038 .. +0.054 without the touchdown solve), -0.31 .. +0.30 with hlip's
+    # baseline law.
     band = max(-s["roll_rate_settled_min_rad_s"], s["roll_rate_settled_max_rad_s"])
     assert band < 0.15, s
     # 250 Hz over 10 s, one more at each touchdown between MPC ticks (at most one a step, 3 a

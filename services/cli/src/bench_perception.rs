@@ -12,11 +12,11 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
-use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{self, GroundTruth, WallList, WallSide};
 use brace_core::node::{decode, wait_alive};
+use brace_core::{Controller, RobotModel};
 use nalgebra::{Quaternion, UnitQuaternion, Vector2, Vector3};
 use serde_json::{Value, json};
 
@@ -119,12 +119,12 @@ async fn run_case(
     let scenario = msg::Scenario {
         name: format!("perception {}", case.name),
         duration_s,
-        controller: "stand".into(),
+        controller: Controller::Stand.name().into(),
         seed: 1,
         walls: case.walls.clone(),
         ..Default::default()
     };
-    let services = Services::start(&session, &keys, model.clone(), &config, &scenario, false);
+    let services = Services::start(&session, &keys, model.clone(), &config, &scenario, false)?;
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let perception = launcher::spawn_service(
         "perception",
@@ -132,12 +132,12 @@ async fn run_case(
         keys.clone(),
         model,
         config.clone(),
-        StartFor { scenario: &scenario, realtime: false },
+        StartFor { scenario: &scenario, controller: Controller::Stand, realtime: false },
         stop_rx,
     );
     let sim = SimProcess::spawn(root, Some(cfg_file), &keys.robot_id, &config.zenoh.endpoint, true, None)?;
     let result: Result<(Vec<WallList>, Vec<GroundTruth>)> = async {
-        let mut members = launcher::stack_members("stand", false);
+        let mut members = launcher::stack_members(Controller::Stand, false);
         members.push("perception");
         wait_alive(&session, &keys, &members, Duration::from_secs(60)).await?;
         let req = msg::ResetRequest { scenario: Some(scenario.clone()), mode: msg::TimingMode::Lockstep as i32 };

@@ -7,36 +7,35 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
-use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
+use brace_core::graph::{Graph, Needed};
 use brace_core::keys::Keys;
 use brace_core::msg;
+use brace_core::{Controller, RobotModel};
 use prost::Message;
 use tokio::process::{Child, Command};
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
 use zenoh::Session;
 
-/// Every service the CLI can host; `brace service NAME` runs one of them alone.
-pub const SERVICES: &[&str] = &["estimator", "stepping", "mpc", "perception", "control"];
-
-/// The services a stack runs for `controller`: stepping only under a controller that steps, mpc only
-/// under one that applies its wrenches, perception only under that one with the recovery mode on
-/// (`braces`: control.recovery.enabled), as only it reads the walls: a loop should not pay for
-/// answers nobody reads.
-pub fn services_for(controller: &str, braces: bool) -> Vec<&'static str> {
-    let steps = brace_control::STEPPING_CONTROLLERS.contains(&controller);
-    let mpc = brace_control::MPC_CONTROLLERS.contains(&controller);
-    SERVICES
-        .iter()
-        .copied()
-        .filter(|s| (*s != "stepping" || steps) && (*s != "mpc" || mpc) && (*s != "perception" || (mpc && braces)))
-        .collect()
+/// The control-loop services the CLI hosts as tasks (services/graph.toml); `brace service NAME`
+/// runs one of them (or the gateway) alone.
+pub fn control_loop_services() -> Vec<&'static str> {
+    Graph::get().control_loop_services()
 }
 
-/// Everything a real-time stack runs: the simulator and every service.
+/// The services a lockstep run of `controller` needs (services/graph.toml): stepping only under a
+/// controller that steps, mpc only under one that applies its wrenches, perception only under one
+/// that braces with the recovery mode on (`braces`: control.recovery.enabled), as only it reads the
+/// walls: a loop should not pay for answers nobody reads.
+pub fn services_for(controller: Controller, braces: bool) -> Vec<&'static str> {
+    let loop_services = control_loop_services();
+    Graph::get().lockstep_members(controller, braces).into_iter().filter(|n| loop_services.contains(n)).collect()
+}
+
+/// Everything a real-time stack runs: the simulator and every control-loop service.
 pub fn stack_members_all() -> Vec<&'static str> {
-    std::iter::once("sim").chain(SERVICES.iter().copied()).collect()
+    Graph::get().control_loop_members()
 }
 
 /// A subscriber on `key` whose samples queue (up to `capacity`) for the caller to take in order.
@@ -55,14 +54,15 @@ pub async fn fifo_subscriber(session: &Session, key: &str, capacity: usize) -> R
 pub fn health_watch_list(viewer: bool) -> Vec<String> {
     let mut names: Vec<String> = stack_members_all().iter().map(|s| s.to_string()).collect();
     if viewer {
-        names.push("viewer".into());
+        names.extend(Graph::get().nodes.iter().filter(|n| n.needed == Needed::Viewer).map(|n| n.name.clone()));
     }
     names
 }
 
-/// Everything a stack runs for `controller`: the simulator and its services (liveliness token names).
-pub fn stack_members(controller: &str, braces: bool) -> Vec<&'static str> {
-    std::iter::once("sim").chain(services_for(controller, braces)).collect()
+/// Everything a lockstep run of `controller` runs: the simulator and its services (liveliness token
+/// names).
+pub fn stack_members(controller: Controller, braces: bool) -> Vec<&'static str> {
+    Graph::get().lockstep_members(controller, braces)
 }
 
 /// Starts `cmd` as a child that gets SIGTERM when this process dies, however it dies (kill_on_drop
@@ -277,12 +277,13 @@ impl Services {
         config: &BraceConfig,
         scenario: &msg::Scenario,
         realtime: bool,
-    ) -> Self {
+    ) -> Result<Self> {
+        let controller = brace_core::scenario::controller(scenario)?;
         let (tx, rx) = watch::channel(false);
         let mut tasks = Vec::new();
         // A real-time stack runs every service: the controller can be switched at run time.
         let braces = config.control.recovery.enabled;
-        let names = if realtime { SERVICES.to_vec() } else { services_for(&scenario.controller, braces) };
+        let names = if realtime { control_loop_services() } else { services_for(controller, braces) };
         for name in names {
             let handle = spawn_service(
                 name,
@@ -290,12 +291,12 @@ impl Services {
                 keys.clone(),
                 model.clone(),
                 config.clone(),
-                StartFor { scenario, realtime },
+                StartFor { scenario, controller, realtime },
                 rx.clone(),
             );
             tasks.push((name.to_string(), handle));
         }
-        Services { shutdown: tx, tasks }
+        Ok(Services { shutdown: tx, tasks })
     }
 
     /// A service that ended early, with its error.
@@ -324,7 +325,10 @@ impl Services {
 
 /// What a service is started for: the scenario (controller, command schedule) and the timing.
 pub struct StartFor<'a> {
+    /// The command schedule the stepping starts with.
     pub scenario: &'a msg::Scenario,
+    /// The controller in force at start.
+    pub controller: Controller,
     /// A wall-clock stack (`brace up`), else lockstep.
     pub realtime: bool,
 }
@@ -338,23 +342,22 @@ pub fn spawn_service(
     start: StartFor<'_>,
     shutdown: watch::Receiver<bool>,
 ) -> JoinHandle<Result<()>> {
-    let StartFor { scenario, realtime } = start;
+    let StartFor { scenario, controller, realtime } = start;
     match name {
         "estimator" => tokio::spawn(brace_estimator::node::run(session, keys, model, shutdown)),
         "stepping" => {
-            let (schedule, controller) = (scenario.commands.clone(), scenario.controller.clone());
+            let schedule = scenario.commands.clone();
             let stepping = config.stepping.clone();
             tokio::spawn(brace_stepping::node::run(session, keys, model, schedule, stepping, controller, shutdown))
         }
         "mpc" => {
             // In lockstep the solver has no time bound: answers must not depend on the machine's load.
             let lockstep = !realtime;
-            let enabled = brace_control::MPC_CONTROLLERS.contains(&scenario.controller.as_str());
+            let enabled = controller.uses_mpc();
             tokio::spawn(brace_mpc::node::run(session, keys, model, config.mpc.clone(), lockstep, enabled, shutdown))
         }
         "perception" => tokio::spawn(brace_perception::node::run(session, keys, shutdown)),
         "control" => {
-            let controller = scenario.controller.clone();
             tokio::spawn(brace_control::node::run(session, keys, model, config, controller, !realtime, shutdown))
         }
         other => {
@@ -367,12 +370,6 @@ pub fn spawn_service(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn the_mpc_service_knows_the_controllers_control_has() {
-        // Both name every controller from brace_core::CONTROLLERS; the MPC's readers must match.
-        assert_eq!(brace_mpc::MPC_CONTROLLERS, brace_control::MPC_CONTROLLERS);
-    }
 
     /// What `open_private_hub` retries on: zenoh's error for a port another process holds (a
     /// second sweep beside this one took it between `free_port` and the bind).

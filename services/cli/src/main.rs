@@ -5,6 +5,7 @@ mod bench_mpc;
 mod bench_perception;
 mod compare;
 mod evaluate;
+mod graph;
 mod kinematics_cmd;
 mod launcher;
 mod runner;
@@ -89,6 +90,19 @@ enum Cmd {
     Model {
         #[arg(long)]
         json: bool,
+    },
+    /// The service graph (services/graph.toml): every node, the keys it reads, writes, serves and
+    /// queries, and when a stack runs it.
+    Graph {
+        /// One JSON object: every node with its full key expressions.
+        #[arg(long, conflicts_with_all = ["mermaid", "compose"])]
+        json: bool,
+        /// A Mermaid flowchart (the README's diagram).
+        #[arg(long, conflicts_with = "compose")]
+        mermaid: bool,
+        /// docker/compose.yaml, generated from the graph.
+        #[arg(long)]
+        compose: bool,
     },
     /// Run one service as its own process, connected to the configured endpoint.
     Service {
@@ -266,6 +280,19 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 }
             }
         }
+        Cmd::Graph { json, mermaid, compose } => {
+            let graph = brace_core::graph::Graph::get();
+            let keys = Keys::new(&config.robot_id)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&graph.to_json(&keys))?);
+            } else if mermaid {
+                print!("{}", graph.to_mermaid());
+            } else if compose {
+                print!("{}", graph::compose(graph));
+            } else {
+                print!("{}", graph::table(graph, &keys));
+            }
+        }
         Cmd::Run(args) => {
             let (mut scenario, _) = brace_core::scenario::load(&root, &args.scenario)?;
             let velocity = (args.vx.is_some() || args.vy.is_some() || args.wz.is_some())
@@ -405,10 +432,12 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
             let _ = session.close().await;
         }
         Cmd::Service { name, controller } => {
-            if !launcher::SERVICES.contains(&name.as_str()) {
-                anyhow::bail!("unknown service {name:?}; services: {}", launcher::SERVICES.join(", "));
+            let loop_services = launcher::control_loop_services();
+            if !loop_services.contains(&name.as_str()) {
+                let services = brace_core::graph::Graph::get().rust_services();
+                anyhow::bail!("unknown service {name:?}; services: {}", services.join(", "));
             }
-            check_controller(&controller)?;
+            let start_controller: brace_core::Controller = controller.parse()?;
             let model = Arc::new(RobotModel::from_file(&model_path)?);
             let keys = Keys::new(&config.robot_id)?;
             let session = open_session(&config.zenoh, Role::Member).await?;
@@ -420,7 +449,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 keys,
                 model,
                 config,
-                launcher::StartFor { scenario: &scenario, realtime: true },
+                launcher::StartFor { scenario: &scenario, controller: start_controller, realtime: true },
                 rx,
             );
             tokio::select! {
@@ -501,9 +530,7 @@ fn plot_sweep(root: &std::path::Path, dir: &std::path::Path) -> Result<()> {
 }
 
 fn check_controller(name: &str) -> Result<()> {
-    if !brace_control::CONTROLLERS.contains(&name) {
-        anyhow::bail!("unknown controller {name:?}; known controllers: {}", brace_control::CONTROLLERS.join(", "));
-    }
+    name.parse::<brace_core::Controller>()?;
     Ok(())
 }
 

@@ -157,14 +157,15 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     };
     let mut recorder = record.as_ref().map(|_| Recorder::default());
     // The MPC's answers and the recovery state exist only under a controller that uses the MPC.
-    let (mpc_sub, recovery_sub) = match brace_control::MPC_CONTROLLERS.contains(&scenario.controller.as_str()) {
+    let controller = brace_core::scenario::controller(&scenario)?;
+    let (mpc_sub, recovery_sub) = match controller.uses_mpc() {
         true => (
             Some(launcher::fifo_subscriber(&session, &keys.mpc_solution, 1 << 16).await?),
             Some(launcher::fifo_subscriber(&session, &keys.control_recovery, 1 << 16).await?),
         ),
         false => (None, None),
     };
-    let mut services = Services::start(&session, &keys, model, &config, &scenario, false);
+    let mut services = Services::start(&session, &keys, model, &config, &scenario, false)?;
     let mut sim = SimProcess::spawn(
         &root,
         config_path.as_deref(),
@@ -251,7 +252,7 @@ async fn drive(
     wait_alive(
         session,
         keys,
-        &launcher::stack_members(&scenario.controller, config.control.recovery.enabled),
+        &launcher::stack_members(brace_core::scenario::controller(&scenario)?, config.control.recovery.enabled),
         Duration::from_secs(60),
     )
     .await

@@ -315,8 +315,8 @@ pub fn grid(name: &str) -> Result<Vec<Trial>> {
 pub const CSV_HEADER: &str = "id,force_n,side,direction_deg,height_m,vx_m_s,push_t_s,phase,walls,survived,failure,t_fail_s,\
 max_abs_roll_rad,max_abs_pitch_rad,max_com_drop_m,hand_contact_s,wall_s,rtf,error,scenario_file,mpc_solves,mpc_failed_solves";
 
-/// The solve columns at the end of [`CSV_HEADER`]. A header without them (sweeps written before
-/// 2026-12-18) is still read, resumed (in that format) and compared; its rows carry no solve counts.
+/// The solve columns at the end of [`CSV_HEADER`]. A header without them (sweeps written by older
+/// versions) is still read, resumed (in that format) and compared; its rows carry no solve counts.
 const SOLVE_COLUMNS: &str = ",mpc_solves,mpc_failed_solves";
 
 /// One finished trial, as `trials.csv` has it.

@@ -36,7 +36,7 @@ pub async fn up(root: PathBuf, config: BraceConfig, config_path: Option<PathBuf>
     let session = open_session(&config.zenoh, Role::Hub)
         .await
         .with_context(|| format!("is another `brace up` already listening on {}?", config.zenoh.endpoint))?;
-    let mut services = Services::start(&session, &keys, model, &config, &scenario, true);
+    let mut services = Services::start(&session, &keys, model, &config, &scenario, true)?;
     let expected = launcher::health_watch_list(!opts.no_viewer);
     let (gw_stop, gw_stop_rx) = tokio::sync::watch::channel(false);
     let gateway = brace_gateway::Gateway::start(

@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use brace_core::config::SrbStanceConfig;
 use brace_core::msg::{BaseState, Foot, JointCommand, StepPlan};
-use brace_core::{Kinematics, RobotModel};
+use brace_core::{Controller, Kinematics, RobotModel};
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 
 use crate::ik::{Leg, solve_leg};
@@ -92,7 +92,7 @@ impl HlipController {
 
     /// Joint command for `state` following `plan` (the plan of the same tick).
     pub fn step(&mut self, state: &BaseState, plan: &StepPlan, out: &mut JointCommand) -> Result<(), ControlError> {
-        self.command(state, plan, None, "hlip", false, out)
+        self.command(state, plan, None, Controller::Hlip, false, out)
     }
 
     /// The same under `srb-mpc-hlip`: the stance foot's feed-forward from a contact wrench (F, M) on
@@ -108,7 +108,7 @@ impl HlipController {
         recovering: bool,
         out: &mut JointCommand,
     ) -> Result<(), ControlError> {
-        self.command(state, plan, stance_wrench, "srb-mpc-hlip", recovering, out)
+        self.command(state, plan, stance_wrench, Controller::SrbMpcHlip, recovering, out)
     }
 
     fn command(
@@ -116,16 +116,18 @@ impl HlipController {
         state: &BaseState,
         plan: &StepPlan,
         stance_wrench: Option<(Vector3<f64>, Vector3<f64>)>,
-        name: &str,
+        controller: Controller,
         recovering: bool,
         out: &mut JointCommand,
     ) -> Result<(), ControlError> {
         let model = self.model.clone();
         let model = &*model;
-        let params = match name {
-            "srb-mpc-hlip" if recovering && self.srb_params.baseline_law_while_recovering => HlipParams::BASELINE,
-            "srb-mpc-hlip" => self.srb_params,
-            _ => self.params,
+        let params = match controller {
+            Controller::SrbMpcHlip if recovering && self.srb_params.baseline_law_while_recovering => {
+                HlipParams::BASELINE
+            }
+            Controller::SrbMpcHlip => self.srb_params,
+            Controller::Hlip | Controller::Stand => self.params,
         };
         let n = model.joints.len();
         let joints = state.joints.as_ref().ok_or(ControlError::Missing("joints"))?;
@@ -185,7 +187,7 @@ impl HlipController {
         q_stance[3..7].copy_from_slice(&[level.w, level.i, level.j, level.k]);
         solve_leg(model, &mut q_stance, &self.legs[stance], &feet[stance], &foot_axis, 4);
 
-        crate::start_command(out, state, name, &self.nominal_q, &self.kp, &self.kd);
+        crate::start_command(out, state, controller, &self.nominal_q, &self.kp, &self.kd);
         for &j in &self.legs[swing].joints {
             out.q_des_rad[j] = q_swing[model.joints[j].qpos_index];
         }

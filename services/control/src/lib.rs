@@ -17,15 +17,8 @@ use std::sync::Arc;
 
 use brace_core::config::StandConfig;
 use brace_core::msg::{BaseState, JointCommand};
-use brace_core::{Kinematics, RobotModel};
+use brace_core::{Controller, Kinematics, RobotModel};
 use nalgebra::{DVector, Vector3};
-
-/// Names of the controllers this crate provides.
-pub const CONTROLLERS: &[&str] = brace_core::CONTROLLERS;
-/// The controllers that follow the stepping service's plan.
-pub const STEPPING_CONTROLLERS: &[&str] = &["hlip", "srb-mpc-hlip"];
-/// The controllers that apply the MPC service's contact wrenches.
-pub const MPC_CONTROLLERS: &[&str] = &["srb-mpc-hlip"];
 
 /// A foot carries load only above this measured normal force, N.
 const FOOT_CONTACT_THRESHOLD_N: f64 = 5.0;
@@ -89,7 +82,7 @@ impl StandController {
             return Err(ControlError::NotFinite { field: "orientation_world_wxyz" });
         }
 
-        start_command(out, state, "stand", &self.nominal_q_rad, &self.kp, &self.kd);
+        start_command(out, state, Controller::Stand, &self.nominal_q_rad, &self.kp, &self.kd);
         if !self.gravity_compensation {
             return Ok(());
         }
@@ -133,14 +126,14 @@ impl StandController {
 pub(crate) fn start_command(
     out: &mut JointCommand,
     state: &BaseState,
-    controller: &str,
+    controller: Controller,
     q_des: &[f64],
     kp: &[f64],
     kd: &[f64],
 ) {
     let n = q_des.len();
     out.header = state.header;
-    out.controller = controller.into();
+    out.controller = controller.name().into();
     out.q_des_rad.clear();
     out.q_des_rad.extend_from_slice(q_des);
     out.qd_des_rad_s.clear();

@@ -17,13 +17,13 @@
 use std::sync::{Arc, Mutex};
 
 use anyhow::Result;
-use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{self, BaseState, JointCommand, StepPlan};
 use brace_core::node::{
     TickAction, TickReplay, TickSlot, decode, mpc_answers_tick, stay_alive_until_shutdown, tick_publisher,
 };
+use brace_core::{Controller, RobotModel};
 use prost::Message;
 use tokio::sync::watch;
 use zenoh::{Session, Wait};
@@ -36,31 +36,10 @@ use brace_core::Kinematics;
 use nalgebra::{Vector2, Vector3};
 use std::collections::VecDeque;
 
-/// The controller in force; every one is built at start so a switch (cmd/controller) is instant.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Active {
-    Stand,
-    Hlip,
-    /// HLIP stepping and swing, the stance foot's feed-forward from the MPC (every `every_ticks`).
-    SrbMpcHlip,
-}
-
-impl Active {
-    fn from_name(name: &str) -> Option<Self> {
-        match name {
-            "stand" => Some(Active::Stand),
-            "hlip" => Some(Active::Hlip),
-            "srb-mpc-hlip" => Some(Active::SrbMpcHlip),
-            _ => None,
-        }
-    }
-    fn needs_plan(self) -> bool {
-        self != Active::Stand
-    }
-}
-
+/// Every controller, built at start so that a switch (cmd/controller) is instant.
 struct Controllers {
-    active: Active,
+    /// The controller in force.
+    active: Controller,
     stand: StandController,
     hlip: Box<HlipController>,
     every_ticks: u64,
@@ -344,14 +323,14 @@ impl TickState {
         let state = self.state.at(tick)?;
         let plan = self.plan.at(tick);
         let active = self.controller.active;
-        if active.needs_plan() && plan.is_none() {
+        if active.steps() && plan.is_none() {
             return None;
         }
         // Lockstep: on an MPC tick wait for its answer; between, use the newest one (at most every − 1
         // old). Real time: never wait; the newest answer up to REALTIME_MPC_MAX_AGE_TICKS old, else the
         // HLIP stance law (a slow solve must not delay the joint command).
         let mpc = match active {
-            Active::SrbMpcHlip => {
+            Controller::SrbMpcHlip => {
                 let every = self.controller.every_ticks;
                 let newest_stance = self.mpc.latest_up_to(tick).map(|(_, m)| m.stance_foot);
                 let plan_stance = plan.map(|p| p.stance_foot);
@@ -367,7 +346,7 @@ impl TickState {
             _ => None,
         };
         let walls = match active {
-            Active::SrbMpcHlip => self.bracing.walls_for(tick, self.controller.lockstep)?.cloned(),
+            Controller::SrbMpcHlip => self.bracing.walls_for(tick, self.controller.lockstep)?.cloned(),
             _ => None,
         };
         match self.replay.check(tick) {
@@ -376,14 +355,14 @@ impl TickState {
             TickAction::Compute => {}
         }
         let mut extra = (None, None);
-        if active != Active::SrbMpcHlip {
+        if active != Controller::SrbMpcHlip {
             extra = self.bracing.stand_down(state.header);
         }
         let c = &mut self.controller;
         let result = match active {
-            Active::Stand => c.stand.step(state, &mut self.out),
-            Active::Hlip => c.hlip.step(state, plan.expect("checked above"), &mut self.out),
-            Active::SrbMpcHlip => {
+            Controller::Stand => c.stand.step(state, &mut self.out),
+            Controller::Hlip => c.hlip.step(state, plan.expect("checked above"), &mut self.out),
+            Controller::SrbMpcHlip => {
                 let plan = plan.expect("checked above");
                 let wrench = mpc.and_then(|m| stance_wrench(m, plan));
                 let recovering = self.bracing.enabled && self.bracing.recovery.mode() != Mode::Walking;
@@ -474,13 +453,10 @@ pub async fn run(
     keys: Keys,
     model: Arc<RobotModel>,
     config: BraceConfig,
-    controller: String,
+    active: Controller,
     lockstep: bool,
     shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
-    let active = Active::from_name(&controller).ok_or_else(|| {
-        anyhow::anyhow!("unknown controller {controller:?}; known controllers: {}", crate::CONTROLLERS.join(", "))
-    })?;
     let stand = StandController::new(model.clone(), &config.control.stand)?;
     let (kp, kd) = stand.gains();
     let hlip = Box::new(
@@ -526,9 +502,7 @@ pub async fn run(
         .declare_subscriber(keys.cmd_controller.clone())
         .callback(move |sample| {
             let result = decode::<msg::ControllerCommand>(&sample).map_err(|e| format!("{e:#}")).and_then(|c| {
-                let active = Active::from_name(&c.name).ok_or_else(|| {
-                    format!("unknown controller {:?}; known: {}", c.name, crate::CONTROLLERS.join(", "))
-                })?;
+                let active: Controller = c.name.parse().map_err(|e| format!("{e}"))?;
                 switch_join.lock().map_err(|e| e.to_string())?.controller.active = active;
                 Ok(c.name)
             });

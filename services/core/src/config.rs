@@ -5,6 +5,8 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+use crate::Controller;
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct BraceConfig {
@@ -78,13 +80,12 @@ pub struct SteppingConfig {
     /// A step's forward (or backward) distance from the stance foot at most, m.
     pub max_step_forward_m: f64,
     /// Per step, the fraction of the step's relative forward speed error added to the correction of
-    /// HLIP's orbit speed (0 = pure HLIP, which walks about a third slower than commanded; shipped
-    /// 0.3 since 2026-12-18, config/previous-defaults.toml has 0).
+    /// HLIP's orbit speed (0 = pure HLIP, which walks about a third slower than commanded).
     pub speed_feedback_gain: f64,
     /// The controllers under which the speed feedback acts (the one in force: the start controller,
     /// then cmd/controller); under any other the gait is pure HLIP and the correction is reset.
     /// Default `["srb-mpc-hlip"]`: the `hlip` baseline stays the paper's pure HLIP.
-    pub speed_feedback_controllers: Vec<String>,
+    pub speed_feedback_controllers: Vec<Controller>,
     /// The correction (orbit speed over the command, minus 1) stays within ± this.
     pub speed_correction_max: f64,
     /// Steps with a larger mean speed error (pushes), fast or held-still steps and commands slower
@@ -107,7 +108,7 @@ pub struct SteppingConfig {
     /// The path keeping's velocity at most, m/s.
     pub path_keeping_max_m_s: f64,
     /// The controllers under which the path keeping acts (the one in force).
-    pub path_keeping_controllers: Vec<String>,
+    pub path_keeping_controllers: Vec<Controller>,
     /// The foot that takes the gait's first step: "left" or "right" (`brace run --mirror` starts
     /// on the other one, so a mirrored scenario's whole run is the mirror image).
     pub first_swing_foot: String,
@@ -122,7 +123,7 @@ impl Default for SteppingConfig {
             fast_step_max_lateral_m: 0.6,
             max_step_forward_m: 0.5,
             speed_feedback_gain: 0.3,
-            speed_feedback_controllers: vec!["srb-mpc-hlip".to_string()],
+            speed_feedback_controllers: vec![Controller::SrbMpcHlip],
             speed_correction_max: 0.6,
             speed_feedback_max_error_m_s: 0.25,
             speed_feedback_min_command_m_s: 0.1,
@@ -130,22 +131,22 @@ impl Default for SteppingConfig {
             srb_mpc_hlip_swing_apex_m: 0.07,
             path_keeping_gain_per_s: 0.0,
             path_keeping_max_m_s: 0.1,
-            path_keeping_controllers: vec!["srb-mpc-hlip".to_string()],
+            path_keeping_controllers: vec![Controller::SrbMpcHlip],
             first_swing_foot: "left".to_string(),
         }
     }
 }
 
 impl SteppingConfig {
-    /// The swing apex under `controller`, m: `srb_mpc_hlip_swing_apex_m` under srb-mpc-hlip,
-    /// `swing_apex_m` under the others (`hlip`, the paper's baseline, and `stand`).
     /// The other foot takes the first step.
     pub fn mirror_first_swing_foot(&mut self) {
         self.first_swing_foot = if self.first_swing_foot == "left" { "right" } else { "left" }.to_string();
     }
 
-    pub fn swing_apex_under(&self, controller: &str) -> f64 {
-        if controller == "srb-mpc-hlip" { self.srb_mpc_hlip_swing_apex_m } else { self.swing_apex_m }
+    /// The swing apex under `controller`, m: `srb_mpc_hlip_swing_apex_m` under srb-mpc-hlip,
+    /// `swing_apex_m` under the others (`hlip`, the paper's baseline, and `stand`).
+    pub fn swing_apex_under(&self, controller: Controller) -> f64 {
+        if controller == Controller::SrbMpcHlip { self.srb_mpc_hlip_swing_apex_m } else { self.swing_apex_m }
     }
 
     pub fn validate(&self) -> Result<(), String> {
@@ -165,17 +166,6 @@ impl SteppingConfig {
             ("path_keeping_max_m_s", self.path_keeping_max_m_s, 0.0, 0.5),
         ];
         check_ranges("stepping", &values)?;
-        for (key, list) in [
-            ("speed_feedback_controllers", &self.speed_feedback_controllers),
-            ("path_keeping_controllers", &self.path_keeping_controllers),
-        ] {
-            if let Some(unknown) = list.iter().find(|c| !crate::CONTROLLERS.contains(&c.as_str())) {
-                return Err(format!(
-                    "stepping.{key}: unknown controller {unknown:?}; known: {}",
-                    crate::CONTROLLERS.join(", ")
-                ));
-            }
-        }
         if !matches!(self.first_swing_foot.as_str(), "left" | "right") {
             return Err(format!(
                 "stepping.first_swing_foot = {:?} must be \"left\" or \"right\"",
@@ -215,7 +205,7 @@ pub struct ControlConfig {
 
 /// The stance leg's joint level under srb-mpc-hlip (services/control/src/hlip.rs). `hlip`, the
 /// paper's baseline, runs [`SrbStanceConfig::BASELINE`] whatever this says. The default is
-/// [`SrbStanceConfig::STEADY`] (since 2026-12-18; before, `BASELINE`: config/previous-defaults.toml).
+/// [`SrbStanceConfig::STEADY`].
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SrbStanceConfig {
@@ -245,7 +235,7 @@ impl Default for SrbStanceConfig {
 }
 
 impl SrbStanceConfig {
-    /// The law of `hlip`, the paper's baseline (srb-mpc-hlip's default before 2026-12-18): the
+    /// The law of `hlip`, the paper's baseline: the
     /// stance hip's torso damping only, zero joint velocity targets, the swing hip's roll torque left
     /// on the torso.
     pub const BASELINE: SrbStanceConfig = SrbStanceConfig {
@@ -259,7 +249,7 @@ impl SrbStanceConfig {
     /// srb-mpc-hlip's default: the stance leg follows the body riding over the foot, takes the swing
     /// hip's roll torque off the torso and damps its roll at 150, while walking; from a detected push
     /// until the recovery walks again it runs [`SrbStanceConfig::BASELINE`], the law the recovery was
-    /// tuned with (config/steady-walking.toml). The swing leg's targets stay the baseline's.
+    /// tuned with. The swing leg's targets stay the baseline's.
     pub const STEADY: SrbStanceConfig = SrbStanceConfig {
         torso_damping_nm_s_per_rad: [150.0, 25.0, 5.0],
         stance_joint_velocity_targets: true,
@@ -446,7 +436,7 @@ pub struct MpcConfig {
     /// Move blocking: the horizon's steps in consecutive blocks that share one input vector (the
     /// lengths sum to `horizon`; empty = every step its own inputs). A block is split further where
     /// the contacts change inside it. Fewer inputs make a smaller QP; the states and the contact
-    /// timing keep the full resolution. [1, 1, 3, 5] since 2026-12-18 ([1, 1, 2, 3, 3] before).
+    /// timing keep the full resolution.
     pub input_blocks: Vec<usize>,
     /// State weights: θ (roll, pitch, yaw), p_c (x, y, z), ω (x, y, z), ṗ_c (x, y, z).
     pub q: [f64; 12],
@@ -479,10 +469,9 @@ pub struct MpcConfig {
     /// answer was solved for (the tick a swing foot touches down), and in lockstep the controller
     /// waits for that answer. Off, a touchdown on such a tick meets the new stance leg with the last
     /// answer, which has no wrench for it: for that tick the leg runs the HLIP stance law, and the
-    /// torso rolls at up to 0.09 rad/s for 2-4 ms (the band's extremes at 0.5 m/s). On by default
-    /// since 2026-12-18 evening (config/previous-defaults.toml has it off).
+    /// torso rolls at up to 0.09 rad/s for 2-4 ms (the band's extremes at 0.5 m/s).
     pub solve_on_stance_switch: bool,
-    /// The first horizon step's contacts: the plan's current stance (true, shipped since 2026-12-18)
+    /// The first horizon step's contacts: the plan's current stance (true)
     /// or the schedule's at the step's midpoint (false). At its midpoint the last 20 ms of each step
     /// hand the load to the swing foot still in the air, and the torso rolls away unsupported (the
     /// roll-rate spikes).
@@ -814,74 +803,44 @@ mod tests {
                 }
             }
         }
-        assert!(loaded.len() >= 10, "{loaded:?}");
-        let (rebound, _) = BraceConfig::load(Some(&root.join("config/paper-detection-rebound.toml")), &root).unwrap();
-        let r = &rebound.control.recovery;
-        assert!(r.contact_felt_within_s < r.contact_lost_s, "the handover can happen");
-        assert_eq!((r.velocity_deviation_m_s, r.angular_deviation_rad_s), (0.4, 0.2), "the paper's thresholds");
-    }
-
-    #[test]
-    fn the_steady_torso_config_changes_only_the_srb_stance_leg() {
-        let root = crate::repo_root();
-        let (c, _) = BraceConfig::load(Some(&root.join("config/steady-torso.toml")), &root).unwrap();
-        let (d, _) = BraceConfig::load(Some(&root.join("config/previous-defaults.toml")), &root).unwrap();
-        assert_ne!(c.control.srb_stance, d.control.srb_stance);
-        assert!(c.control.srb_stance.stance_joint_velocity_targets && c.control.srb_stance.cancel_swing_hip_roll);
-        assert_eq!((c.mpc, c.stepping, c.control.recovery), (d.mpc, d.stepping, d.control.recovery));
-        assert_eq!((c.control.stand.kp_leg, c.control.stand.kd_leg), (d.control.stand.kp_leg, d.control.stand.kd_leg));
-    }
-
-    #[test]
-    fn the_defaults_are_steady_walking_with_four_input_blocks_and_the_previous_defaults_the_baseline_law() {
-        assert_eq!(SrbStanceConfig::default(), SrbStanceConfig::STEADY);
-        let root = crate::repo_root();
-        let load = |name: &str| BraceConfig::load(Some(&root.join("config").join(name)), &root).unwrap().0;
-        let d = BraceConfig::default();
-        let c = load("steady-walking.toml");
-        // steady-walking.toml was measured on the previous defaults' five input blocks, before the
-        // extra solve at a touchdown between MPC ticks.
-        assert_eq!((d.mpc.input_blocks.len(), c.mpc.input_blocks.len()), (4, 5));
-        assert!(d.mpc.solve_on_stance_switch && !c.mpc.solve_on_stance_switch);
-        let c_blocks =
-            MpcConfig { input_blocks: d.mpc.input_blocks.clone(), solve_on_stance_switch: true, ..c.mpc.clone() };
-        assert_eq!((&c_blocks, &c.stepping, c.control.srb_stance), (&d.mpc, &d.stepping, d.control.srb_stance));
-        assert_eq!(c.control.recovery, d.control.recovery);
-        // The previous defaults differ in the three gait changes, the blocks and the touchdown solve.
-        let previous = load("previous-defaults.toml");
-        assert_eq!(previous.control.srb_stance, SrbStanceConfig::BASELINE);
-        assert!(!previous.mpc.first_step_current_stance && previous.stepping.speed_feedback_gain == 0.0);
-        let mpc_on = MpcConfig {
-            first_step_current_stance: true,
-            input_blocks: d.mpc.input_blocks.clone(),
-            solve_on_stance_switch: true,
-            ..previous.mpc.clone()
-        };
-        let stepping_on =
-            SteppingConfig { speed_feedback_gain: d.stepping.speed_feedback_gain, ..previous.stepping.clone() };
-        assert_eq!(
-            (mpc_on, stepping_on, &previous.control.recovery),
-            (d.mpc.clone(), d.stepping.clone(), &d.control.recovery)
-        );
-        let both = load("speed-and-steady-torso.toml");
-        assert!(c.control.srb_stance.baseline_law_while_recovering);
-        let without = SrbStanceConfig { baseline_law_while_recovering: false, ..c.control.srb_stance };
-        assert_eq!((without, &c.mpc, &c.stepping), (both.control.srb_stance, &both.mpc, &both.stepping));
-        assert_eq!(c.control.recovery, both.control.recovery);
+        assert!(loaded.len() >= 4, "{loaded:?}");
+        let presets = loaded.iter().filter(|p| p.parent().is_some_and(|d| d.ends_with("config"))).count();
+        assert!(presets <= 5, "config/ holds the defaults and a few presets; experiments go to experiments/");
     }
 
     #[test]
     fn the_paper_roll_band_config_changes_only_what_srb_mpc_hlip_reads() {
         let root = crate::repo_root();
-        let load = |name: &str| BraceConfig::load(Some(&root.join("config").join(name)), &root).unwrap().0;
-        let (c, touchdown, d) = (load("paper-roll-band.toml"), load("touchdown-solve.toml"), BraceConfig::default());
-        assert!(touchdown.mpc.solve_on_stance_switch && c.mpc.solve_on_stance_switch);
-        assert_eq!(touchdown.mpc, d.mpc, "touchdown-solve.toml states the defaults since 2026-12-18 evening");
+        let (c, _) = BraceConfig::load(Some(&root.join("config/paper-roll-band.toml")), &root).unwrap();
+        let d = BraceConfig::default();
         assert!(c.mpc.split_switching_steps && c.mpc.q[6] == 10.0 && c.control.srb_stance.swing_joint_velocity_targets);
+        let mpc = MpcConfig { split_switching_steps: d.mpc.split_switching_steps, q: d.mpc.q, ..c.mpc.clone() };
+        assert_eq!(mpc, d.mpc);
         // hlip's and stand's swing stays the paper's; srb-mpc-hlip's is lower.
-        assert_eq!((c.stepping.swing_apex_under("hlip"), c.stepping.swing_apex_under("srb-mpc-hlip")), (0.07, 0.05));
+        let c_stepping = c.stepping.clone();
+        let apex = |c: Controller| c_stepping.swing_apex_under(c);
+        assert_eq!((apex(Controller::Hlip), apex(Controller::SrbMpcHlip)), (0.07, 0.05));
         let stepping = SteppingConfig { srb_mpc_hlip_swing_apex_m: d.stepping.srb_mpc_hlip_swing_apex_m, ..c.stepping };
         assert_eq!((stepping, &c.control.recovery), (d.stepping.clone(), &d.control.recovery));
+    }
+
+    #[test]
+    fn the_paper_detection_config_sets_the_papers_thresholds_on_the_gait_they_were_validated_with() {
+        let root = crate::repo_root();
+        let (c, _) = BraceConfig::load(Some(&root.join("config/paper-detection.toml")), &root).unwrap();
+        let d = BraceConfig::default();
+        let r = &c.control.recovery;
+        assert_eq!((r.velocity_deviation_m_s, r.angular_deviation_rad_s), (0.4, 0.2), "the paper's thresholds");
+        assert!(c.mpc.orbit_deviation_reference && c.mpc.deviation_min_steps == 2 && !r.hold_still_while_reaching);
+        assert!(!c.mpc.solve_on_stance_switch && c.mpc.input_blocks.len() == 5);
+        assert!(!c.control.srb_stance.baseline_law_while_recovering);
+        let recovery = RecoveryConfig {
+            velocity_deviation_m_s: d.control.recovery.velocity_deviation_m_s,
+            angular_deviation_rad_s: d.control.recovery.angular_deviation_rad_s,
+            hold_still_while_reaching: true,
+            ..r.clone()
+        };
+        assert_eq!((recovery, &c.stepping), (d.control.recovery.clone(), &d.stepping));
     }
 
     #[test]
@@ -929,66 +888,6 @@ mod tests {
     }
 
     #[test]
-    fn the_speed_tracking_config_turns_on_only_the_two_gait_fixes() {
-        let root = crate::repo_root();
-        let (c, _) = BraceConfig::load(Some(&root.join("config/speed-tracking.toml")), &root).unwrap();
-        let (d, _) = BraceConfig::load(Some(&root.join("config/previous-defaults.toml")), &root).unwrap();
-        assert!(c.mpc.first_step_current_stance && !d.mpc.first_step_current_stance);
-        assert!(c.stepping.speed_feedback_gain > 0.0 && d.stepping.speed_feedback_gain == 0.0);
-        let mpc_off = MpcConfig { first_step_current_stance: false, ..c.mpc.clone() };
-        let stepping_off = SteppingConfig { speed_feedback_gain: 0.0, ..c.stepping.clone() };
-        assert_eq!((mpc_off, stepping_off), (d.mpc, d.stepping));
-        assert_eq!(c.control.recovery, d.control.recovery);
-    }
-
-    #[test]
-    fn the_combined_configs_are_speed_tracking_and_steady_torso_and_the_swing_and_split_keys() {
-        let root = crate::repo_root();
-        let load = |name: &str| BraceConfig::load(Some(&root.join("config").join(name)), &root).unwrap().0;
-        let (gait, speed, torso) = (load("steady-gait.toml"), load("speed-tracking.toml"), load("steady-torso.toml"));
-        let both = load("speed-and-steady-torso.toml");
-        assert_eq!((&both.mpc, &both.stepping), (&speed.mpc, &speed.stepping));
-        assert_eq!(both.control.srb_stance, torso.control.srb_stance);
-        assert_eq!(both.control.recovery, BraceConfig::default().control.recovery);
-        assert!(gait.mpc.split_switching_steps && gait.control.srb_stance.swing_joint_velocity_targets);
-        assert_eq!(MpcConfig { split_switching_steps: false, ..gait.mpc.clone() }, speed.mpc);
-        assert_eq!(gait.stepping, speed.stepping);
-        let stance = SrbStanceConfig { swing_joint_velocity_targets: false, ..gait.control.srb_stance };
-        assert_eq!(stance, torso.control.srb_stance);
-        assert_eq!(gait.control.recovery, BraceConfig::default().control.recovery);
-        // paper-detection: speed-and-steady-torso with the orbit detection, the paper's thresholds and
-        // holding still only once the hand touches.
-        let paper = load("paper-detection.toml");
-        assert!(paper.mpc.orbit_deviation_reference && paper.mpc.deviation_min_steps == 2);
-        assert_eq!(
-            MpcConfig { orbit_deviation_reference: false, deviation_min_steps: 1, ..paper.mpc.clone() },
-            both.mpc
-        );
-        assert_eq!((&paper.stepping, &paper.control.srb_stance), (&both.stepping, &both.control.srb_stance));
-        let (v, w) = (paper.control.recovery.velocity_deviation_m_s, paper.control.recovery.angular_deviation_rad_s);
-        assert_eq!((v, w), (0.4, 0.2));
-        assert!(!paper.control.recovery.hold_still_while_reaching && both.control.recovery.hold_still_while_reaching);
-        let shipped = RecoveryConfig {
-            velocity_deviation_m_s: both.control.recovery.velocity_deviation_m_s,
-            angular_deviation_rad_s: both.control.recovery.angular_deviation_rad_s,
-            hold_still_while_reaching: true,
-            ..paper.control.recovery.clone()
-        };
-        assert_eq!(shipped, both.control.recovery);
-    }
-
-    #[test]
-    fn the_foothold_margin_config_changes_only_the_margin() {
-        let root = crate::repo_root();
-        let (c, _) = BraceConfig::load(Some(&root.join("config/foothold-margin.toml")), &root).unwrap();
-        let d = BraceConfig::default();
-        assert!(c.control.recovery.foothold_wall_margin_m == 0.05 && d.control.recovery.foothold_wall_margin_m == 0.0);
-        let off = RecoveryConfig { foothold_wall_margin_m: 0.0, ..c.control.recovery.clone() };
-        assert_eq!(off, d.control.recovery);
-        assert_eq!((c.mpc, c.stepping, c.control.stand.kd_leg), (d.mpc, d.stepping, d.control.stand.kd_leg));
-    }
-
-    #[test]
     fn recovery_values_out_of_range_are_errors() {
         let short = RecoveryConfig { min_hold_s: 4.0, max_hold_s: 3.0, ..RecoveryConfig::default() };
         assert!(short.validate().unwrap_err().contains("min_hold_s"));
@@ -1003,7 +902,11 @@ mod tests {
     fn the_swing_apex_follows_the_controller_and_hlip_keeps_the_papers() {
         let c = SteppingConfig { srb_mpc_hlip_swing_apex_m: 0.05, ..SteppingConfig::default() };
         assert_eq!(
-            (c.swing_apex_under("srb-mpc-hlip"), c.swing_apex_under("hlip"), c.swing_apex_under("stand")),
+            (
+                c.swing_apex_under(Controller::SrbMpcHlip),
+                c.swing_apex_under(Controller::Hlip),
+                c.swing_apex_under(Controller::Stand)
+            ),
             (0.05, 0.07, 0.07)
         );
         assert!(SteppingConfig { srb_mpc_hlip_swing_apex_m: 0.01, ..SteppingConfig::default() }.validate().is_err());
@@ -1017,9 +920,9 @@ mod tests {
         assert!(on.validate().is_ok());
         let bad = SteppingConfig { speed_feedback_gain: 1.5, ..SteppingConfig::default() };
         assert!(bad.validate().unwrap_err().contains("speed_feedback_gain"));
-        let typo = SteppingConfig { speed_feedback_controllers: vec!["srb-mpc".into()], ..SteppingConfig::default() };
-        assert!(typo.validate().unwrap_err().contains("unknown controller \"srb-mpc\""));
-        let both = vec!["hlip".to_string(), "srb-mpc-hlip".to_string()];
+        let typo = toml::from_str::<BraceConfig>("[stepping]\nspeed_feedback_controllers = [\"srb-mpc\"]\n");
+        assert!(typo.unwrap_err().to_string().contains("unknown controller \"srb-mpc\""));
+        let both = vec![Controller::Hlip, Controller::SrbMpcHlip];
         assert!(SteppingConfig { speed_feedback_controllers: both, ..SteppingConfig::default() }.validate().is_ok());
         let nan = SteppingConfig { speed_correction_max: f64::NAN, ..SteppingConfig::default() };
         assert!(nan.validate().unwrap_err().contains("speed_correction_max"));

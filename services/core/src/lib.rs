@@ -8,6 +8,8 @@
 //! - [`scenario`] and [`config`]: the scenario TOML format and the typed service configuration.
 
 pub mod config;
+pub mod controller;
+pub mod graph;
 pub mod keys;
 pub mod kinematics;
 pub mod model;
@@ -28,12 +30,9 @@ pub mod msg {
     }
 }
 
+pub use controller::Controller;
 pub use kinematics::Kinematics;
 pub use model::RobotModel;
-
-/// Every controller's name (`--controller`, cmd/controller, the scenario's `controller`): the one
-/// list the control service, the MPC's switch and the config's controller lists check against.
-pub const CONTROLLERS: &[&str] = &["stand", "hlip", "srb-mpc-hlip"];
 
 /// The repository root: `BRACE_ROOT` if set, else the nearest ancestor of the current directory
 /// that holds `proto/keys.toml`, else the directory this crate was built from.

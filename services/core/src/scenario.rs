@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use toml::Spanned;
 
-use crate::msg;
+use crate::{Controller, msg};
 
 /// Limits that a scenario's values must respect (also the limits of `--vx/--vy/--wz`).
 pub mod limits {
@@ -80,7 +80,7 @@ struct FilePush {
 
 /// Defaults of fields a scenario may leave out.
 pub const DEFAULT_DURATION_S: f64 = 10.0;
-pub const DEFAULT_CONTROLLER: &str = "stand";
+pub const DEFAULT_CONTROLLER: Controller = Controller::Stand;
 pub const DEFAULT_WALL_DISTANCE_M: f64 = 0.5;
 pub const DEFAULT_WALL_LENGTH_M: f64 = 20.0;
 pub const DEFAULT_WALL_HEIGHT_M: f64 = 1.2;
@@ -119,6 +119,12 @@ impl Ctx<'_> {
     }
 }
 
+/// The scenario's controller. A parsed scenario names a known one; a scenario built elsewhere (a
+/// message off the bus) may not.
+pub fn controller(s: &msg::Scenario) -> Result<Controller, crate::controller::UnknownController> {
+    s.controller.parse()
+}
+
 /// Parses and validates scenario text. `file` names it in errors; `default_name` is used when the
 /// file has no `name` (the file stem).
 pub fn parse(text: &str, file: &str, default_name: &str) -> Result<msg::Scenario, ScenarioError> {
@@ -130,8 +136,11 @@ pub fn parse(text: &str, file: &str, default_name: &str) -> Result<msg::Scenario
         Some(c) if c.get_ref().trim().is_empty() => {
             return Err(ctx.err(&c.span(), "controller", "is empty"));
         }
-        Some(c) => c.get_ref().clone(),
-        None => DEFAULT_CONTROLLER.to_string(),
+        Some(c) => match c.get_ref().parse::<Controller>() {
+            Ok(known) => known.name().to_string(),
+            Err(e) => return Err(ctx.err(&c.span(), "controller", e)),
+        },
+        None => DEFAULT_CONTROLLER.name().to_string(),
     };
     let seed = match &raw.seed {
         Some(s) if *s.get_ref() < 0 => return Err(ctx.err(&s.span(), "seed", "must be >= 0")),
@@ -459,7 +468,7 @@ duration = 0.2
         let s = parse("", "empty.toml", "empty").unwrap();
         assert_eq!(s.name, "empty");
         assert_eq!(s.duration_s, DEFAULT_DURATION_S);
-        assert_eq!(s.controller, DEFAULT_CONTROLLER);
+        assert_eq!(controller(&s), Ok(DEFAULT_CONTROLLER));
     }
 
     #[test]

@@ -3,8 +3,8 @@
 //! with an [`ApiError`] naming the field and the limit, and nothing is sent.
 
 use brace_core::config::GatewayConfig;
-use brace_core::msg;
 use brace_core::scenario::limits;
+use brace_core::{Controller, msg};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
@@ -167,17 +167,13 @@ pub struct ControllerRequest {
 }
 
 impl ControllerRequest {
+    /// The controller's name, parsed and given back as the one it names.
     pub fn validate(&self) -> Result<String, ApiError> {
-        if brace_control::CONTROLLERS.contains(&self.name.as_str()) {
-            Ok(self.name.clone())
-        } else {
-            Err(ApiError::new(
-                422,
-                "unknown_name",
-                format!("unknown controller {:?}; known: {}", self.name, brace_control::CONTROLLERS.join(", ")),
-            )
-            .field("name")
-            .limit(serde_json::json!(brace_control::CONTROLLERS)))
+        match self.name.parse::<Controller>() {
+            Ok(c) => Ok(c.name().to_string()),
+            Err(e) => Err(ApiError::new(422, "unknown_name", e.to_string())
+                .field("name")
+                .limit(serde_json::json!(Controller::names()))),
         }
     }
 }

@@ -4,6 +4,7 @@
 
 use std::collections::BTreeSet;
 
+use brace_core::Controller;
 use brace_core::config::RunConfig;
 use brace_core::msg::{
     self, BaseState, GroundTruth, JointCommand, LidarScan, MpcSolution, Scenario, SimStatus, StepPlan, Vec3,
@@ -256,7 +257,7 @@ impl Live {
             msg::SimState::Idle => "idle",
             _ if self.truth.is_none() => "idle",
             _ => match self.controller.as_deref() {
-                Some(c) if brace_control::STEPPING_CONTROLLERS.contains(&c) => "walking",
+                Some(c) if c.parse::<Controller>().is_ok_and(Controller::steps) => "walking",
                 _ => "standing",
             },
         }

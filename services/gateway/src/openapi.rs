@@ -80,7 +80,7 @@ pub fn document(cfg: &GatewayConfig, scenarios: &[String]) -> Value {
                     "vy": {"type": "number", "minimum": -ly, "maximum": ly, "description": "m/s, heading frame"},
                     "wz": {"type": "number", "minimum": -lw, "maximum": lw, "description": "rad/s"}}},
                 "ControllerRequest": {"type": "object", "additionalProperties": false, "required": ["name"], "properties": {
-                    "name": {"type": "string", "enum": brace_control::CONTROLLERS}}},
+                    "name": {"type": "string", "enum": brace_core::Controller::names()}}},
                 "Wall": {"type": "object", "additionalProperties": false, "required": ["side", "distance_m"], "properties": {
                     "side": {"type": "string", "enum": ["left", "right"]},
                     "distance_m": {"type": "number", "minimum": dlo, "maximum": dhi},
@@ -93,7 +93,7 @@ pub fn document(cfg: &GatewayConfig, scenarios: &[String]) -> Value {
                     "properties": {
                         "scenario": {"type": "string", "enum": scenarios},
                         "walls": {"type": "array", "maxItems": crate::api::MAX_WALLS, "items": {"$ref": "#/components/schemas/Wall"}},
-                        "controller": {"type": "string", "enum": brace_control::CONTROLLERS}}},
+                        "controller": {"type": "string", "enum": brace_core::Controller::names()}}},
             },
         },
     })

@@ -9,7 +9,7 @@
 //! at its vy and the plan's nominal step width, flowed back from the window's pre-impact state.
 
 use brace_core::msg::StepPlan;
-use brace_stepping::hlip::Hlip;
+use brace_hlip::Hlip;
 use nalgebra::{Rotation3, Vector3};
 
 use crate::srb::StateVec;

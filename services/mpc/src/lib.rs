@@ -14,9 +14,5 @@ pub mod problem;
 pub mod qp;
 pub mod srb;
 
-/// The controllers that read the MPC's answers (kept in step with brace-control's list, which a test
-/// checks); a switch may name any of `brace_core::CONTROLLERS`.
-pub const MPC_CONTROLLERS: &[&str] = &["srb-mpc-hlip"];
-
 pub use problem::{HandContact, ProblemBuilder};
 pub use qp::{Formulation, Mpc, MpcConfig, MpcError, MpcProblem, MpcSolution};

@@ -265,9 +265,9 @@ pub async fn run(
         .callback(move |sample| {
             if let Ok(c) = decode::<msg::ControllerCommand>(&sample)
                 && let Ok(mut j) = switch_join.lock()
-                && brace_core::CONTROLLERS.contains(&c.name.as_str())
+                && let Ok(controller) = c.name.parse::<brace_core::Controller>()
             {
-                j.enabled = crate::MPC_CONTROLLERS.contains(&c.name.as_str());
+                j.enabled = controller.uses_mpc();
                 tracing::info!(key = %switch_key, enabled = j.enabled, "controller {}", c.name);
             }
         })

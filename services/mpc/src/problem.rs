@@ -266,7 +266,7 @@ mod tests {
         let p = b.build(&s, &plan(), &[]).unwrap();
         assert_eq!(stance(&p, 0), [false, true]);
         assert_eq!(stance(&p, 1), [true, false]);
-        // Off (shipped before 2026-12-18): the first step is the left foot's from 20 ms before the
+        // Off: the first step is the left foot's from 20 ms before the
         // switch on.
         let off = MpcConfig { first_step_current_stance: false, ..MpcConfig::default() };
         let mut midpoint = ProblemBuilder::new(model.clone(), off).unwrap();

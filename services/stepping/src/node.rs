@@ -11,11 +11,11 @@
 use std::sync::{Arc, Mutex};
 
 use anyhow::Result;
-use brace_core::RobotModel;
 use brace_core::config::SteppingConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{BaseState, ControllerCommand, GaitCommand, ScheduledVelocity, StepPlan, VelocityCommand};
 use brace_core::node::{TickAction, TickReplay, decode, stay_alive_until_shutdown, tick_publisher};
+use brace_core::{Controller, RobotModel};
 use nalgebra::Vector3;
 use prost::Message;
 use tokio::sync::watch;
@@ -51,10 +51,10 @@ struct ControllerGait {
 }
 
 impl ControllerGait {
-    fn of(config: &SteppingConfig, controller: &str) -> Self {
+    fn of(config: &SteppingConfig, controller: Controller) -> Self {
         ControllerGait {
-            speed_feedback: config.speed_feedback_controllers.iter().any(|c| c == controller),
-            path_keeping: config.path_keeping_controllers.iter().any(|c| c == controller),
+            speed_feedback: config.speed_feedback_controllers.contains(&controller),
+            path_keeping: config.path_keeping_controllers.contains(&controller),
             swing_apex_m: config.swing_apex_under(controller),
         }
     }
@@ -67,13 +67,13 @@ pub async fn run(
     model: Arc<RobotModel>,
     schedule: Vec<ScheduledVelocity>,
     config: SteppingConfig,
-    controller: String,
+    controller: Controller,
     shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
     let planner = StepPlanner::new(model, StepParams::with_config(&config))?;
     // What the gait takes from the controller in force, not yet handed to the planner (the start
     // controller's, then cmd/controller's).
-    let controller_gait = Arc::new(Mutex::new(Some(ControllerGait::of(&config, &controller))));
+    let controller_gait = Arc::new(Mutex::new(Some(ControllerGait::of(&config, controller))));
     let commands = Arc::new(Mutex::new(CommandSource::new(schedule)));
     // The newest gait command not yet handed to the planner.
     let gait: Arc<Mutex<Option<PendingGait>>> = Arc::new(Mutex::new(None));
@@ -201,9 +201,9 @@ pub async fn run(
         .callback(move |sample| {
             // control refuses (and logs) unknown names; the gait keeps its feedback then too.
             if let Ok(c) = decode::<ControllerCommand>(&sample)
-                && brace_core::CONTROLLERS.contains(&c.name.as_str())
+                && let Ok(controller) = c.name.parse::<Controller>()
             {
-                let gait = ControllerGait::of(&config, &c.name);
+                let gait = ControllerGait::of(&config, controller);
                 let gain = if gait.speed_feedback { config.speed_feedback_gain } else { 0.0 };
                 tracing::info!(key = %controller_key, speed_feedback_gain = gain, "controller {}", c.name);
                 if let Ok(mut pending) = controller_gait.lock() {
