@@ -1,6 +1,8 @@
 """The simulator core without any transport: motor drivers, input checks, pushes, walls, sensors."""
 
+import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -153,6 +155,13 @@ def test_config_refuses_unknown_keys_and_bad_values():
         SimConfig.from_table({"lidar_rate": 10})
     with pytest.raises(ValueError, match="control_decimation"):
         SimConfig.from_table({"control_decimation": 3})
+
+
+def test_config_brace_toml_states_every_sim_default():
+    """config/brace.toml's [sim] section is the simulator's defaults, key for key (the services read
+    the same section's numbers, falling back on that file)."""
+    shipped = load_document(Path(__file__).resolve().parents[2] / "config" / "brace.toml")["sim"]
+    assert shipped == dataclasses.asdict(SimConfig())
 
 
 def test_a_config_extends_its_base_key_by_key_as_the_services_read_it(tmp_path):

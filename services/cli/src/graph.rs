@@ -122,6 +122,14 @@ mod tests {
         assert!(c.contains("\"-m\", \"brace_sim.viewer\""));
     }
 
+    /// The README's diagram is `brace graph --mermaid`'s (regenerate it there when the graph changes).
+    #[test]
+    fn the_readme_shows_the_graph_as_it_is() {
+        let readme = std::fs::read_to_string(brace_core::repo_root().join("README.md")).unwrap();
+        let diagram = format!("```mermaid\n{}```\n", Graph::get().to_mermaid());
+        assert!(readme.contains(&diagram), "README.md's mermaid block differs from `brace graph --mermaid`");
+    }
+
     #[test]
     fn the_table_names_every_node_and_its_full_keys() {
         let t = table(Graph::get(), &Keys::new("r1").unwrap());

@@ -54,7 +54,8 @@ enum Cmd {
     Run(RunArgs),
     /// Many lockstep trials (a push grid) in parallel private stacks: trials.csv, summary.json, figures.
     Sweep {
-        /// paper (1440 trials) | in-place (384) | smoke (12) | corridor-push (18) | corridor-late (18, 8 s trials).
+        /// paper (1440 trials) | beyond (270, 120-200 N) | open (180, no walls) | in-place (384) | smoke (12) |
+        /// corridor-push (18) | corridor-late (18, 8 s trials).
         #[arg(long)]
         grid: String,
         /// A controller, or several separated by commas (hlip,srb-mpc-hlip): each then sweeps the

@@ -18,7 +18,7 @@
 //!   0.1 m above the CoM for 0.2 s with 40, 60 and 100 N from either side at 2.0 / 2.1 / 2.2 s
 //!   (three phases of the 1/3 s step): 18 trials.
 //! - `corridor-late`: the same pushes a step later in the walk, at 3.0 / 3.1 / 3.2 s, in 8 s trials
-//!   (the pushed runs of README "Recovery mode"; 100 N from the left at 3.1 and 3.2 s fell there).
+//!   (a push at 3.1 or 3.2 s meets the gait in other phases than one at 2.x s).
 //!
 //! Every trial runs 6 s (`corridor-late`: 8 s) unless it fails first (at least 2.8 s after its push
 //! ends).

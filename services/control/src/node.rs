@@ -440,11 +440,10 @@ async fn answer_on<M: Message + Default + 'static>(
 
 /// Control ticks between LiDAR scans: the simulator scans every round(1 / (rate dt)) physics steps.
 fn scan_period_ticks(config: &BraceConfig, model: &RobotModel) -> u64 {
-    let get = |k: &str, d: f64| {
-        config.sim.get(k).and_then(|v| v.as_float().or(v.as_integer().map(|i| i as f64))).unwrap_or(d)
-    };
-    let steps = (1.0 / (get("lidar_rate_hz", 20.0) * model.timestep_s)).round().max(1.0);
-    ((steps / get("control_decimation", 2.0).max(1.0)).round() as u64).max(1)
+    let rate_hz = config.sim_number("lidar_rate_hz").unwrap_or(20.0);
+    let decimation = config.sim_number("control_decimation").unwrap_or(2.0);
+    let steps = (1.0 / (rate_hz * model.timestep_s)).round().max(1.0);
+    ((steps / decimation.max(1.0)).round() as u64).max(1)
 }
 
 /// Runs the control service until `shutdown` turns true.

@@ -236,8 +236,7 @@ fn wall_normal_world(w: &WallEstimate, heading_rad: f64) -> Option<Vector3<f64>>
 /// estimated yaw's, so this is skewed by the yaw between the two: up to 0.57 rad late in a pushed
 /// run, when it moved foothold clearances (through the wall's start point, metres along the wall)
 /// through the wall. The brace still plans with it: there it is taken once, at the push, when the
-/// skew is small, and the world normal there flipped the recovery test's 100 N push into a fall
-/// (README, "Recovery mode").
+/// skew is small, and the world normal there flipped the recovery test's 100 N push into a fall.
 fn wall_normal_turned_by_gait_heading(w: &WallEstimate, heading_rad: f64) -> Option<Vector3<f64>> {
     let n = w.normal_toward_robot_heading?;
     let (s, c) = heading_rad.sin_cos();

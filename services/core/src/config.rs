@@ -7,7 +7,7 @@ use serde::Deserialize;
 
 use crate::Controller;
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct BraceConfig {
     pub robot_id: String,
@@ -19,6 +19,21 @@ pub struct BraceConfig {
     pub mpc: MpcConfig,
     pub run: RunConfig,
     pub gateway: GatewayConfig,
+}
+
+/// The `[sim]` defaults as config/brace.toml states them (the simulator's own defaults are
+/// sim/brace_sim/config.py's, which a test ties to that file).
+const SHIPPED: &str = include_str!("../../../config/brace.toml");
+
+impl BraceConfig {
+    /// A number of the simulator's section: the configured value, else the shipped default.
+    pub fn sim_number(&self, key: &str) -> Option<f64> {
+        let number = |v: &toml::Value| v.as_float().or(v.as_integer().map(|i| i as f64));
+        self.sim.get(key).and_then(number).or_else(|| {
+            let shipped: toml::Table = toml::from_str(SHIPPED).ok()?;
+            shipped.get("sim")?.get(key).and_then(number)
+        })
+    }
 }
 
 impl Default for BraceConfig {
@@ -36,7 +51,7 @@ impl Default for BraceConfig {
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ZenohConfig {
     /// The launcher listens here; the simulator and standalone services connect here.
@@ -195,7 +210,7 @@ fn check_ranges(section: &str, checks: &[(&str, f64, f64, f64)]) -> Result<(), S
     Ok(())
 }
 
-#[derive(Debug, Clone, Deserialize, Default)]
+#[derive(Debug, Clone, Deserialize, Default, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ControlConfig {
     pub stand: StandConfig,
@@ -403,7 +418,7 @@ impl RecoveryConfig {
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct StandConfig {
     pub kp_leg: [f64; 5],
@@ -570,7 +585,7 @@ impl MpcConfig {
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
     pub max_abs_tilt_rad: f64,
@@ -778,16 +793,26 @@ mod tests {
         let (c, path) = BraceConfig::load(None, &root).unwrap();
         assert!(path.is_some());
         let d = BraceConfig::default();
-        assert_eq!(c.robot_id, d.robot_id);
-        assert_eq!(c.zenoh.endpoint, d.zenoh.endpoint);
-        assert_eq!(c.control.stand.kp_leg, d.control.stand.kp_leg);
-        assert_eq!(c.control.stand.kd_leg, d.control.stand.kd_leg);
-        assert_eq!(c.run.max_abs_tilt_rad, d.run.max_abs_tilt_rad);
+        // Every section in full; [sim] is the simulator's (sim/brace_sim/config.py checks it).
+        assert_eq!((&c.robot_id, &c.zenoh), (&d.robot_id, &d.zenoh), "[zenoh] matches the defaults");
+        assert_eq!(c.control.stand, d.control.stand, "[control.stand] matches the defaults");
+        assert_eq!(c.run, d.run, "[run] matches the defaults");
         assert_eq!(c.mpc, d.mpc, "config/brace.toml's [mpc] matches the built-in defaults");
         assert_eq!(c.stepping, d.stepping, "config/brace.toml's [stepping] matches the built-in defaults");
         assert_eq!(c.gateway, d.gateway, "config/brace.toml's [gateway] matches the built-in defaults");
         assert_eq!(c.control.recovery, d.control.recovery, "[control.recovery] matches the defaults");
         assert_eq!(c.control.srb_stance, d.control.srb_stance, "[control.srb_stance] matches the defaults");
+        assert_eq!(BraceConfig { sim: toml::Table::new(), ..c }, d, "no section left out above");
+    }
+
+    #[test]
+    fn the_simulators_numbers_fall_back_on_the_shipped_defaults() {
+        let d = BraceConfig::default();
+        assert_eq!((d.sim_number("lidar_rate_hz"), d.sim_number("control_decimation")), (Some(20.0), Some(2.0)));
+        let mut c = BraceConfig::default();
+        c.sim.insert("lidar_rate_hz".into(), toml::Value::Integer(10));
+        assert_eq!(c.sim_number("lidar_rate_hz"), Some(10.0));
+        assert_eq!(d.sim_number("no_such_key"), None);
     }
 
     #[test]
