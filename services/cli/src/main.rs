@@ -53,31 +53,7 @@ enum Cmd {
     /// One lockstep run of a scenario, evaluated from ground truth.
     Run(RunArgs),
     /// Many lockstep trials (a push grid) in parallel private stacks: trials.csv, summary.json, figures.
-    Sweep {
-        /// paper (1440 trials) | beyond (270, 120-200 N) | open (180, no walls) | in-place (384) | smoke (12) |
-        /// corridor-push (18) | corridor-late (18, 8 s trials).
-        #[arg(long)]
-        grid: String,
-        /// A controller, or several separated by commas (hlip,srb-mpc-hlip): each then sweeps the
-        /// same trials into OUT/CONTROLLER/, and OUT/comparison.json puts them side by side.
-        #[arg(long, default_value = "hlip")]
-        controller: String,
-        #[arg(long, default_value_t = 2)]
-        jobs: usize,
-        /// Output directory (a rerun with the same one resumes).
-        #[arg(long)]
-        out: PathBuf,
-        /// Run only the trials whose id matches this regular expression (ids look like
-        /// paper-f30-left-h0.1-v0.0-t2.0; e.g. --only 'v0\.[45]-' for the two fastest speeds), before --limit.
-        #[arg(long)]
-        only: Option<String>,
-        /// Run only the first N trials of the grid.
-        #[arg(long)]
-        limit: Option<usize>,
-        /// Skip the figures.
-        #[arg(long)]
-        no_plots: bool,
-    },
+    Sweep(SweepArgs),
     /// Sweeps side by side on the trials they share: safe set, by force, side, height and speed,
     /// failure kinds, and the trials one survived and another did not.
     Compare {
@@ -161,6 +137,33 @@ struct RunArgs {
     /// pushes and commands and the yaw rate flip) with the gait starting on the other foot.
     #[arg(long)]
     mirror: bool,
+}
+
+#[derive(clap::Args)]
+struct SweepArgs {
+    /// paper (1440 trials) | beyond (270, 120-200 N) | open (180, no walls) | in-place (384) | smoke (12) |
+    /// corridor-push (18) | corridor-late (18, 8 s trials).
+    #[arg(long)]
+    grid: String,
+    /// A controller, or several separated by commas (hlip,srb-mpc-hlip): each then sweeps the
+    /// same trials into OUT/CONTROLLER/, and OUT/comparison.json puts them side by side.
+    #[arg(long, default_value = "hlip")]
+    controller: String,
+    #[arg(long, default_value_t = 2)]
+    jobs: usize,
+    /// Output directory (a rerun with the same one resumes).
+    #[arg(long)]
+    out: PathBuf,
+    /// Run only the trials whose id matches this regular expression (ids look like
+    /// paper-f30-left-h0.1-v0.0-t2.0; e.g. --only 'v0\.[45]-' for the two fastest speeds), before --limit.
+    #[arg(long)]
+    only: Option<String>,
+    /// Run only the first N trials of the grid.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Skip the figures.
+    #[arg(long)]
+    no_plots: bool,
 }
 
 #[derive(Subcommand)]
@@ -253,77 +256,115 @@ fn main() -> std::process::ExitCode {
     }
 }
 
+/// What every command starts from: the repository, the configuration read (and its file), the
+/// robot model's file.
+struct CmdContext {
+    root: PathBuf,
+    config: BraceConfig,
+    config_path: Option<PathBuf>,
+    model_path: PathBuf,
+}
+
 async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
     let root = brace_core::repo_root();
     let (mut config, config_path) = BraceConfig::load(cli.config.as_deref(), &root)?;
     brace_core::node::apply_env(&mut config.zenoh);
     let model_path = root.join(brace_core::model::DEFAULT_MODEL_PATH);
+    let ctx = CmdContext { root, config, config_path, model_path };
     match cli.command {
-        Cmd::Model { json } => {
-            let model = RobotModel::from_file(&model_path)?;
-            let out = model_json(&model)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&out)?);
-            } else {
-                println!(
-                    "{} ({}): {:.3} kg, CoM {:.3} m above the soles, {} joints",
-                    model.name,
-                    model_path.display(),
-                    out["total_mass_kg"].as_f64().unwrap_or(0.0),
-                    out["com_height_m"].as_f64().unwrap_or(0.0),
-                    model.joints.len()
-                );
-                for j in &model.joints {
-                    println!(
-                        "  {:<22} range [{:+.2}, {:+.2}] rad  limit {:>4.0} N m",
-                        j.name, j.range_rad[0], j.range_rad[1], j.torque_limit_nm
-                    );
-                }
-            }
+        Cmd::Model { json } => model_cmd(&ctx.model_path, json)?,
+        Cmd::Graph { json, mermaid, compose } => graph_cmd(&ctx.config, json, mermaid, compose)?,
+        Cmd::Run(args) => run_cmd(ctx, args).await?,
+        Cmd::Bench { which } => bench_cmd(ctx, which).await?,
+        Cmd::Service { name, controller } => service_cmd(ctx, name, controller).await?,
+        Cmd::Sweep(args) => sweep_cmd(ctx, args).await?,
+        Cmd::Compare { dirs, json } => compare_cmd(&dirs, json)?,
+        Cmd::Up { port, scenario, controller, no_viewer } => {
+            let CmdContext { root, config, config_path, .. } = ctx;
+            up::up(root, config, config_path, up::UpOptions { port, scenario, controller, no_viewer }).await?;
         }
-        Cmd::Graph { json, mermaid, compose } => {
-            let graph = brace_core::graph::Graph::get();
-            let keys = Keys::new(&config.robot_id)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&graph.to_json(&keys))?);
-            } else if mermaid {
-                print!("{}", graph.to_mermaid());
-            } else if compose {
-                print!("{}", graph::compose(graph));
-            } else {
-                print!("{}", graph::table(graph, &keys));
-            }
+        Cmd::Kinematics { input } => kinematics_cmd::run(&ctx.model_path, &input)?,
+    }
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+/// `brace model`: the robot read from the MJCF.
+fn model_cmd(model_path: &std::path::Path, json: bool) -> Result<()> {
+    let model = RobotModel::from_file(model_path)?;
+    let out = model_json(&model)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!(
+            "{} ({}): {:.3} kg, CoM {:.3} m above the soles, {} joints",
+            model.name,
+            model_path.display(),
+            out["total_mass_kg"].as_f64().unwrap_or(0.0),
+            out["com_height_m"].as_f64().unwrap_or(0.0),
+            model.joints.len()
+        );
+        for j in &model.joints {
+            println!(
+                "  {:<22} range [{:+.2}, {:+.2}] rad  limit {:>4.0} N m",
+                j.name, j.range_rad[0], j.range_rad[1], j.torque_limit_nm
+            );
         }
-        Cmd::Run(args) => {
-            let (mut scenario, _) = brace_core::scenario::load(&root, &args.scenario)?;
-            let velocity = (args.vx.is_some() || args.vy.is_some() || args.wz.is_some())
-                .then(|| [args.vx.unwrap_or(0.0), args.vy.unwrap_or(0.0), args.wz.unwrap_or(0.0)]);
-            runner::apply_overrides(&mut scenario, args.controller, args.duration, args.seed, velocity)?;
-            check_controller(&scenario.controller)?;
-            if args.mirror {
-                scenario = brace_core::scenario::mirror(&scenario);
-                config.stepping.mirror_first_swing_foot();
-            }
-            let summary = runner::run(runner::RunOptions {
-                root,
-                config,
-                config_path,
-                scenario,
-                quiet_sim: !args.verbose,
-                truth_csv: args.truth_csv,
-                record: args.record,
-                sim_lockstep_spin_us: None,
-            })
-            .await?;
-            if args.json {
-                println!("{}", serde_json::to_string(&summary)?);
-            } else {
-                println!("{}", serde_json::to_string_pretty(&summary)?);
-            }
-        }
-        Cmd::Bench {
-            which: BenchCmd::Mpc { json, states, formulation, every, dump_qp, dump_count, no_time_limit },
-        } => {
+    }
+    Ok(())
+}
+
+/// `brace graph`: the service graph as a table, JSON, a Mermaid diagram or the compose file.
+fn graph_cmd(config: &BraceConfig, json: bool, mermaid: bool, compose: bool) -> Result<()> {
+    let graph = brace_core::graph::Graph::get();
+    let keys = Keys::new(&config.robot_id)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&graph.to_json(&keys))?);
+    } else if mermaid {
+        print!("{}", graph.to_mermaid());
+    } else if compose {
+        print!("{}", graph::compose(graph));
+    } else {
+        print!("{}", graph::table(graph, &keys));
+    }
+    Ok(())
+}
+
+/// `brace run`: one lockstep run, its summary on stdout.
+async fn run_cmd(ctx: CmdContext, args: RunArgs) -> Result<()> {
+    let CmdContext { root, mut config, config_path, .. } = ctx;
+    let (mut scenario, _) = brace_core::scenario::load(&root, &args.scenario)?;
+    let velocity = (args.vx.is_some() || args.vy.is_some() || args.wz.is_some())
+        .then(|| [args.vx.unwrap_or(0.0), args.vy.unwrap_or(0.0), args.wz.unwrap_or(0.0)]);
+    runner::apply_overrides(&mut scenario, args.controller, args.duration, args.seed, velocity)?;
+    check_controller(&scenario.controller)?;
+    if args.mirror {
+        scenario = brace_core::scenario::mirror(&scenario);
+        config.stepping.mirror_first_swing_foot();
+    }
+    let summary = runner::run(runner::RunOptions {
+        root,
+        config,
+        config_path,
+        scenario,
+        quiet_sim: !args.verbose,
+        truth_csv: args.truth_csv,
+        record: args.record,
+        sim_lockstep_spin_us: None,
+    })
+    .await?;
+    if args.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    }
+    Ok(())
+}
+
+/// `brace bench`: benchmarks that print figures.
+async fn bench_cmd(ctx: CmdContext, which: BenchCmd) -> Result<()> {
+    let CmdContext { root, config, config_path, .. } = ctx;
+    match which {
+        BenchCmd::Mpc { json, states, formulation, every, dump_qp, dump_count, no_time_limit } => {
             use brace_mpc::Formulation;
             let formulations = match formulation.as_str() {
                 "sparse" => vec![Formulation::Sparse],
@@ -351,9 +392,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 println!("{}", serde_json::to_string_pretty(&out)?);
             }
         }
-        Cmd::Bench {
-            which: BenchCmd::Gateway { json, phase, warmup, rounds, rate, connections, scenario, controller, browser },
-        } => {
+        BenchCmd::Gateway { json, phase, warmup, rounds, rate, connections, scenario, controller, browser } => {
             check_controller(&controller)?;
             if !(phase > 0.0 && rate > 0.0 && rate <= 20_000.0 && connections > 0 && connections <= 256) {
                 anyhow::bail!("--phase > 0, --rate in (0, 20000], --connections in 1..=256");
@@ -378,7 +417,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 println!("{}", serde_json::to_string_pretty(&out)?);
             }
         }
-        Cmd::Bench { which: BenchCmd::Perception { json, duration } } => {
+        BenchCmd::Perception { json, duration } => {
             if !(duration > 0.0 && duration <= 60.0) {
                 anyhow::bail!("--duration must be in (0, 60] s");
             }
@@ -389,7 +428,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 println!("{}", serde_json::to_string_pretty(&out)?);
             }
         }
-        Cmd::Bench { which: BenchCmd::Loop { json, duration } } => {
+        BenchCmd::Loop { json, duration } => {
             let (mut scenario, _) = brace_core::scenario::load(&root, "stand")?;
             runner::apply_overrides(&mut scenario, None, Some(duration), None, None)?;
             let s = runner::run(runner::RunOptions {
@@ -419,103 +458,109 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
                 println!("{}", serde_json::to_string_pretty(&out)?);
             }
         }
-        Cmd::Service { name, .. } if name == "gateway" => {
-            let keys = Keys::new(&config.robot_id)?;
-            let session = open_session(&config.zenoh, Role::Member).await?;
-            let (tx, rx) = tokio::sync::watch::channel(false);
-            let expected = launcher::health_watch_list(true);
-            let opts = brace_gateway::Options { root: root.clone(), config, port: None, expected_services: expected };
-            let gateway = brace_gateway::Gateway::start(&session, &keys, opts, rx).await?;
-            eprintln!("brace gateway: dashboard and REST API on {}", gateway.url);
-            let _ = tokio::signal::ctrl_c().await;
-            let _ = tx.send(true);
-            gateway.join().await?;
-            let _ = session.close().await;
-        }
-        Cmd::Service { name, controller } => {
-            let loop_services = launcher::control_loop_services();
-            if !loop_services.contains(&name.as_str()) {
-                let services = brace_core::graph::Graph::get().rust_services();
-                anyhow::bail!("unknown service {name:?}; services: {}", services.join(", "));
-            }
-            let start_controller: brace_core::Controller = controller.parse()?;
-            let model = Arc::new(RobotModel::from_file(&model_path)?);
-            let keys = Keys::new(&config.robot_id)?;
-            let session = open_session(&config.zenoh, Role::Member).await?;
-            let (tx, rx) = tokio::sync::watch::channel(false);
-            let scenario = brace_core::msg::Scenario { controller, ..Default::default() };
-            let task = launcher::spawn_service(
-                &name,
-                session.clone(),
-                keys,
-                model,
-                config,
-                launcher::StartFor { scenario: &scenario, controller: start_controller, realtime: true },
-                rx,
-            );
-            tokio::select! {
-                r = task => r.context("service task")??,
-                _ = tokio::signal::ctrl_c() => { let _ = tx.send(true); }
-            }
-            let _ = session.close().await;
-        }
-        Cmd::Sweep { grid, controller, jobs, out, only, limit, no_plots } => {
-            let controllers: Vec<String> =
-                controller.split(',').map(str::trim).filter(|c| !c.is_empty()).map(str::to_string).collect();
-            anyhow::ensure!(!controllers.is_empty(), "--controller names no controller");
-            let distinct: std::collections::HashSet<&String> = controllers.iter().collect();
-            anyhow::ensure!(
-                distinct.len() == controllers.len(),
-                "--controller {controller:?} names a controller twice"
-            );
-            for c in &controllers {
-                check_controller(c)?;
-            }
-            let several = controllers.len() > 1;
-            let (mut summaries, mut dirs) = (Vec::new(), Vec::new());
-            for controller in &controllers {
-                let dir = if several { out.join(controller) } else { out.clone() };
-                let summary = sweep::sweep(sweep::SweepOptions {
-                    root: root.clone(),
-                    config: config.clone(),
-                    config_path: config_path.clone(),
-                    grid: grid.clone(),
-                    controller: controller.clone(),
-                    jobs,
-                    out: dir.clone(),
-                    only: only.clone(),
-                    limit,
-                })
-                .await?;
-                if !no_plots {
-                    plot_sweep(&root, &dir)?;
-                }
-                summaries.push(summary);
-                dirs.push(dir);
-            }
-            if several {
-                let comparison = compare::compare_dirs(&dirs)?;
-                std::fs::write(out.join("comparison.json"), serde_json::to_string_pretty(&comparison)? + "\n")?;
-                eprint!("{}", compare::render(&comparison));
-                println!("{}", serde_json::to_string(&json!({ "sweeps": summaries, "comparison": comparison }))?);
-            } else {
-                println!("{}", serde_json::to_string(&summaries[0])?);
-            }
-        }
-        Cmd::Compare { dirs, json } => {
-            let comparison = compare::compare_dirs(&dirs)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&comparison)?);
-            } else {
-                print!("{}", compare::render(&comparison));
-            }
-        }
-        Cmd::Up { port, scenario, controller, no_viewer } => {
-            up::up(root, config, config_path, up::UpOptions { port, scenario, controller, no_viewer }).await?;
-        }
-        Cmd::Kinematics { input } => kinematics_cmd::run(&model_path, &input)?,
     }
-    Ok(std::process::ExitCode::SUCCESS)
+    Ok(())
+}
+
+/// `brace service NAME`: one service as its own process, until Ctrl-C.
+async fn service_cmd(ctx: CmdContext, name: String, controller: String) -> Result<()> {
+    let CmdContext { root, config, model_path, .. } = ctx;
+    if name == "gateway" {
+        let keys = Keys::new(&config.robot_id)?;
+        let session = open_session(&config.zenoh, Role::Member).await?;
+        let (tx, rx) = tokio::sync::watch::channel(false);
+        let expected = launcher::health_watch_list(true);
+        let opts = brace_gateway::Options { root: root.clone(), config, port: None, expected_services: expected };
+        let gateway = brace_gateway::Gateway::start(&session, &keys, opts, rx).await?;
+        eprintln!("brace gateway: dashboard and REST API on {}", gateway.url);
+        let _ = tokio::signal::ctrl_c().await;
+        let _ = tx.send(true);
+        gateway.join().await?;
+        let _ = session.close().await;
+        return Ok(());
+    }
+    let loop_services = launcher::control_loop_services();
+    if !loop_services.contains(&name.as_str()) {
+        let services = brace_core::graph::Graph::get().rust_services();
+        anyhow::bail!("unknown service {name:?}; services: {}", services.join(", "));
+    }
+    let start_controller: brace_core::Controller = controller.parse()?;
+    let model = Arc::new(RobotModel::from_file(&model_path)?);
+    let keys = Keys::new(&config.robot_id)?;
+    let session = open_session(&config.zenoh, Role::Member).await?;
+    let (tx, rx) = tokio::sync::watch::channel(false);
+    let scenario = brace_core::msg::Scenario { controller, ..Default::default() };
+    let task = launcher::spawn_service(
+        &name,
+        session.clone(),
+        keys,
+        model,
+        config,
+        launcher::StartFor { scenario: &scenario, controller: start_controller, realtime: true },
+        rx,
+    );
+    tokio::select! {
+        r = task => r.context("service task")??,
+        _ = tokio::signal::ctrl_c() => { let _ = tx.send(true); }
+    }
+    let _ = session.close().await;
+    Ok(())
+}
+
+/// `brace sweep`: a push grid under one or more controllers, summaries on stdout.
+async fn sweep_cmd(ctx: CmdContext, args: SweepArgs) -> Result<()> {
+    let CmdContext { root, config, config_path, .. } = ctx;
+    let SweepArgs { grid, controller, jobs, out, only, limit, no_plots } = args;
+    let controllers: Vec<String> =
+        controller.split(',').map(str::trim).filter(|c| !c.is_empty()).map(str::to_string).collect();
+    anyhow::ensure!(!controllers.is_empty(), "--controller names no controller");
+    let distinct: std::collections::HashSet<&String> = controllers.iter().collect();
+    anyhow::ensure!(distinct.len() == controllers.len(), "--controller {controller:?} names a controller twice");
+    for c in &controllers {
+        check_controller(c)?;
+    }
+    let several = controllers.len() > 1;
+    let (mut summaries, mut dirs) = (Vec::new(), Vec::new());
+    for controller in &controllers {
+        let dir = if several { out.join(controller) } else { out.clone() };
+        let summary = sweep::sweep(sweep::SweepOptions {
+            root: root.clone(),
+            config: config.clone(),
+            config_path: config_path.clone(),
+            grid: grid.clone(),
+            controller: controller.clone(),
+            jobs,
+            out: dir.clone(),
+            only: only.clone(),
+            limit,
+        })
+        .await?;
+        if !no_plots {
+            plot_sweep(&root, &dir)?;
+        }
+        summaries.push(summary);
+        dirs.push(dir);
+    }
+    if several {
+        let comparison = compare::compare_dirs(&dirs)?;
+        std::fs::write(out.join("comparison.json"), serde_json::to_string_pretty(&comparison)? + "\n")?;
+        eprint!("{}", compare::render(&comparison));
+        println!("{}", serde_json::to_string(&json!({ "sweeps": summaries, "comparison": comparison }))?);
+    } else {
+        println!("{}", serde_json::to_string(&summaries[0])?);
+    }
+    Ok(())
+}
+
+/// `brace compare`: finished sweeps side by side.
+fn compare_cmd(dirs: &[PathBuf], json: bool) -> Result<()> {
+    let comparison = compare::compare_dirs(dirs)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&comparison)?);
+    } else {
+        print!("{}", compare::render(&comparison));
+    }
+    Ok(())
 }
 
 /// The sweep's Fig. 4-style figures, drawn by `brace_sim.sweep_plots` next to its trials.csv.
