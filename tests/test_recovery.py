@@ -5,12 +5,13 @@ and no hand raised without a push or without a wall."""
 
 import csv
 import json
+import subprocess
 import tomllib
 from pathlib import Path
 
 import pytest
 
-from .test_closed_loop import REPO, brace
+from .test_closed_loop import BRACE, REPO, brace, env
 
 WALK = """
 name = "{name}"
@@ -286,3 +287,32 @@ def test_a_body_rebounding_off_one_wall_is_caught_by_the_other_hand(tmp_path):
     assert first_touch["left"] is not None and first_touch["right"] is not None, first_touch
     assert 2.0 < first_touch["left"] < first_touch["right"] < 3.0, first_touch
     assert r["recovery_mode_at_end"] == "walking", r
+
+
+def test_late_and_reordered_feedback_gives_the_same_trajectory_in_lockstep(tmp_path):
+    """The recovery state (control/recovery, read by the MPC) and the gait requests (control/gait,
+    read by the stepping) carry the tick they answer, and each reader applies request k from tick
+    k + 1, waiting for it in lockstep. Delivered up to 3 ms late (each its own delay, so after the
+    next tick's estimate and out of order with the joint command), a braced push run is the same,
+    tick for tick."""
+    scenario = tmp_path / "braced.toml"
+    scenario.write_text(WALK.format(name="braced", walls=CORRIDOR, push=PUSH_FROM_LEFT, duration=4.0, vx=0.5))
+    config = REPO / "config" / "brace.toml"
+
+    def run_with(delay_us: int) -> dict:
+        e = env()
+        e["BRACE_FAULT_FEEDBACK_DELAY_US"] = str(delay_us)
+        out = subprocess.run(
+            [str(BRACE), "--config", str(config), "run", "--scenario", str(scenario), "--json"],
+            env=e,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            check=True,
+        )
+        return json.loads(out.stdout)
+
+    on_time, late = run_with(0), run_with(3000)
+    assert on_time["recoveries"] >= 1 and not on_time["fell"], on_time
+    assert late["trajectory_sha256"] == on_time["trajectory_sha256"], (on_time, late)
+    assert late["recoveries"] == on_time["recoveries"] and late["ticks"] == on_time["ticks"]

@@ -234,7 +234,7 @@ def test_switching_away_from_srb_mpc_hlip_mid_recovery_hands_the_gait_back_plain
         modes: list[str] = []
         subs = [
             session.declare_subscriber(
-                keys.cmd_gait, lambda s: gaits.append(pb.GaitCommand.FromString(s.payload.to_bytes()))
+                keys.control_gait, lambda s: gaits.append(pb.GaitCommand.FromString(s.payload.to_bytes()))
             ),
             session.declare_subscriber(
                 keys.control_recovery, lambda s: modes.append(pb.RecoveryState.FromString(s.payload.to_bytes()).mode)

@@ -26,6 +26,7 @@ class Keys:
     perception_walls: str
     joint_cmd: str
     control_recovery: str
+    control_gait: str
     cmd_push: str
     cmd_velocity: str
     cmd_gait: str
@@ -56,6 +57,7 @@ class Keys:
             perception_walls=full["perception_walls"],
             joint_cmd=full["joint_cmd"],
             control_recovery=full["control_recovery"],
+            control_gait=full["control_gait"],
             cmd_push=full["cmd_push"],
             cmd_velocity=full["cmd_velocity"],
             cmd_gait=full["cmd_gait"],

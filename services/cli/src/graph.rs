@@ -136,7 +136,7 @@ mod tests {
         assert!(t.contains("perception (rust):"), "{t}");
         assert!(t.contains("  needed: srb-mpc-hlip with [control.recovery] enabled\n"), "{t}");
         assert!(
-            t.contains("  writes: brace/r1/control/joint_cmd, brace/r1/control/recovery, brace/r1/cmd/gait\n"),
+            t.contains("  writes: brace/r1/control/joint_cmd, brace/r1/control/recovery, brace/r1/control/gait\n"),
             "{t}"
         );
     }

@@ -348,7 +348,9 @@ pub fn spawn_service(
         "stepping" => {
             let schedule = scenario.commands.clone();
             let stepping = config.stepping.clone();
-            tokio::spawn(brace_stepping::node::run(session, keys, model, schedule, stepping, controller, shutdown))
+            tokio::spawn(brace_stepping::node::run(
+                session, keys, model, schedule, stepping, controller, !realtime, shutdown,
+            ))
         }
         "mpc" => {
             // In lockstep the solver has no time bound: answers must not depend on the machine's load.

@@ -429,7 +429,8 @@ async fn drive(
         recoveries,
         recovery_reaches: reaches,
         recovery_steps_without_wall: steps_without_wall,
-        recovery_mode_at_end: last_mode.map(|(_, mode)| mode),
+        // Without the recovery mode control still stamps a (walking) state each tick: no mode to report.
+        recovery_mode_at_end: last_mode.filter(|_| config.control.recovery.enabled).map(|(_, mode)| mode),
         max_hand_force_n,
         rtt_p50_us: rtt.p50_us,
         rtt_p99_us: rtt.p99_us,

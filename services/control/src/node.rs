@@ -15,6 +15,7 @@
 //! all).
 
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 use anyhow::Result;
 use brace_core::config::BraceConfig;
@@ -99,7 +100,8 @@ struct Bracing {
     walls: VecDeque<msg::WallList>,
     /// Ticks between LiDAR scans (scans fall on multiples of it).
     scan_period_ticks: u64,
-    /// The gait command last sent (cmd/gait), sent again on a change.
+    /// The gait request last sent (control/gait): a controller taking over from srb-mpc-hlip sends
+    /// a plain one once if this was not.
     gait_sent: msg::GaitCommand,
     /// control.recovery.enabled: off, the arms stay at the nominal pose and no walls are waited for.
     enabled: bool,
@@ -118,9 +120,10 @@ fn detection_paused(plan_starting: bool, mpc_tick: Option<u64>, last_starting_ti
     plan_starting || matches!((mpc_tick, last_starting_tick), (Some(solved), Some(last)) if solved <= last)
 }
 
-/// What one tick publishes: the recovery state and a gait change first (the MPC and the stepping
+/// What one tick publishes: the recovery state and the gait request first (the MPC and the stepping
 /// read them for the next tick), then the joint command.
 struct Answer {
+    tick: u64,
     joint: Vec<u8>,
     recovery: Option<Vec<u8>>,
     gait: Option<Vec<u8>>,
@@ -154,10 +157,19 @@ impl Bracing {
 
     /// Another controller took over (hlip, stand): a recovery in progress ends, and the gait's fast
     /// steps, hold-still and clearances, which only srb-mpc-hlip's recovery sends and clears, go back
-    /// to the plain gait. The recovery state (walking) and the gait command to publish, once.
+    /// to the plain gait. The recovery state (walking) and the gait request to publish, once.
     fn stand_down(&mut self, header: Option<msg::Header>) -> (Option<Vec<u8>>, Option<Vec<u8>>) {
         let rec = self.recovery.abandon().then(|| self.state_message(header, Mode::Walking, false).encode_to_vec());
-        (rec, self.gait_change(msg::GaitCommand::default()))
+        let plain = msg::GaitCommand::default();
+        let gait = (self.gait_sent != plain).then(|| self.gait_request(header, plain));
+        (rec, gait)
+    }
+
+    /// Under srb-mpc-hlip with the recovery mode off: the state (walking) and a plain gait request,
+    /// every tick, as the MPC and the stepping wait for them in lockstep.
+    fn idle(&mut self, header: Option<msg::Header>) -> (Vec<u8>, Vec<u8>) {
+        let rec = self.state_message(header, Mode::Walking, false).encode_to_vec();
+        (rec, self.gait_request(header, msg::GaitCommand::default()))
     }
 
     /// The recovery state's mode, fast steps and this run's counts (no brace yet).
@@ -173,13 +185,11 @@ impl Bracing {
         }
     }
 
-    /// `wanted` to publish on cmd/gait if it differs from the command last sent.
-    fn gait_change(&mut self, wanted: msg::GaitCommand) -> Option<Vec<u8>> {
-        (wanted != self.gait_sent).then(|| {
-            let bytes = wanted.encode_to_vec();
-            self.gait_sent = wanted;
-            bytes
-        })
+    /// `wanted`, stamped with the tick it answers, to publish on control/gait.
+    fn gait_request(&mut self, header: Option<msg::Header>, wanted: msg::GaitCommand) -> Vec<u8> {
+        let stamped = msg::GaitCommand { header, ..wanted.clone() };
+        self.gait_sent = wanted;
+        stamped.encode_to_vec()
     }
 
     /// Runs the recovery for this tick and adds the arm's command to `out`. `measured` is the
@@ -192,7 +202,7 @@ impl Bracing {
         walls: Option<&msg::WallList>,
         (qpos, kin): (&[f64], &Kinematics),
         out: &mut JointCommand,
-    ) -> (Vec<u8>, Option<Vec<u8>>) {
+    ) -> (Vec<u8>, Vec<u8>) {
         let model = self.model.clone();
         let model = &*model;
         let h = state.header.unwrap_or_default();
@@ -288,8 +298,9 @@ impl Bracing {
             hold_still: o.hold_still,
             clearances,
             hand_force_world_n: o.hand_force_world_n.as_ref().map(v3),
+            header: None,
         };
-        (rec.encode_to_vec(), self.gait_change(wanted))
+        (rec.encode_to_vec(), self.gait_request(state.header, wanted))
     }
 }
 
@@ -350,7 +361,7 @@ impl TickState {
             _ => None,
         };
         match self.replay.check(tick) {
-            TickAction::Replay(bytes) => return Some(Answer { joint: bytes, recovery: None, gait: None }),
+            TickAction::Replay(bytes) => return Some(Answer { tick, joint: bytes, recovery: None, gait: None }),
             TickAction::Ignore => return None,
             TickAction::Compute => {}
         }
@@ -369,7 +380,10 @@ impl TickState {
                 let r = c.hlip.step_with_wrench(state, plan, wrench, recovering, &mut self.out);
                 if let (Ok(()), true, Some(measured)) = (&r, self.bracing.enabled, c.hlip.measured()) {
                     let (rec, gait) = self.bracing.apply(state, plan, mpc, walls.as_ref(), measured, &mut self.out);
-                    extra = (Some(rec), gait);
+                    extra = (Some(rec), Some(gait));
+                } else if r.is_ok() {
+                    let (rec, gait) = self.bracing.idle(state.header);
+                    extra = (Some(rec), Some(gait));
                 }
                 r
             }
@@ -381,7 +395,7 @@ impl TickState {
         }
         let bytes = self.out.encode_to_vec();
         self.replay.store(tick, &bytes);
-        Some(Answer { joint: bytes, recovery: extra.0, gait: extra.1 })
+        Some(Answer { tick, joint: bytes, recovery: extra.0, gait: extra.1 })
     }
 }
 
@@ -390,19 +404,46 @@ struct Outputs {
     joint: Arc<zenoh::pubsub::Publisher<'static>>,
     recovery: Arc<zenoh::pubsub::Publisher<'static>>,
     gait: Arc<zenoh::pubsub::Publisher<'static>>,
+    /// Fault injection (`BRACE_FAULT_FEEDBACK_DELAY_US`): the recovery state and the gait request
+    /// leave up to this late, each by its own amount, so they reach their readers after the next
+    /// tick's inputs and out of order. 0: off.
+    feedback_delay_max_us: u64,
+}
+
+/// `BRACE_FAULT_FEEDBACK_DELAY_US`: see [`Outputs::feedback_delay_max_us`]. For tests of the
+/// stamped feedback; never set in a deployment.
+fn feedback_delay_max_us() -> u64 {
+    std::env::var("BRACE_FAULT_FEEDBACK_DELAY_US").ok().and_then(|v| v.parse().ok()).unwrap_or(0)
 }
 
 impl Outputs {
     fn send(&self, a: Answer) {
-        if let Some(r) = a.recovery
-            && let Err(e) = self.recovery.put(r).wait()
+        let delayed = |salt: u64| {
+            // A fixed spread over ticks (not random: the test compares two runs' hashes, and the
+            // delays themselves must not matter).
+            let h = (a.tick.wrapping_add(salt)).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40;
+            (self.feedback_delay_max_us > 0).then(|| Duration::from_micros(h % (self.feedback_delay_max_us + 1)))
+        };
+        for (payload, publisher, what, salt) in
+            [(a.recovery, &self.recovery, "recovery state", 1), (a.gait, &self.gait, "gait request", 2)]
         {
-            tracing::error!("publish recovery state: {e}");
-        }
-        if let Some(g) = a.gait
-            && let Err(e) = self.gait.put(g).wait()
-        {
-            tracing::error!("publish gait: {e}");
+            let Some(bytes) = payload else { continue };
+            match delayed(salt) {
+                Some(delay) => {
+                    let publisher = publisher.clone();
+                    std::thread::spawn(move || {
+                        std::thread::sleep(delay);
+                        if let Err(e) = publisher.put(bytes).wait() {
+                            tracing::error!("publish {what}: {e}");
+                        }
+                    });
+                }
+                None => {
+                    if let Err(e) = publisher.put(bytes).wait() {
+                        tracing::error!("publish {what}: {e}");
+                    }
+                }
+            }
         }
         if let Err(e) = self.joint.put(a.joint).wait() {
             tracing::error!("publish joint command: {e}");
@@ -479,7 +520,8 @@ pub async fn run(
     let outputs = Arc::new(Outputs {
         joint: Arc::new(tick_publisher(&session, &keys.joint_cmd).await?),
         recovery: Arc::new(tick_publisher(&session, &keys.control_recovery).await?),
-        gait: Arc::new(tick_publisher(&session, &keys.cmd_gait).await?),
+        gait: Arc::new(tick_publisher(&session, &keys.control_gait).await?),
+        feedback_delay_max_us: feedback_delay_max_us(),
     });
     let join = Arc::new(Mutex::new(TickState {
         controller,

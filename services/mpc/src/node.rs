@@ -149,8 +149,10 @@ struct Join {
     state: TickSlot<BaseState>,
     plan: TickSlot<StepPlan>,
     replay: TickReplay,
-    /// The control's newest recovery state: a bracing hand's contact (the previous tick's).
-    hands: [Option<crate::HandContact>; 2],
+    /// The control's recovery state, by the tick it answers: the bracing hands' contacts. Tick k is
+    /// solved with tick k - 1's (lockstep waits for it; real time takes the newest).
+    hands: TickSlot<[Option<crate::HandContact>; 2]>,
+    lockstep: bool,
 }
 
 impl Join {
@@ -162,11 +164,15 @@ impl Join {
         if !self.core.is_mpc_tick(tick, plan) {
             return None;
         }
+        let hands = match (self.lockstep, tick) {
+            (_, 0) => [None, None],
+            (true, _) => *self.hands.at(tick - 1)?,
+            (false, _) => self.hands.latest_up_to(u64::MAX).map(|(_, h)| *h).unwrap_or_default(),
+        };
         match self.replay.check(tick) {
             TickAction::Replay(bytes) => Some(bytes),
             TickAction::Ignore => None,
             TickAction::Compute => {
-                let hands = self.hands;
                 let bytes = self.core.solve_with_hands(state, plan, &hands).encode_to_vec();
                 self.replay.store(tick, &bytes);
                 Some(bytes)
@@ -214,7 +220,8 @@ pub async fn run(
         state: TickSlot::default(),
         plan: TickSlot::default(),
         replay: TickReplay::default(),
-        hands: [None, None],
+        hands: TickSlot::default(),
+        lockstep,
     }));
     let publisher = Arc::new(tick_publisher(&session, &keys.mpc_solution).await?);
     let (j1, p1, k1) = (join.clone(), publisher.clone(), keys.estimator_state.clone());
@@ -230,6 +237,7 @@ pub async fn run(
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.estimator_state))?;
     let (k2, switch_join, recovery_join) = (keys.step_plan.clone(), join.clone(), join.clone());
+    let recovery_publisher = publisher.clone();
     let plan_sub = session
         .declare_subscriber(keys.step_plan.clone())
         .callback(move |sample| {
@@ -253,9 +261,9 @@ pub async fn run(
                 hands[r.hand as usize] =
                     Some(crate::HandContact { point_world_m: p.to_vector(), normal_world: n.to_vector() });
             }
-            if let Ok(mut j) = recovery_join.lock() {
-                j.hands = hands;
-            }
+            // The answer this completes, if any: the next tick's.
+            let tick = tick_of(r.header);
+            offer_and_answer(&recovery_join, &recovery_publisher, tick + 1, |j| j.hands.offer(tick, hands));
         })
         .await
         .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", keys.control_recovery))?;
