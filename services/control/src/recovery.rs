@@ -85,16 +85,15 @@ impl Default for RecoveryParams {
 }
 
 impl RecoveryParams {
-    /// The configured thresholds and timing (control.recovery); the geometry of the hand's target
-    /// (`target_ahead_m`) and the contact threshold keep their defaults.
+    /// The recovery's parameters as `[control.recovery]` sets them.
     pub fn from_config(c: &brace_core::config::RecoveryConfig) -> Self {
         RecoveryParams {
             velocity_deviation_m_s: c.velocity_deviation_m_s,
             angular_deviation_rad_s: c.angular_deviation_rad_s,
             reach_m: c.reach_m,
             press_m: c.press_m,
-            target_ahead_m: 0.05,
-            contact_force_n: 5.0,
+            target_ahead_m: c.reach_ahead_m,
+            contact_force_n: c.contact_force_n,
             contact_lost_s: c.contact_lost_s,
             contact_felt_within_s: c.contact_felt_within_s,
             reach_timeout_s: c.reach_timeout_s,

@@ -127,6 +127,21 @@ pub struct SteppingConfig {
     /// The foot that takes the gait's first step: "left" or "right" (`brace run --mirror` starts
     /// on the other one, so a mirrored scenario's whole run is the mirror image).
     pub first_swing_foot: String,
+    /// The step period, s (the paper's 1/3 s), and the recovery's fast steps' (1/5 s).
+    pub step_period_s: f64,
+    pub fast_step_period_s: f64,
+    /// The followed command's rate limit: m/s² for vx and vy, rad/s² for wz.
+    pub command_accel_limits: [f64; 3],
+    /// While holding still (a brace) the followed command goes to zero this fast: m/s², m/s², rad/s².
+    pub hold_still_decel: [f64; 3],
+    /// A swing foot that lands after this fraction of its step ends the step there (the stance
+    /// switches at touchdown, not at the clock). > 1 disables it.
+    pub early_touchdown_phase: f64,
+    /// A swing foot still in the air at its step's end keeps the old stance up to this fraction of
+    /// the period longer, its reference sinking at `late_touchdown_descent_m_s` below the foothold.
+    /// 0 disables it.
+    pub late_touchdown_max_fraction: f64,
+    pub late_touchdown_descent_m_s: f64,
 }
 
 impl Default for SteppingConfig {
@@ -148,6 +163,13 @@ impl Default for SteppingConfig {
             path_keeping_max_m_s: 0.1,
             path_keeping_controllers: vec![Controller::SrbMpcHlip],
             first_swing_foot: "left".to_string(),
+            step_period_s: 1.0 / 3.0,
+            fast_step_period_s: 1.0 / 5.0,
+            command_accel_limits: [0.4, 0.4, 1.0],
+            hold_still_decel: [1.5, 1.5, 2.0],
+            early_touchdown_phase: 0.7,
+            late_touchdown_max_fraction: 0.25,
+            late_touchdown_descent_m_s: 0.5,
         }
     }
 }
@@ -179,6 +201,17 @@ impl SteppingConfig {
             ("srb_mpc_hlip_swing_apex_m", self.srb_mpc_hlip_swing_apex_m, 0.02, 0.2),
             ("path_keeping_gain_per_s", self.path_keeping_gain_per_s, 0.0, 10.0),
             ("path_keeping_max_m_s", self.path_keeping_max_m_s, 0.0, 0.5),
+            ("step_period_s", self.step_period_s, 0.1, 1.0),
+            ("fast_step_period_s", self.fast_step_period_s, 0.1, 1.0),
+            ("command_accel_limits[0]", self.command_accel_limits[0], 0.01, 10.0),
+            ("command_accel_limits[1]", self.command_accel_limits[1], 0.01, 10.0),
+            ("command_accel_limits[2]", self.command_accel_limits[2], 0.01, 20.0),
+            ("hold_still_decel[0]", self.hold_still_decel[0], 0.01, 10.0),
+            ("hold_still_decel[1]", self.hold_still_decel[1], 0.01, 10.0),
+            ("hold_still_decel[2]", self.hold_still_decel[2], 0.01, 20.0),
+            ("early_touchdown_phase", self.early_touchdown_phase, 0.3, 2.0),
+            ("late_touchdown_max_fraction", self.late_touchdown_max_fraction, 0.0, 1.0),
+            ("late_touchdown_descent_m_s", self.late_touchdown_descent_m_s, 0.0, 2.0),
         ];
         check_ranges("stepping", &values)?;
         if !matches!(self.first_swing_foot.as_str(), "left" | "right") {
@@ -297,6 +330,10 @@ pub struct RecoveryConfig {
     pub reach_m: f64,
     /// While reaching, the hand aims this far beyond the wall's face (a firm touch), m.
     pub press_m: f64,
+    /// The reach's target lies this far ahead of the shoulder along the gait's heading, m.
+    pub reach_ahead_m: f64,
+    /// A hand touches a wall when its sensor reads more than this, N.
+    pub contact_force_n: f64,
     /// While bracing, the arm's PD holds the contact point at this fraction of its stiffness and
     /// damping: the hand's force is then mostly the MPC's (τ = −Jᵀ F_h), not the PD's.
     pub brace_arm_gain_scale: f64,
@@ -362,6 +399,8 @@ impl Default for RecoveryConfig {
             angular_deviation_rad_s: 0.5,
             reach_m: 0.65,
             press_m: 0.03,
+            reach_ahead_m: 0.05,
+            contact_force_n: 5.0,
             brace_arm_gain_scale: 0.2,
             fast_steps: true,
             hold_still: true,
@@ -392,6 +431,8 @@ impl RecoveryConfig {
             ("angular_deviation_rad_s", self.angular_deviation_rad_s, 0.0, 50.0),
             ("reach_m", self.reach_m, 0.0, 2.0),
             ("press_m", self.press_m, 0.0, 0.2),
+            ("reach_ahead_m", self.reach_ahead_m, -0.5, 0.5),
+            ("contact_force_n", self.contact_force_n, 0.1, 100.0),
             ("brace_arm_gain_scale", self.brace_arm_gain_scale, 0.0, 1.0),
             ("foothold_wall_margin_m", self.foothold_wall_margin_m, 0.0, 1.0),
             ("reach_timeout_s", self.reach_timeout_s, 0.0, 10.0),
@@ -953,6 +994,10 @@ mod tests {
         assert!(nan.validate().unwrap_err().contains("speed_correction_max"));
         let narrow = SteppingConfig { min_step_lateral_m: 0.25, ..SteppingConfig::default() };
         assert!(narrow.validate().unwrap_err().contains("min_step_lateral_m (0.25) <= step_width_m"));
+        let quick = SteppingConfig { step_period_s: 0.05, ..SteppingConfig::default() };
+        assert!(quick.validate().unwrap_err().contains("step_period_s"));
+        let braking = SteppingConfig { hold_still_decel: [1.5, 0.0, 2.0], ..SteppingConfig::default() };
+        assert!(braking.validate().unwrap_err().contains("hold_still_decel[1]"));
         let short = SteppingConfig { max_step_lateral_m: 0.15, ..SteppingConfig::default() };
         assert!(short.validate().unwrap_err().contains("<= max_step_lateral_m (0.15)"));
     }

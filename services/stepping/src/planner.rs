@@ -68,14 +68,14 @@ impl StepParams {
     /// The built-in gait with the step limits and speed feedback of `[stepping]`.
     pub fn with_config(stepping: &SteppingConfig) -> Self {
         StepParams {
-            t_ssp_s: 1.0 / 3.0,
-            t_ssp_fast_s: 1.0 / 5.0,
+            t_ssp_s: stepping.step_period_s,
+            t_ssp_fast_s: stepping.fast_step_period_s,
             swing_apex_m: stepping.swing_apex_m,
-            max_accel: [0.4, 0.4, 1.0],
-            early_touchdown_phase: 0.7,
-            late_touchdown_max_fraction: 0.25,
-            late_touchdown_descent_m_s: 0.5,
-            hold_still_decel: [1.5, 1.5, 2.0],
+            max_accel: stepping.command_accel_limits,
+            early_touchdown_phase: stepping.early_touchdown_phase,
+            late_touchdown_max_fraction: stepping.late_touchdown_max_fraction,
+            late_touchdown_descent_m_s: stepping.late_touchdown_descent_m_s,
+            hold_still_decel: stepping.hold_still_decel,
             stepping: stepping.clone(),
         }
     }
@@ -413,6 +413,24 @@ impl StepPlanner {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_gait_timing_comes_from_the_stepping_config() {
+        let config = SteppingConfig {
+            step_period_s: 0.4,
+            fast_step_period_s: 0.25,
+            command_accel_limits: [0.3, 0.2, 0.5],
+            early_touchdown_phase: 0.8,
+            ..SteppingConfig::default()
+        };
+        let p = StepParams::with_config(&config);
+        assert_eq!(
+            (p.t_ssp_s, p.t_ssp_fast_s, p.max_accel, p.early_touchdown_phase),
+            (0.4, 0.25, [0.3, 0.2, 0.5], 0.8)
+        );
+        let d = StepParams::default();
+        assert_eq!((d.t_ssp_s, d.t_ssp_fast_s), (1.0 / 3.0, 0.2), "the paper's 1/3 s and the fast 1/5 s");
+    }
 
     #[test]
     fn path_keeping_walks_back_toward_the_line_at_a_bounded_speed() {
