@@ -8,6 +8,7 @@
 //! driven by the MPC's contact wrench, eqs. 20-21). Both read the estimator's [`BaseState`] (which carries the tick's joint
 //! state); [`node::run`] is the Zenoh wiring.
 
+pub(crate) mod bracing;
 pub mod hlip;
 pub mod ik;
 pub mod node;

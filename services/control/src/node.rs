@@ -30,12 +30,9 @@ use tokio::sync::watch;
 use zenoh::{Session, Wait};
 
 use crate::StandController;
+use crate::bracing::{Bracing, tick_of};
 use crate::hlip::{HlipController, HlipParams};
-use crate::ik::{Arm, solve_arm};
-use crate::recovery::{Inputs, Mode, Recovery, RecoveryParams};
-use brace_core::Kinematics;
-use nalgebra::{Vector2, Vector3};
-use std::collections::VecDeque;
+use crate::recovery::Mode;
 
 /// Every controller, built at start so that a switch (cmd/controller) is instant.
 struct Controllers {
@@ -72,10 +69,6 @@ fn stance_wrench(
     (f.z > 1.0 && f.iter().chain(m.iter()).all(|v| v.is_finite())).then_some((f, m))
 }
 
-fn tick_of(header: Option<brace_core::msg::Header>) -> u64 {
-    header.map(|h| h.tick).unwrap_or(0)
-}
-
 /// The join of the two inputs and the answer of each tick.
 struct TickState {
     controller: Controllers,
@@ -88,38 +81,6 @@ struct TickState {
     bracing: Bracing,
 }
 
-/// Lockstep: control at tick k braces with the walls of the newest scan at or before k − this, and
-/// waits for them (perception answers a scan after its tick's estimate): deterministic walls.
-const WALLS_LAG_TICKS: u64 = 10;
-
-/// The recovery mode's part of the control service (under srb-mpc-hlip).
-struct Bracing {
-    model: Arc<RobotModel>,
-    recovery: Recovery,
-    arms: [Arm; 2],
-    walls: VecDeque<msg::WallList>,
-    /// Ticks between LiDAR scans (scans fall on multiples of it).
-    scan_period_ticks: u64,
-    /// The gait request last sent (control/gait): a controller taking over from srb-mpc-hlip sends
-    /// a plain one once if this was not.
-    gait_sent: msg::GaitCommand,
-    /// control.recovery.enabled: off, the arms stay at the nominal pose and no walls are waited for.
-    enabled: bool,
-    /// Fraction of the arm's PD gains while its hand braces.
-    brace_arm_gain_scale: f64,
-    /// The last tick of this run whose plan was on the gait's first step from standing.
-    last_starting_tick: Option<u64>,
-}
-
-/// Whether push detection skips this tick: the gait is on its first step from standing (a transient
-/// off the walking orbit, not a push), or the MPC answer read was solved on such a step's plan.
-/// Between MPC ticks control reads the newest answer, which can predate the first stance switch: at
-/// 0.1 m/s the first touchdown fell on the tick after a solve, and that solve's starting-step
-/// deviation raised a hand in an empty corridor.
-fn detection_paused(plan_starting: bool, mpc_tick: Option<u64>, last_starting_tick: Option<u64>) -> bool {
-    plan_starting || matches!((mpc_tick, last_starting_tick), (Some(solved), Some(last)) if solved <= last)
-}
-
 /// What one tick publishes: the recovery state and the gait request first (the MPC and the stepping
 /// read them for the next tick), then the joint command.
 struct Answer {
@@ -127,181 +88,6 @@ struct Answer {
     joint: Vec<u8>,
     recovery: Option<Vec<u8>>,
     gait: Option<Vec<u8>>,
-}
-
-impl Bracing {
-    fn walls_for(&self, tick: u64, lockstep: bool) -> Option<Option<&msg::WallList>> {
-        if !self.enabled {
-            return Some(None);
-        }
-        if !lockstep {
-            return Some(self.walls.back());
-        }
-        if tick < WALLS_LAG_TICKS {
-            return Some(None);
-        }
-        let want = (tick - WALLS_LAG_TICKS) / self.scan_period_ticks * self.scan_period_ticks;
-        // None: wait for that scan's walls.
-        self.walls.iter().find(|w| tick_of(w.header) == want).map(Some)
-    }
-
-    fn offer_walls(&mut self, list: msg::WallList) {
-        if self.walls.back().is_some_and(|w| tick_of(w.header) > tick_of(list.header)) {
-            self.walls.clear(); // a new run
-        }
-        self.walls.push_back(list);
-        while self.walls.len() > 8 {
-            self.walls.pop_front();
-        }
-    }
-
-    /// Another controller took over (hlip, stand): a recovery in progress ends, and the gait's fast
-    /// steps, hold-still and clearances, which only srb-mpc-hlip's recovery sends and clears, go back
-    /// to the plain gait. The recovery state (walking) and the gait request to publish, once.
-    fn stand_down(&mut self, header: Option<msg::Header>) -> (Option<Vec<u8>>, Option<Vec<u8>>) {
-        let rec = self.recovery.abandon().then(|| self.state_message(header, Mode::Walking, false).encode_to_vec());
-        let plain = msg::GaitCommand::default();
-        let gait = (self.gait_sent != plain).then(|| self.gait_request(header, plain));
-        (rec, gait)
-    }
-
-    /// Under srb-mpc-hlip with the recovery mode off: the state (walking) and a plain gait request,
-    /// every tick, as the MPC and the stepping wait for them in lockstep.
-    fn idle(&mut self, header: Option<msg::Header>) -> (Vec<u8>, Vec<u8>) {
-        let rec = self.state_message(header, Mode::Walking, false).encode_to_vec();
-        (rec, self.gait_request(header, msg::GaitCommand::default()))
-    }
-
-    /// The recovery state's mode, fast steps and this run's counts (no brace yet).
-    fn state_message(&self, header: Option<msg::Header>, mode: Mode, fast_steps: bool) -> msg::RecoveryState {
-        msg::RecoveryState {
-            header,
-            mode: mode.name().into(),
-            fast_steps,
-            recoveries: self.recovery.recoveries,
-            reaches: self.recovery.reaches,
-            steps_without_wall: self.recovery.steps_without_wall,
-            ..Default::default()
-        }
-    }
-
-    /// `wanted`, stamped with the tick it answers, to publish on control/gait.
-    fn gait_request(&mut self, header: Option<msg::Header>, wanted: msg::GaitCommand) -> Vec<u8> {
-        let stamped = msg::GaitCommand { header, ..wanted.clone() };
-        self.gait_sent = wanted;
-        stamped.encode_to_vec()
-    }
-
-    /// Runs the recovery for this tick and adds the arm's command to `out`. `measured` is the
-    /// configuration and kinematics the walking controller built for this tick's command.
-    fn apply(
-        &mut self,
-        state: &BaseState,
-        plan: &StepPlan,
-        mpc: Option<&msg::MpcSolution>,
-        walls: Option<&msg::WallList>,
-        (qpos, kin): (&[f64], &Kinematics),
-        out: &mut JointCommand,
-    ) -> (Vec<u8>, Vec<u8>) {
-        let model = self.model.clone();
-        let model = &*model;
-        let h = state.header.unwrap_or_default();
-        if h.tick == 0 {
-            self.recovery.reset();
-            self.last_starting_tick = None;
-        }
-        if plan.starting_step {
-            self.last_starting_tick = Some(h.tick);
-        }
-        let site = |s: usize| kin.site_pos_world_m(model, s);
-        let mpc = mpc.filter(|m| m.ok);
-        let gait_starting =
-            detection_paused(plan.starting_step, mpc.map(|m| tick_of(m.header)), self.last_starting_tick);
-        let v = state.com_velocity_world_m_s.map(|v| v.to_vector()).unwrap_or_default();
-        let (sh, ch) = plan.heading_rad.sin_cos();
-        let contacts = state.contacts.unwrap_or_default();
-        let empty = Vec::new();
-        let inputs = Inputs {
-            t_s: h.sim_time_s,
-            velocity_deviation_m_s: mpc.map(|m| m.max_horizontal_velocity_deviation_m_s).unwrap_or(0.0),
-            angular_deviation_rad_s: mpc.map(|m| m.max_tilt_rate_deviation_rad_s).unwrap_or(0.0),
-            gait_starting,
-            com_velocity_heading_m_s: Vector2::new(ch * v.x + sh * v.y, -sh * v.x + ch * v.y),
-            heading_rad: plan.heading_rad,
-            walls: walls.map(|w| &w.walls).unwrap_or(&empty),
-            shoulders_world_m: [site(self.arms[0].shoulder_site), site(self.arms[1].shoulder_site)],
-            hands_world_m: [site(self.arms[0].hand_site), site(self.arms[1].hand_site)],
-            hand_forces_n: [contacts.left_hand_normal_force_n, contacts.right_hand_normal_force_n],
-            planned_hand_forces_world_n: [
-                mpc.and_then(|m| m.left_hand_force_world_n).map(|f| f.to_vector()).unwrap_or_default(),
-                mpc.and_then(|m| m.right_hand_force_world_n).map(|f| f.to_vector()).unwrap_or_default(),
-            ],
-        };
-        let before = self.recovery.mode().name();
-        let o = self.recovery.step(&inputs);
-        if o.mode.name() != before {
-            tracing::debug!(t_s = h.sim_time_s, tick = h.tick, "recovery: {before} -> {}", o.mode.name());
-        }
-        let v3 = |v: &Vector3<f64>| msg::Vec3 { x: v.x, y: v.y, z: v.z };
-        let mut rec = self.state_message(state.header, o.mode, o.fast_steps);
-        if let Some(brace) = o.brace {
-            let arm = &self.arms[brace.side];
-            // Reach: the arm's joint targets from IK toward the point just beyond the wall. Brace:
-            // toward where the hand is, at the reach's height, at reduced gains: the arm's PD only
-            // holds the hand up, and the force on the wall is the MPC's (below). A PD pulling the
-            // hand onto the wall's face kept pushing the body away from the wall after the push was
-            // spent, across the corridor into the other wall.
-            let hand = site(arm.hand_site);
-            let target =
-                if o.in_contact { Vector3::new(hand.x, hand.y, brace.target_world_m.z) } else { brace.target_world_m };
-            let mut q_arm = qpos.to_vec();
-            solve_arm(model, &mut q_arm, arm, &target, 3);
-            for &ji in &arm.joints {
-                out.q_des_rad[ji] = q_arm[model.joints[ji].qpos_index];
-                out.qd_des_rad_s[ji] = 0.0;
-                if o.in_contact {
-                    out.kp_nm_per_rad[ji] *= self.brace_arm_gain_scale;
-                    out.kd_nm_s_per_rad[ji] *= self.brace_arm_gain_scale;
-                }
-            }
-            // Brace: the arm makes the wall push back with the MPC's hand force, τ = −Jᵀ F_h.
-            if o.in_contact
-                && let Some(f) = mpc
-                    .and_then(|m| if brace.side == 0 { m.left_hand_force_world_n } else { m.right_hand_force_world_n })
-            {
-                let jac = kin.site_jacobian(model, arm.hand_site);
-                let t = jac.jacp.transpose() * f.to_vector();
-                for &ji in &arm.joints {
-                    let joint = &model.joints[ji];
-                    let limit = joint.torque_limit_nm;
-                    out.tau_ff_nm[ji] = (out.tau_ff_nm[ji] - t[joint.dof_index]).clamp(-limit, limit);
-                }
-            }
-            rec.hand = brace.side as u32;
-            rec.has_target = true;
-            rec.hand_target_world_m = Some(v3(&brace.target_world_m));
-            rec.in_contact = o.in_contact;
-            rec.contact_point_world_m = Some(v3(&brace.wall_point_world_m));
-            rec.contact_normal_world = Some(v3(&brace.normal_world));
-        }
-        let clearances = o
-            .foothold_clearances
-            .iter()
-            .map(|(point, normal, margin)| msg::FootholdClearance {
-                point_world_m: Some(v3(point)),
-                normal_world: Some(v3(normal)),
-                margin_m: *margin,
-            })
-            .collect();
-        let wanted = msg::GaitCommand {
-            fast_steps: o.fast_steps,
-            hold_still: o.hold_still,
-            clearances,
-            hand_force_world_n: o.hand_force_world_n.as_ref().map(v3),
-            header: None,
-        };
-        (rec.encode_to_vec(), self.gait_request(state.header, wanted))
-    }
 }
 
 impl TickState {
@@ -479,14 +265,6 @@ async fn answer_on<M: Message + Default + 'static>(
         .map_err(|e| anyhow::anyhow!("subscribe {key}: {e}"))
 }
 
-/// Control ticks between LiDAR scans: the simulator scans every round(1 / (rate dt)) physics steps.
-fn scan_period_ticks(config: &BraceConfig, model: &RobotModel) -> u64 {
-    let rate_hz = config.sim_number("lidar_rate_hz").unwrap_or(20.0);
-    let decimation = config.sim_number("control_decimation").unwrap_or(2.0);
-    let steps = (1.0 / (rate_hz * model.timestep_s)).round().max(1.0);
-    ((steps / decimation.max(1.0)).round() as u64).max(1)
-}
-
 /// Runs the control service until `shutdown` turns true.
 pub async fn run(
     session: Session,
@@ -502,18 +280,7 @@ pub async fn run(
     let hlip = Box::new(
         HlipController::new(model.clone(), kp, kd, HlipParams::BASELINE)?.with_srb_params(config.control.srb_stance),
     );
-    let arms = [Arm::new(&model, "left_hand", "left_shoulder")?, Arm::new(&model, "right_hand", "right_shoulder")?];
-    let bracing = Bracing {
-        model: model.clone(),
-        recovery: Recovery::new(RecoveryParams::from_config(&config.control.recovery)),
-        brace_arm_gain_scale: config.control.recovery.brace_arm_gain_scale,
-        enabled: config.control.recovery.enabled,
-        arms,
-        walls: VecDeque::new(),
-        scan_period_ticks: scan_period_ticks(&config, &model),
-        gait_sent: msg::GaitCommand::default(),
-        last_starting_tick: None,
-    };
+    let bracing = Bracing::new(model.clone(), &config)?;
     let every_ticks = u64::from(config.mpc.every_ticks);
     let solve_on_stance_switch = config.mpc.solve_on_stance_switch;
     let controller = Controllers { active, stand, hlip, every_ticks, solve_on_stance_switch, lockstep };
@@ -565,7 +332,7 @@ pub async fn run(
 
 #[cfg(test)]
 mod tests {
-    use super::{detection_paused, mpc_answers_tick, msg};
+    use super::{mpc_answers_tick, msg};
 
     #[test]
     fn lockstep_waits_for_the_answer_of_a_touchdown_between_mpc_ticks_only_when_it_is_solved() {
@@ -575,18 +342,5 @@ mod tests {
         assert!(mpc_answers_tick(11, 2, true, right, left), "on: the touchdown tick has its own answer");
         assert!(!mpc_answers_tick(11, 2, true, right, right), "that answer is here, or the stance is unchanged");
         assert!(!mpc_answers_tick(11, 2, true, right, None), "no answer yet: nothing switched");
-    }
-
-    #[test]
-    fn detection_waits_for_an_answer_solved_after_the_first_step_from_standing() {
-        // The first step ends at tick 171: its plans up to 170 were starting.
-        assert!(detection_paused(true, Some(170), Some(170)));
-        // Tick 171, past the touchdown, still reads the answer solved at 170 on the starting plan.
-        assert!(detection_paused(false, Some(170), Some(170)));
-        // From the first answer solved after it, detection runs.
-        assert!(!detection_paused(false, Some(172), Some(170)));
-        // No answer, or a run that started walking (or standing) without a starting step seen.
-        assert!(!detection_paused(false, None, Some(170)));
-        assert!(!detection_paused(false, Some(10), None));
     }
 }
