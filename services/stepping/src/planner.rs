@@ -158,6 +158,52 @@ pub fn path_keeping_velocity(offset_m: f64, gain_per_s: f64, max_m_s: f64) -> f6
     (-gain_per_s * offset_m).clamp(-max_m_s, max_m_s)
 }
 
+/// The estimate's parts the planner reads, checked finite.
+struct Measured {
+    t_s: f64,
+    com: Vector3<f64>,
+    base_v: Vector3<f64>,
+    omega: Vector3<f64>,
+    feet: [Vector3<f64>; 2],
+    orientation: UnitQuaternion<f64>,
+}
+
+impl Measured {
+    fn of(state: &BaseState) -> Result<Self, PlanError> {
+        let get = |v: Option<Vec3>, name: &'static str| -> Result<Vector3<f64>, PlanError> {
+            let v = v.ok_or(PlanError::Missing(name))?.to_vector();
+            if v.iter().all(|x| x.is_finite()) { Ok(v) } else { Err(PlanError::NotFinite(name)) }
+        };
+        let com = get(state.com_position_world_m, "com_position_world_m")?;
+        let base_v = get(state.base_velocity_world_m_s, "base_velocity_world_m_s")?;
+        let omega = get(state.angular_velocity_world_rad_s, "angular_velocity_world_rad_s")?;
+        let feet =
+            [get(state.left_foot_world_m, "left_foot_world_m")?, get(state.right_foot_world_m, "right_foot_world_m")?];
+        let q = state.orientation_world_wxyz.ok_or(PlanError::Missing("orientation_world_wxyz"))?;
+        if ![q.w, q.x, q.y, q.z].iter().all(|v| v.is_finite()) {
+            return Err(PlanError::NotFinite("orientation_world_wxyz"));
+        }
+        let orientation = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z));
+        let t_s = state.header.map(|h| h.sim_time_s).unwrap_or(0.0);
+        Ok(Measured { t_s, com, base_v, omega, feet, orientation })
+    }
+}
+
+/// The forward speed feedback after a steady step: the correction c of HLIP's orbit speed grows by
+/// the gain times the step's relative speed error (the followed command minus the step's mean
+/// forward speed, over the command), within ± `speed_correction_max`. A step whose error exceeds
+/// `speed_feedback_max_error_m_s` (a push), or a command under `speed_feedback_min_command_m_s`,
+/// leaves it alone.
+pub fn speed_correction_after_step(correction: f64, command_vx: f64, mean_vx: f64, p: &SteppingConfig) -> f64 {
+    let error = command_vx - mean_vx;
+    if error.abs() <= p.speed_feedback_max_error_m_s && command_vx.abs() >= p.speed_feedback_min_command_m_s {
+        let max = p.speed_correction_max;
+        (correction + p.speed_feedback_gain * error / command_vx).clamp(-max, max)
+    } else {
+        correction
+    }
+}
+
 impl StepPlanner {
     pub fn new(model: Arc<RobotModel>, params: StepParams) -> anyhow::Result<Self> {
         let z0_m = brace_core::kinematics::NominalStance::of(&model)?.com_above_soles_m;
@@ -225,21 +271,22 @@ impl StepPlanner {
 
     /// Plans the tick of `state` under the velocity `command` into `plan` (every field rewritten).
     pub fn step(&mut self, state: &BaseState, command: Velocity, plan: &mut StepPlan) -> Result<(), PlanError> {
-        let get = |v: Option<Vec3>, name: &'static str| -> Result<Vector3<f64>, PlanError> {
-            let v = v.ok_or(PlanError::Missing(name))?.to_vector();
-            if v.iter().all(|x| x.is_finite()) { Ok(v) } else { Err(PlanError::NotFinite(name)) }
-        };
-        let com = get(state.com_position_world_m, "com_position_world_m")?;
-        let base_v = get(state.base_velocity_world_m_s, "base_velocity_world_m_s")?;
-        let omega = get(state.angular_velocity_world_rad_s, "angular_velocity_world_rad_s")?;
-        let feet =
-            [get(state.left_foot_world_m, "left_foot_world_m")?, get(state.right_foot_world_m, "right_foot_world_m")?];
-        let q = state.orientation_world_wxyz.ok_or(PlanError::Missing("orientation_world_wxyz"))?;
-        if ![q.w, q.x, q.y, q.z].iter().all(|v| v.is_finite()) {
-            return Err(PlanError::NotFinite("orientation_world_wxyz"));
-        }
-        let orientation = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z));
-        let t = state.header.map(|h| h.sim_time_s).unwrap_or(0.0);
+        let m = Measured::of(state)?;
+        let dt = self.advance_time(m.t_s, &m.orientation);
+        let command = self.follow_command(command, dt);
+        self.heading_rad += command[2] * dt;
+        let recovering = self.fast_steps || self.hold_still;
+        let path_offset_m = self.path_offset_m(&m.com, command, dt, recovering);
+        let swing_contact = if self.stance == 0 { state.right_foot_contact } else { state.left_foot_contact };
+        self.advance_gait_clock(m.t_s, swing_contact, command[0], recovering);
+        let foothold = self.foothold(&m, command, path_offset_m);
+        self.fill_plan(plan, state, &m, command, foothold);
+        Ok(())
+    }
+
+    /// The tick's time step, s (0 on the run's first tick, which also starts the first step and
+    /// takes the heading from the estimate).
+    fn advance_time(&mut self, t: f64, orientation: &UnitQuaternion<f64>) -> f64 {
         let dt = match self.last_time_s {
             None => {
                 self.step_start_s = t;
@@ -250,6 +297,11 @@ impl StepPlanner {
             Some(last) => (t - last).max(0.0),
         };
         self.last_time_s = Some(t);
+        dt
+    }
+
+    /// The command the gait follows: `command` (zero while holding still) through the rate limit.
+    fn follow_command(&mut self, command: Velocity, dt: f64) -> Velocity {
         let (command, accel) =
             if self.hold_still { ([0.0; 3], self.params.hold_still_decel) } else { (command, self.params.max_accel) };
         for ((followed, wanted), accel) in self.command_followed.iter_mut().zip(command).zip(accel) {
@@ -257,76 +309,81 @@ impl StepPlanner {
             *followed += change;
             self.step_command_changed |= change != 0.0;
         }
-        let command = self.command_followed;
-        self.heading_rad += command[2] * dt;
+        self.command_followed
+    }
+
+    /// The CoM's lateral offset from the line the followed command traces, m (heading frame). The
+    /// line starts where the CoM is at the run's first tick, and again where it is when a recovery
+    /// ends: the gait keeps to its line, but does not walk back across a corridor to where a push
+    /// took it from.
+    fn path_offset_m(&mut self, com: &Vector3<f64>, command: Velocity, dt: f64, recovering: bool) -> f64 {
         let (sh, ch) = self.heading_rad.sin_cos();
-        // The line starts where the CoM is at the run's first tick, and again where it is when a
-        // recovery ends: the gait keeps to its line, but does not walk back across a corridor to
-        // where a push took it from.
-        let recovering = self.fast_steps || self.hold_still;
         if recovering {
             self.path_point_world_m = None;
             self.path_offset_sums = [(0.0, 0); 2];
         }
         let path_point = self.path_point_world_m.get_or_insert(com.xy());
         *path_point += Vector2::new(ch * command[0] - sh * command[1], sh * command[0] + ch * command[1]) * dt;
-        let path_offset_m = -sh * (com.x - path_point.x) + ch * (com.y - path_point.y);
+        -sh * (com.x - path_point.x) + ch * (com.y - path_point.y)
+    }
 
-        // Gait clock: switch stance at the end of each single-support phase, or at an early touchdown.
-        let swing_contact = if self.stance == 0 { state.right_foot_contact } else { state.left_foot_contact };
+    /// The gait clock: the stance switches at the end of each single-support phase, or at an early
+    /// touchdown; a step that ends updates the touchdown fraction, the speed feedback (`command_vx`
+    /// is the followed forward command) and the path keeping.
+    fn advance_gait_clock(&mut self, t: f64, swing_contact: bool, command_vx: f64, recovering: bool) {
         let elapsed = t - self.step_start_s;
         let early_touchdown = swing_contact && elapsed >= self.params.early_touchdown_phase * self.step_period_s;
         let late_wait =
             !swing_contact && elapsed < self.step_period_s * (1.0 + self.params.late_touchdown_max_fraction);
-        if (elapsed >= self.step_period_s - 1e-9 && !late_wait) || early_touchdown {
-            let longest = 1.0 + self.params.late_touchdown_max_fraction;
-            let fraction = (elapsed / self.step_period_s).clamp(self.params.early_touchdown_phase, longest);
-            self.touchdown_fraction += TOUCHDOWN_AVERAGING * (fraction - self.touchdown_fraction);
-            let steady = !self.fast_steps
-                && !self.hold_still
-                && !self.step_command_changed
-                && self.step_period_s == self.params.t_ssp_s;
-            if let (true, true, (sum, n @ 1..)) = (steady, self.speed_feedback_on, self.step_speed_sum) {
-                let p = &self.params.stepping;
-                let error = command[0] - sum / f64::from(n);
-                if error.abs() <= p.speed_feedback_max_error_m_s && command[0].abs() >= p.speed_feedback_min_command_m_s
-                {
-                    let max = p.speed_correction_max;
-                    self.speed_correction =
-                        (self.speed_correction + p.speed_feedback_gain * error / command[0]).clamp(-max, max);
-                }
-            }
-            self.step_speed_sum = (0.0, 0);
-            self.step_command_changed = false;
-            // Over two steps the CoM's sway between the feet averages out.
-            let [(s0, n0), (s1, n1)] = self.path_offset_sums;
-            self.path_correction_m_s = if self.path_keeping_on && !recovering && n0 + n1 > 0 {
-                let mean = (s0 + s1) / f64::from(n0 + n1);
-                let p = &self.params.stepping;
-                path_keeping_velocity(mean, p.path_keeping_gain_per_s, p.path_keeping_max_m_s)
-            } else {
-                0.0
-            };
-            self.path_offset_sums = [self.path_offset_sums[1], (0.0, 0)];
-            self.stance = 1 - self.stance;
-            self.starting_step = false;
-            self.step_start_s = t;
-            self.step_period_s = if self.fast_steps { self.params.t_ssp_fast_s } else { self.params.t_ssp_s };
+        if !((elapsed >= self.step_period_s - 1e-9 && !late_wait) || early_touchdown) {
+            return;
         }
+        let longest = 1.0 + self.params.late_touchdown_max_fraction;
+        let fraction = (elapsed / self.step_period_s).clamp(self.params.early_touchdown_phase, longest);
+        self.touchdown_fraction += TOUCHDOWN_AVERAGING * (fraction - self.touchdown_fraction);
+        let steady = !self.fast_steps
+            && !self.hold_still
+            && !self.step_command_changed
+            && self.step_period_s == self.params.t_ssp_s;
+        if let (true, true, (sum, n @ 1..)) = (steady, self.speed_feedback_on, self.step_speed_sum) {
+            let mean_vx = sum / f64::from(n);
+            self.speed_correction =
+                speed_correction_after_step(self.speed_correction, command_vx, mean_vx, &self.params.stepping);
+        }
+        self.step_speed_sum = (0.0, 0);
+        self.step_command_changed = false;
+        // Over two steps the CoM's sway between the feet averages out.
+        let [(s0, n0), (s1, n1)] = self.path_offset_sums;
+        self.path_correction_m_s = if self.path_keeping_on && !recovering && n0 + n1 > 0 {
+            let mean = (s0 + s1) / f64::from(n0 + n1);
+            let p = &self.params.stepping;
+            path_keeping_velocity(mean, p.path_keeping_gain_per_s, p.path_keeping_max_m_s)
+        } else {
+            0.0
+        };
+        self.path_offset_sums = [self.path_offset_sums[1], (0.0, 0)];
+        self.stance = 1 - self.stance;
+        self.starting_step = false;
+        self.step_start_s = t;
+        self.step_period_s = if self.fast_steps { self.params.t_ssp_fast_s } else { self.params.t_ssp_s };
+    }
+
+    /// The swing foot's foothold (world): HLIP's deadbeat step from the predicted pre-impact state,
+    /// clipped to the step limits and moved clear of the walls' faces. Also takes this tick into the
+    /// step's mean forward speed and the path offsets.
+    fn foothold(&mut self, m: &Measured, command: Velocity, path_offset_m: f64) -> Vector3<f64> {
         let t_ssp = self.step_period_s;
         let swing = 1 - self.stance;
-        let tau = ((t - self.step_start_s) / t_ssp).clamp(0.0, 1.0);
         // HLIP's step lasts as long as the steps have lately lasted.
         let t_hlip = t_ssp * self.touchdown_fraction;
-        let remaining = (t_hlip - (t - self.step_start_s)).max(0.0);
-
+        let remaining = (t_hlip - (m.t_s - self.step_start_s)).max(0.0);
         // HLIP in the heading frame, relative to the stance foot.
         let heading = Rotation3::from_axis_angle(&Vector3::z_axis(), self.heading_rad);
-        let rel = heading.inverse() * (com - feet[self.stance]);
+        let rel = heading.inverse() * (m.com - m.feet[self.stance]);
         // The torso's CoM velocity, not the whole-body CoM's: the swing leg's momentum would otherwise
         // feed back into the step it is taking (the torso carries 55 % of the mass). Not the base
         // origin's either: it sits 0.16 m above the torso's CoM and sways with every step's roll.
-        let torso_com_v = base_v + omega.cross(&(orientation * self.model.bodies[0].com_in_body_m)); // body 0: the torso
+        let torso_com_v = m.base_v + m.omega.cross(&(m.orientation * self.model.bodies[0].com_in_body_m)); // body 0: the torso
         let vel = heading.inverse() * torso_com_v;
         self.step_speed_sum.0 += vel.x;
         self.step_speed_sum.1 += 1;
@@ -341,8 +398,7 @@ impl StepPlanner {
         let mut u_x = hlip.step_length(x_pre, &sagittal, &gain);
         let y_pre = hlip.predict_pre_impact_with_accel(Vector2::new(rel.y, vel.y), remaining, hand_accel.y);
         // Left swing (right stance) steps to +y: u_L = w + vy T; right swing: u_R = −w + vy T.
-        let p = &self.params;
-        let limits = &p.stepping;
+        let limits = &self.params.stepping;
         let lateral = hlip.lateral_orbit(command[1] + self.path_correction_m_s, limits.step_width_m, swing == 0);
         let mut u_y = hlip.step_length(y_pre, &lateral, &gain);
         u_x = u_x.clamp(-limits.max_step_forward_m, limits.max_step_forward_m);
@@ -353,16 +409,42 @@ impl StepPlanner {
             u_y.clamp(-max_lateral, -limits.min_step_lateral_m)
         };
         self.last_step_m = [u_x, u_y];
-        tracing::trace!(t, stance = self.stance, tau, rel_x = rel.x, rel_y = rel.y, vx = vel.x, vy = vel.y, u_x, u_y);
-        let mut foothold = feet[self.stance] + heading * Vector3::new(u_x, u_y, 0.0);
+        tracing::trace!(
+            t = m.t_s,
+            stance = self.stance,
+            rel_x = rel.x,
+            rel_y = rel.y,
+            vx = vel.x,
+            vy = vel.y,
+            u_x,
+            u_y
+        );
+        let mut foothold = m.feet[self.stance] + heading * Vector3::new(u_x, u_y, 0.0);
         for (point, normal, margin) in &self.clearances {
             let short = margin - (foothold - point).dot(normal);
             if short > 0.0 {
                 foothold += normal * short;
             }
         }
+        foothold
+    }
 
-        // Swing foot: horizontal Bézier from the current foot, vertical 7-point profile.
+    /// The plan of this tick: the step, the swing reference toward `foothold` (a horizontal Bézier
+    /// from the current swing foot, the vertical 7-point profile) and the contact schedule ahead.
+    fn fill_plan(
+        &self,
+        plan: &mut StepPlan,
+        state: &BaseState,
+        m: &Measured,
+        command: Velocity,
+        foothold: Vector3<f64>,
+    ) {
+        let p = &self.params;
+        let t = m.t_s;
+        let t_ssp = self.step_period_s;
+        let swing = 1 - self.stance;
+        let tau = ((t - self.step_start_s) / t_ssp).clamp(0.0, 1.0);
+        let feet = &m.feet;
         let b = bezier::bezier(&bezier::HORIZONTAL_BLEND, tau);
         let mut swing_reference = feet[swing] * (1.0 - b) + foothold * b;
         // A late foot (past its step's end, no contact yet) is driven down onto the ground.
@@ -393,7 +475,7 @@ impl StepPlanner {
         plan.command = Some(VelocityCommand { vx_m_s: command[0], vy_m_s: command[1], wz_rad_s: command[2] });
         plan.heading_rad = self.heading_rad;
         plan.fast_steps = self.fast_steps;
-        plan.nominal_step_width_m = limits.step_width_m;
+        plan.nominal_step_width_m = p.stepping.step_width_m;
         plan.starting_step = self.starting_step;
         plan.schedule.clear();
         for k in 0..STEPS_AHEAD {
@@ -406,13 +488,25 @@ impl StepPlanner {
                 right_foot: !stance_left,
             });
         }
-        Ok(())
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_speed_feedback_grows_with_the_relative_error_and_leaves_pushed_steps_alone() {
+        let p = SteppingConfig::default(); // gain 0.3, |c| <= 0.6, error <= 0.25 m/s, command >= 0.1 m/s
+        // 0.3 m/s commanded, 0.2 walked: c grows by 0.3 * 0.1 / 0.3.
+        assert!((speed_correction_after_step(0.0, 0.3, 0.2, &p) - 0.1).abs() < 1e-12);
+        // Too fast: c shrinks; bounded at 0.6.
+        assert!(speed_correction_after_step(0.0, 0.3, 0.4, &p) < 0.0);
+        assert_eq!(speed_correction_after_step(0.59, 0.2, 0.0, &p), 0.6);
+        // A push (error 0.3 m/s) and a slow command leave it alone.
+        assert_eq!(speed_correction_after_step(0.2, 0.5, 0.2, &p), 0.2);
+        assert_eq!(speed_correction_after_step(0.2, 0.05, 0.0, &p), 0.2);
+    }
 
     #[test]
     fn the_gait_timing_comes_from_the_stepping_config() {
