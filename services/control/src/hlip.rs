@@ -56,6 +56,41 @@ pub struct HlipController {
     lift_off_yaw: Option<(i32, f64)>,
 }
 
+/// The estimate's and the plan's parts a walking command reads, checked.
+struct TickInputs<'a> {
+    joints: &'a brace_core::msg::JointState,
+    orientation: brace_core::msg::Quat,
+    base: Vector3<f64>,
+    feet: [Vector3<f64>; 2],
+    swing_des: Vector3<f64>,
+    stance: usize,
+    swing: usize,
+    wz_command: f64,
+}
+
+impl<'a> TickInputs<'a> {
+    fn of(state: &'a BaseState, plan: &StepPlan, joint_count: usize) -> Result<Self, ControlError> {
+        let joints = state.joints.as_ref().ok_or(ControlError::Missing("joints"))?;
+        crate::check_len("joints.position_rad", &joints.position_rad, joint_count)?;
+        crate::check_len("joints.velocity_rad_s", &joints.velocity_rad_s, joint_count)?;
+        let orientation = state.orientation_world_wxyz.ok_or(ControlError::Missing("orientation_world_wxyz"))?;
+        let base = state.base_position_world_m.ok_or(ControlError::Missing("base_position_world_m"))?.to_vector();
+        let feet = [
+            state.left_foot_world_m.ok_or(ControlError::Missing("left_foot_world_m"))?.to_vector(),
+            state.right_foot_world_m.ok_or(ControlError::Missing("right_foot_world_m"))?.to_vector(),
+        ];
+        let swing_des =
+            plan.swing_reference_world_m.ok_or(ControlError::Missing("plan.swing_reference_world_m"))?.to_vector();
+        let finite = |v: &Vector3<f64>| v.iter().all(|x| x.is_finite());
+        if !finite(&base) || !finite(&swing_des) || !plan.heading_rad.is_finite() {
+            return Err(ControlError::NotFinite { field: "base_position_world_m or plan" });
+        }
+        let stance = if plan.stance_foot == Foot::Left as i32 { 0 } else { 1 };
+        let wz_command = plan.command.map(|c| c.wz_rad_s).unwrap_or(0.0);
+        Ok(TickInputs { joints, orientation, base, feet, swing_des, stance, swing: 1 - stance, wz_command })
+    }
+}
+
 impl HlipController {
     /// `params` is the stance leg's law under both controllers until [`Self::with_srb_params`].
     pub fn new(model: Arc<RobotModel>, kp: Vec<f64>, kd: Vec<f64>, params: HlipParams) -> anyhow::Result<Self> {
@@ -122,87 +157,127 @@ impl HlipController {
     ) -> Result<(), ControlError> {
         let model = self.model.clone();
         let model = &*model;
-        let params = match controller {
+        let params = self.stance_law(controller, recovering);
+        let inp = TickInputs::of(state, plan, model.joints.len())?;
+        // Joint targets: start from the measured joints.
+        self.qpos[3..7].copy_from_slice(&[inp.orientation.w, inp.orientation.x, inp.orientation.y, inp.orientation.z]);
+        self.qpos[0..3].copy_from_slice(inp.base.as_slice());
+        for (j, joint) in model.joints.iter().enumerate() {
+            self.qpos[joint.qpos_index] = inp.joints.position_rad[j];
+        }
+        self.kin_measured = None;
+        let kin_measured = Kinematics::new(model, &self.qpos);
+        let new_run = state.header.is_some_and(|h| h.tick == 0);
+        let q_swing = self.swing_leg_ik(model, &kin_measured, plan, &inp, new_run);
+        let q_stance = self.stance_leg_ik(model, &kin_measured, plan, &inp);
+
+        crate::start_command(out, state, controller, &self.nominal_q, &self.kp, &self.kd);
+        for &j in &self.legs[inp.swing].joints {
+            out.q_des_rad[j] = q_swing[model.joints[j].qpos_index];
+        }
+        for &j in &self.legs[inp.stance].joints {
+            out.q_des_rad[j] = q_stance[model.joints[j].qpos_index];
+        }
+        self.velocity_targets(model, &params, state, plan, &inp, (&q_swing, &q_stance), out);
+        let legs = [&self.legs[0], &self.legs[1]];
+        match stance_wrench {
+            Some(w) => {
+                let mut wrenches = [None, None];
+                wrenches[inp.stance] = Some(w);
+                contact_feedforward(model, &kin_measured, legs, wrenches, &mut out.tau_ff_nm);
+            }
+            None => {
+                let mut loads = [0.0; 2];
+                loads[inp.stance] = 1.0;
+                gravity_feedforward(model, &kin_measured, legs, loads, &mut out.tau_ff_nm);
+            }
+        }
+        self.torso_damping(model, &params, state, plan, &inp, out);
+        self.kin_measured = Some(kin_measured);
+        Ok(())
+    }
+
+    /// The stance law in force: srb-mpc-hlip's own, or the baseline's while it recovers (with
+    /// `baseline_law_while_recovering`); hlip always runs its own (the baseline).
+    fn stance_law(&self, controller: Controller, recovering: bool) -> HlipParams {
+        match controller {
             Controller::SrbMpcHlip if recovering && self.srb_params.baseline_law_while_recovering => {
                 HlipParams::BASELINE
             }
             Controller::SrbMpcHlip => self.srb_params,
             Controller::Hlip | Controller::Stand => self.params,
-        };
-        let n = model.joints.len();
-        let joints = state.joints.as_ref().ok_or(ControlError::Missing("joints"))?;
-        crate::check_len("joints.position_rad", &joints.position_rad, n)?;
-        crate::check_len("joints.velocity_rad_s", &joints.velocity_rad_s, n)?;
-        let q = state.orientation_world_wxyz.ok_or(ControlError::Missing("orientation_world_wxyz"))?;
-        let base = state.base_position_world_m.ok_or(ControlError::Missing("base_position_world_m"))?.to_vector();
-        let feet = [
-            state.left_foot_world_m.ok_or(ControlError::Missing("left_foot_world_m"))?.to_vector(),
-            state.right_foot_world_m.ok_or(ControlError::Missing("right_foot_world_m"))?.to_vector(),
-        ];
-        let swing_des =
-            plan.swing_reference_world_m.ok_or(ControlError::Missing("plan.swing_reference_world_m"))?.to_vector();
-        let finite = |v: &Vector3<f64>| v.iter().all(|x| x.is_finite());
-        if !finite(&base) || !finite(&swing_des) || !plan.heading_rad.is_finite() {
-            return Err(ControlError::NotFinite { field: "base_position_world_m or plan" });
         }
-        let stance = if plan.stance_foot == Foot::Left as i32 { 0 } else { 1 };
-        let swing = 1 - stance;
-        let wz_command = plan.command.map(|c| c.wz_rad_s).unwrap_or(0.0);
-        let heading = Rotation3::from_axis_angle(&Vector3::z_axis(), plan.heading_rad);
+    }
 
-        // Joint targets: start from the measured joints.
-        self.qpos[3..7].copy_from_slice(&[q.w, q.x, q.y, q.z]);
-        self.qpos[0..3].copy_from_slice(base.as_slice());
-        for (j, joint) in model.joints.iter().enumerate() {
-            self.qpos[joint.qpos_index] = joints.position_rad[j];
-        }
-        self.kin_measured = None;
-        let measured = &self.qpos;
-        let kin_measured = Kinematics::new(model, measured);
-        // Swing leg: IK at the estimated base pose, the foot facing the heading. A foot that lifts
-        // off turned further than SWING_YAW_JUMP_RAD from the heading (a push spins the robot)
-        // turns the rest over the first half of the swing: asked to face the heading at once, its hip
-        // yaw swings by up to a radian while the foot is still on the ground, and that leg kicks
-        // the robot off it. (Smaller offsets are corrected at once: that is much of the gait's yaw
-        // control.)
-        let new_run = state.header.is_some_and(|h| h.tick == 0);
+    /// Swing leg: IK at the estimated base pose, the foot facing the heading. A foot that lifts off
+    /// turned further than SWING_YAW_JUMP_RAD from the heading (a push spins the robot) turns the rest
+    /// over the first half of the swing: asked to face the heading at once, its hip yaw swings by up
+    /// to a radian while the foot is still on the ground, and that leg kicks the robot off it.
+    /// (Smaller offsets are corrected at once: that is much of the gait's yaw control.)
+    fn swing_leg_ik(
+        &mut self,
+        model: &RobotModel,
+        kin_measured: &Kinematics,
+        plan: &StepPlan,
+        inp: &TickInputs<'_>,
+        new_run: bool,
+    ) -> Vec<f64> {
         if new_run || self.lift_off_yaw.is_none_or(|(foot, _)| foot != plan.stance_foot) {
-            let site = &model.sites[self.legs[swing].site];
+            let site = &model.sites[self.legs[inp.swing].site];
             let own = kin_measured.body_rot_world[site.body].column(0);
             self.lift_off_yaw = Some((plan.stance_foot, own.y.atan2(own.x)));
         }
         let lift_off_yaw = self.lift_off_yaw.map(|(_, yaw)| yaw).unwrap_or(plan.heading_rad);
         let swing_yaw = swing_yaw_target_rad(lift_off_yaw, plan.heading_rad, plan.phase);
         let swing_axis = Vector3::new(swing_yaw.cos(), swing_yaw.sin(), 0.0);
-        let mut q_swing = measured.clone();
-        solve_leg(model, &mut q_swing, &self.legs[swing], &swing_des, &swing_axis, 4);
-        // Stance leg: IK at the desired base pose (current x, y; nominal height; level, heading yaw),
-        // keeping the stance foot where it is, flat, with its own yaw.
+        let mut q_swing = self.qpos.clone();
+        solve_leg(model, &mut q_swing, &self.legs[inp.swing], &inp.swing_des, &swing_axis, 4);
+        q_swing
+    }
+
+    /// Stance leg: IK at the desired base pose (current x, y; nominal height; level, heading yaw),
+    /// keeping the stance foot where it is, flat, with its own yaw.
+    fn stance_leg_ik(
+        &self,
+        model: &RobotModel,
+        kin_measured: &Kinematics,
+        plan: &StepPlan,
+        inp: &TickInputs<'_>,
+    ) -> Vec<f64> {
+        let stance = inp.stance;
         let stance_site = &model.sites[self.legs[stance].site];
         let foot_axis = kin_measured.body_rot_world[stance_site.body].column(0).into_owned();
         let foot_axis = Vector3::new(foot_axis.x, foot_axis.y, 0.0);
-        let mut q_stance = measured.clone();
+        let mut q_stance = self.qpos.clone();
         let level = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), plan.heading_rad);
-        q_stance[0..3].copy_from_slice(&[base.x, base.y, feet[stance].z + self.base_height_m]);
+        q_stance[0..3].copy_from_slice(&[inp.base.x, inp.base.y, inp.feet[stance].z + self.base_height_m]);
         q_stance[3..7].copy_from_slice(&[level.w, level.i, level.j, level.k]);
-        solve_leg(model, &mut q_stance, &self.legs[stance], &feet[stance], &foot_axis, 4);
+        solve_leg(model, &mut q_stance, &self.legs[stance], &inp.feet[stance], &foot_axis, 4);
+        q_stance
+    }
 
-        crate::start_command(out, state, controller, &self.nominal_q, &self.kp, &self.kd);
-        for &j in &self.legs[swing].joints {
-            out.q_des_rad[j] = q_swing[model.joints[j].qpos_index];
-        }
-        for &j in &self.legs[stance].joints {
-            out.q_des_rad[j] = q_stance[model.joints[j].qpos_index];
-        }
+    /// The legs' joint velocity targets, where the law asks for them (zero otherwise).
+    #[allow(clippy::too_many_arguments)]
+    fn velocity_targets(
+        &self,
+        model: &RobotModel,
+        params: &HlipParams,
+        state: &BaseState,
+        plan: &StepPlan,
+        inp: &TickInputs<'_>,
+        (q_swing, q_stance): (&[f64], &[f64]),
+        out: &mut JointCommand,
+    ) {
+        let finite = |v: &Vector3<f64>| v.iter().all(|x| x.is_finite());
         if params.stance_joint_velocity_targets
             && let Some(v) = state.base_velocity_world_m_s
         {
             // The base as the stance IK wants it: level at its height, at the estimated horizontal
             // velocity, turning at the commanded rate.
             let v = Vector3::new(v.x, v.y, 0.0);
-            let w = Vector3::new(0.0, 0.0, wz_command);
-            let qd = crate::ik::stance_joint_velocities(model, &q_stance, &self.legs[stance], &v, &w);
-            for (c, &j) in self.legs[stance].joints.iter().enumerate() {
+            let w = Vector3::new(0.0, 0.0, inp.wz_command);
+            let qd = crate::ik::stance_joint_velocities(model, q_stance, &self.legs[inp.stance], &v, &w);
+            for (c, &j) in self.legs[inp.stance].joints.iter().enumerate() {
                 out.qd_des_rad_s[j] = qd[c];
             }
         }
@@ -217,31 +292,31 @@ impl HlipController {
             // foot's yaw target follows the heading, which turns at the commanded rate (a catch-up
             // after a push, swing_yaw_target_rad's, is left to the position gains).
             let (v, w, foot_v) = (v.to_vector(), w.to_vector(), foot_v.to_vector());
-            if finite(&v) && finite(&w) && finite(&foot_v) && wz_command.is_finite() {
-                let leg = &self.legs[swing];
-                let qd = crate::ik::leg_joint_velocities(model, &q_swing, leg, &v, &w, &foot_v, wz_command);
-                for (c, &j) in self.legs[swing].joints.iter().enumerate() {
+            if finite(&v) && finite(&w) && finite(&foot_v) && inp.wz_command.is_finite() {
+                let leg = &self.legs[inp.swing];
+                let qd = crate::ik::leg_joint_velocities(model, q_swing, leg, &v, &w, &foot_v, inp.wz_command);
+                for (c, &j) in self.legs[inp.swing].joints.iter().enumerate() {
                     out.qd_des_rad_s[j] = qd[c];
                 }
             }
         }
-        let legs = [&self.legs[0], &self.legs[1]];
-        match stance_wrench {
-            Some(w) => {
-                let mut wrenches = [None, None];
-                wrenches[stance] = Some(w);
-                contact_feedforward(model, &kin_measured, legs, wrenches, &mut out.tau_ff_nm);
-            }
-            None => {
-                let mut loads = [0.0; 2];
-                loads[stance] = 1.0;
-                gravity_feedforward(model, &kin_measured, legs, loads, &mut out.tau_ff_nm);
-            }
-        }
-        // Both hips' roll torques act on the torso (their reactions): with cancel_swing_hip_roll
-        // the stance hip takes the swing hip's off it. The swing hip's torque is the simulator's PD
-        // law on this command.
-        let (hip_swing, hip_roll_slot) = (self.legs[swing].joints[1], 1);
+    }
+
+    /// Torso damping through the stance hip (roll, pitch, and yaw against the commanded turn rate).
+    /// Both hips' roll torques act on the torso (their reactions): with cancel_swing_hip_roll the
+    /// stance hip takes the swing hip's off it. The swing hip's torque is the simulator's PD law on
+    /// this command.
+    fn torso_damping(
+        &self,
+        model: &RobotModel,
+        params: &HlipParams,
+        state: &BaseState,
+        plan: &StepPlan,
+        inp: &TickInputs<'_>,
+        out: &mut JointCommand,
+    ) {
+        let joints = inp.joints;
+        let (hip_swing, hip_roll_slot) = (self.legs[inp.swing].joints[1], 1);
         let swing_hip_roll_nm = if params.cancel_swing_hip_roll {
             out.tau_ff_nm[hip_swing]
                 + out.kp_nm_per_rad[hip_swing] * (out.q_des_rad[hip_swing] - joints.position_rad[hip_swing])
@@ -250,11 +325,12 @@ impl HlipController {
             0.0
         };
         if let Some(w) = state.angular_velocity_world_rad_s {
+            let heading = Rotation3::from_axis_angle(&Vector3::z_axis(), plan.heading_rad);
             let w_heading = heading.inverse() * w.to_vector();
-            let stance_joints = &self.legs[stance].joints;
+            let stance_joints = &self.legs[inp.stance].joints;
             // Leg joints are hip yaw, hip roll, hip pitch, knee, ankle.
             let d = params.torso_damping_nm_s_per_rad;
-            let rates = [(1, w_heading.x, d[0]), (2, w_heading.y, d[1]), (0, w_heading.z - wz_command, d[2])];
+            let rates = [(1, w_heading.x, d[0]), (2, w_heading.y, d[1]), (0, w_heading.z - inp.wz_command, d[2])];
             for (slot, rate, gain) in rates {
                 let j = stance_joints[slot];
                 let limit = model.joints[j].torque_limit_nm;
@@ -262,8 +338,6 @@ impl HlipController {
                 out.tau_ff_nm[j] = (out.tau_ff_nm[j] + gain * rate - cancel).clamp(-limit, limit);
             }
         }
-        self.kin_measured = Some(kin_measured);
-        Ok(())
     }
 }
 
