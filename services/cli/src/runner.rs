@@ -269,22 +269,12 @@ async fn drive(
     let mut evaluator: Option<Evaluator> = None;
     let mut final_status: Option<SimStatus> = None;
     let mut stop_sent = false;
-    let mut estimate_errors = EstimateErrors::default();
-    let (mut mpc_last_tick, mut mpc_counts, mut mpc_times) = (None::<u64>, None::<(u64, u64)>, Vec::new());
-    let (mut dev_v, mut dev_w, mut max_hand_force_n, mut recoveries) = (None::<f64>, None::<f64>, 0.0f64, 0u64);
-    let (mut dev_v_xy, mut dev_tilt, mut reaches) = (None::<f64>, None::<f64>, 0u64);
-    let mut steps_without_wall = 0u64;
-    let mut last_mode: Option<(u64, String)> = None;
+    let mut tally = RunTally::default();
     loop {
         tokio::select! {
             s = feeds.estimate.recv_async() => {
                 let est: BaseState = decode(&s.map_err(|e| anyhow::anyhow!("estimate: {e}"))?)?;
-                let tick = est.header.map(|h| h.tick).unwrap_or(0);
-                let c = est.contacts.unwrap_or_default();
-                max_hand_force_n = max_hand_force_n.max(c.left_hand_normal_force_n).max(c.right_hand_normal_force_n);
-                let v = est.com_velocity_world_m_s.unwrap_or_default();
-                let rpy = est.rpy_rad.unwrap_or_default();
-                estimate_errors.estimate(tick, [v.x, v.y, v.z, rpy.x, rpy.y]);
+                tally.on_estimate(&est);
                 if let Some(c) = csv.as_deref_mut() {
                     c.estimate(&est);
                 }
@@ -294,52 +284,33 @@ async fn drive(
             }
             s = async { feeds.mpc.expect("guarded").recv_async().await }, if feeds.mpc.is_some() => {
                 let m: msg::MpcSolution = decode(&s.map_err(|e| anyhow::anyhow!("MPC solution: {e}"))?)?;
-                let tick = m.header.map(|h| h.tick).unwrap_or(0);
+                tally.on_mpc(&m);
                 if let Some(r) = recorder.as_deref_mut() {
-                    r.mpc.insert(tick, m.clone());
-                }
-                if mpc_last_tick.is_none_or(|t| tick > t) {
-                    mpc_last_tick = Some(tick);
-                    mpc_counts = Some((m.solves, m.failed_solves));
-                    if m.ok {
-                        mpc_times.push(m.solve_us);
-                        if m.header.map(|h| h.sim_time_s).unwrap_or(0.0) >= 1.0 {
-                            raise(&mut dev_v, m.max_velocity_deviation_m_s);
-                            raise(&mut dev_w, m.max_angular_velocity_deviation_rad_s);
-                            raise(&mut dev_v_xy, m.max_horizontal_velocity_deviation_m_s);
-                            raise(&mut dev_tilt, m.max_tilt_rate_deviation_rad_s);
-                        }
-                    }
+                    r.mpc.insert(tick_of(m.header), m);
                 }
             }
             s = async { feeds.recovery.expect("guarded").recv_async().await }, if feeds.recovery.is_some() => {
                 let r: msg::RecoveryState = decode(&s.map_err(|e| anyhow::anyhow!("recovery: {e}"))?)?;
-                recoveries = recoveries.max(r.recoveries);
-                let tick = r.header.map(|h| h.tick).unwrap_or(0);
-                if last_mode.as_ref().is_none_or(|(t, _)| tick >= *t) {
-                    last_mode = Some((tick, r.mode.clone()));
-                }
-                reaches = reaches.max(r.reaches);
-                steps_without_wall = steps_without_wall.max(r.steps_without_wall);
+                tally.on_recovery(&r);
                 if let Some(rec) = recorder.as_deref_mut() {
-                    rec.recovery.insert(r.header.map(|h| h.tick).unwrap_or(0), r);
+                    rec.recovery.insert(tick_of(r.header), r);
                 }
             }
             s = async { feeds.plan.expect("guarded").recv_async().await }, if feeds.plan.is_some() => {
                 let plan: msg::StepPlan = decode(&s.map_err(|e| anyhow::anyhow!("step plan: {e}"))?)?;
                 if let Some(r) = recorder.as_deref_mut() {
-                    r.plans.insert(plan.header.map(|h| h.tick).unwrap_or(0), plan);
+                    r.plans.insert(tick_of(plan.header), plan);
                 }
             }
             s = async { feeds.command.expect("guarded").recv_async().await }, if feeds.command.is_some() => {
                 let c: msg::JointCommand = decode(&s.map_err(|e| anyhow::anyhow!("joint command: {e}"))?)?;
                 if let Some(r) = recorder.as_deref_mut() {
-                    r.commands.insert(c.header.map(|h| h.tick).unwrap_or(0), c);
+                    r.commands.insert(tick_of(c.header), c);
                 }
             }
             s = feeds.truth.recv_async() => {
                 let truth: GroundTruth = decode(&s.map_err(|e| anyhow::anyhow!("truth: {e}"))?)?;
-                let tick = truth.header.map(|h| h.tick).unwrap_or(0);
+                let tick = tick_of(truth.header);
                 let ev = evaluator.get_or_insert_with(|| {
                     let z = truth.com_position_world_m.map(|c| c.z).unwrap_or(0.0);
                     Evaluator::new(config.run.clone(), scenario.clone(), z, control_dt)
@@ -348,10 +319,7 @@ async fn drive(
                     continue;
                 }
                 ev.push(&truth);
-                let v = truth.com_velocity_world_m_s.unwrap_or_default();
-                let q = truth.base_orientation_world_wxyz.unwrap_or_default();
-                let (roll, pitch, _) = crate::evaluate::euler_zyx([q.w, q.x, q.y, q.z]);
-                estimate_errors.truth(tick, [v.x, v.y, v.z, roll, pitch]);
+                tally.on_truth(&truth);
                 if let Some(c) = csv.as_deref_mut() {
                     c.write(&truth, ev.command_at(truth.header.map(|h| h.sim_time_s).unwrap_or(0.0)))?;
                 }
@@ -388,55 +356,139 @@ async fn drive(
     let wall_s = started.elapsed().as_secs_f64();
     let ev = evaluator.context("no ground truth received")?;
     let status = final_status.unwrap_or_default();
-    let rtt = status.command_round_trip.unwrap_or_default();
-    let simulated_s = ev.last_tick.unwrap_or(0) as f64 * control_dt;
-    let tracking = ev.tracking_rmse();
-    Ok(RunSummary {
-        scenario: scenario.name.clone(),
-        controller: scenario.controller.clone(),
-        seed: scenario.seed,
-        duration_s: scenario.duration_s,
-        ticks: ev.ticks,
-        control_rate_hz: 1.0 / control_dt,
-        fell: ev.failure.is_some(),
-        failure: ev.failure.map(|f| f.0),
-        t_fail_s: ev.failure.map(|f| f.1),
-        rtf: simulated_s / status.wall_s.max(1e-9),
-        wall_s,
-        max_abs_roll_rad: ev.max_abs_roll_rad,
-        max_abs_pitch_rad: ev.max_abs_pitch_rad,
-        max_com_drop_m: ev.max_com_drop_m,
-        roll_rate_min_rad_s: ev.roll_rate_min_rad_s,
-        roll_rate_max_rad_s: ev.roll_rate_max_rad_s,
-        roll_rate_settled_min_rad_s: ev.roll_rate_settled_rad_s.map(|b| b.0),
-        roll_rate_settled_max_rad_s: ev.roll_rate_settled_rad_s.map(|b| b.1),
-        vx_rmse_m_s: tracking.map(|t| t[0]),
-        vy_rmse_m_s: tracking.map(|t| t[1]),
-        wz_rmse_rad_s: tracking.map(|t| t[2]),
-        hand_contact_s: ev.hand_contact_s,
-        max_push_force_n: ev.max_push_force_n,
-        estimator_com_velocity_rmse_m_s: estimate_errors.rmse().map(|e| e.0),
-        estimator_roll_pitch_rmse_rad: estimate_errors.rmse().map(|e| e.1),
-        rejected_commands: status.rejected_commands,
-        mpc_solves: mpc_counts.map(|c| c.0),
-        mpc_failed_solves: mpc_counts.map(|c| c.1),
-        mpc_solve_p50_us: percentile(&mut mpc_times, 0.5),
-        mpc_solve_p99_us: percentile(&mut mpc_times, 0.99),
-        mpc_max_velocity_deviation_m_s: dev_v,
-        mpc_max_angular_velocity_deviation_rad_s: dev_w,
-        mpc_max_horizontal_velocity_deviation_m_s: dev_v_xy,
-        mpc_max_tilt_rate_deviation_rad_s: dev_tilt,
-        recoveries,
-        recovery_reaches: reaches,
-        recovery_steps_without_wall: steps_without_wall,
-        // Without the recovery mode control still stamps a (walking) state each tick: no mode to report.
-        recovery_mode_at_end: last_mode.filter(|_| config.control.recovery.enabled).map(|(_, mode)| mode),
-        max_hand_force_n,
-        rtt_p50_us: rtt.p50_us,
-        rtt_p99_us: rtt.p99_us,
-        rtt_max_us: rtt.max_us,
-        trajectory_sha256: ev.trajectory_sha256(),
-    })
+    Ok(tally.summary(&scenario, config, &ev, &status, wall_s, control_dt))
+}
+
+fn tick_of(header: Option<msg::Header>) -> u64 {
+    header.map(|h| h.tick).unwrap_or(0)
+}
+
+/// What a run's messages add up to besides the truth's evaluation: the estimator's errors, the
+/// MPC's counts, solve times and predicted deviations, the recovery's counts and last mode, and the
+/// hands' largest force. No I/O: the run's loop feeds it.
+#[derive(Default)]
+struct RunTally {
+    estimate_errors: EstimateErrors,
+    mpc_last_tick: Option<u64>,
+    mpc_counts: Option<(u64, u64)>,
+    mpc_times_us: Vec<f64>,
+    dev_v: Option<f64>,
+    dev_w: Option<f64>,
+    dev_v_xy: Option<f64>,
+    dev_tilt: Option<f64>,
+    max_hand_force_n: f64,
+    recoveries: u64,
+    reaches: u64,
+    steps_without_wall: u64,
+    last_mode: Option<(u64, String)>,
+}
+
+impl RunTally {
+    fn on_estimate(&mut self, est: &BaseState) {
+        let c = est.contacts.unwrap_or_default();
+        self.max_hand_force_n = self.max_hand_force_n.max(c.left_hand_normal_force_n).max(c.right_hand_normal_force_n);
+        let v = est.com_velocity_world_m_s.unwrap_or_default();
+        let rpy = est.rpy_rad.unwrap_or_default();
+        self.estimate_errors.estimate(tick_of(est.header), [v.x, v.y, v.z, rpy.x, rpy.y]);
+    }
+
+    fn on_truth(&mut self, truth: &GroundTruth) {
+        let v = truth.com_velocity_world_m_s.unwrap_or_default();
+        let q = truth.base_orientation_world_wxyz.unwrap_or_default();
+        let (roll, pitch, _) = crate::evaluate::euler_zyx([q.w, q.x, q.y, q.z]);
+        self.estimate_errors.truth(tick_of(truth.header), [v.x, v.y, v.z, roll, pitch]);
+    }
+
+    /// The newest answer's counts; solve times and, after the first second, deviations of every
+    /// solved answer.
+    fn on_mpc(&mut self, m: &msg::MpcSolution) {
+        let tick = tick_of(m.header);
+        if self.mpc_last_tick.is_some_and(|t| tick <= t) {
+            return;
+        }
+        self.mpc_last_tick = Some(tick);
+        self.mpc_counts = Some((m.solves, m.failed_solves));
+        if m.ok {
+            self.mpc_times_us.push(m.solve_us);
+            if m.header.map(|h| h.sim_time_s).unwrap_or(0.0) >= 1.0 {
+                raise(&mut self.dev_v, m.max_velocity_deviation_m_s);
+                raise(&mut self.dev_w, m.max_angular_velocity_deviation_rad_s);
+                raise(&mut self.dev_v_xy, m.max_horizontal_velocity_deviation_m_s);
+                raise(&mut self.dev_tilt, m.max_tilt_rate_deviation_rad_s);
+            }
+        }
+    }
+
+    fn on_recovery(&mut self, r: &msg::RecoveryState) {
+        self.recoveries = self.recoveries.max(r.recoveries);
+        let tick = tick_of(r.header);
+        if self.last_mode.as_ref().is_none_or(|(t, _)| tick >= *t) {
+            self.last_mode = Some((tick, r.mode.clone()));
+        }
+        self.reaches = self.reaches.max(r.reaches);
+        self.steps_without_wall = self.steps_without_wall.max(r.steps_without_wall);
+    }
+
+    fn summary(
+        mut self,
+        scenario: &msg::Scenario,
+        config: &BraceConfig,
+        ev: &Evaluator,
+        status: &SimStatus,
+        wall_s: f64,
+        control_dt: f64,
+    ) -> RunSummary {
+        let rtt = status.command_round_trip.unwrap_or_default();
+        let simulated_s = ev.last_tick.unwrap_or(0) as f64 * control_dt;
+        let tracking = ev.tracking_rmse();
+        RunSummary {
+            scenario: scenario.name.clone(),
+            controller: scenario.controller.clone(),
+            seed: scenario.seed,
+            duration_s: scenario.duration_s,
+            ticks: ev.ticks,
+            control_rate_hz: 1.0 / control_dt,
+            fell: ev.failure.is_some(),
+            failure: ev.failure.map(|f| f.0),
+            t_fail_s: ev.failure.map(|f| f.1),
+            rtf: simulated_s / status.wall_s.max(1e-9),
+            wall_s,
+            max_abs_roll_rad: ev.max_abs_roll_rad,
+            max_abs_pitch_rad: ev.max_abs_pitch_rad,
+            max_com_drop_m: ev.max_com_drop_m,
+            roll_rate_min_rad_s: ev.roll_rate_min_rad_s,
+            roll_rate_max_rad_s: ev.roll_rate_max_rad_s,
+            roll_rate_settled_min_rad_s: ev.roll_rate_settled_rad_s.map(|b| b.0),
+            roll_rate_settled_max_rad_s: ev.roll_rate_settled_rad_s.map(|b| b.1),
+            vx_rmse_m_s: tracking.map(|t| t[0]),
+            vy_rmse_m_s: tracking.map(|t| t[1]),
+            wz_rmse_rad_s: tracking.map(|t| t[2]),
+            hand_contact_s: ev.hand_contact_s,
+            max_push_force_n: ev.max_push_force_n,
+            estimator_com_velocity_rmse_m_s: self.estimate_errors.rmse().map(|e| e.0),
+            estimator_roll_pitch_rmse_rad: self.estimate_errors.rmse().map(|e| e.1),
+            rejected_commands: status.rejected_commands,
+            mpc_solves: self.mpc_counts.map(|c| c.0),
+            mpc_failed_solves: self.mpc_counts.map(|c| c.1),
+            mpc_solve_p50_us: percentile(&mut self.mpc_times_us, 0.5),
+            mpc_solve_p99_us: percentile(&mut self.mpc_times_us, 0.99),
+            mpc_max_velocity_deviation_m_s: self.dev_v,
+            mpc_max_angular_velocity_deviation_rad_s: self.dev_w,
+            mpc_max_horizontal_velocity_deviation_m_s: self.dev_v_xy,
+            mpc_max_tilt_rate_deviation_rad_s: self.dev_tilt,
+            recoveries: self.recoveries,
+            recovery_reaches: self.reaches,
+            recovery_steps_without_wall: self.steps_without_wall,
+            // Without the recovery mode control still stamps a (walking) state each tick: no mode
+            // to report.
+            recovery_mode_at_end: self.last_mode.filter(|_| config.control.recovery.enabled).map(|(_, mode)| mode),
+            max_hand_force_n: self.max_hand_force_n,
+            rtt_p50_us: rtt.p50_us,
+            rtt_p99_us: rtt.p99_us,
+            rtt_max_us: rtt.max_us,
+            trajectory_sha256: ev.trajectory_sha256(),
+        }
+    }
 }
 
 /// Applies the command-line overrides to a loaded scenario.
@@ -562,5 +614,44 @@ impl TruthCsv {
         }
         out.flush()?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn answer(tick: u64, t_s: f64, solves: u64, deviation: f64) -> msg::MpcSolution {
+        msg::MpcSolution {
+            header: Some(msg::Header { tick, sim_time_s: t_s }),
+            ok: true,
+            solves,
+            solve_us: 100.0 * tick as f64,
+            max_horizontal_velocity_deviation_m_s: deviation,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn the_tally_counts_the_newest_mpc_answer_and_deviations_after_the_first_second() {
+        let mut t = RunTally::default();
+        t.on_mpc(&answer(10, 0.5, 5, 9.0)); // before 1 s: no deviation
+        t.on_mpc(&answer(600, 1.2, 300, 0.4));
+        t.on_mpc(&answer(500, 1.0, 250, 7.0)); // older than the newest: ignored
+        assert_eq!((t.mpc_counts, t.dev_v_xy, t.mpc_times_us.len()), (Some((300, 0)), Some(0.4), 2));
+    }
+
+    #[test]
+    fn the_tally_keeps_the_newest_recovery_mode_and_the_largest_counts() {
+        let mut t = RunTally::default();
+        let state = |tick: u64, mode: &str, reaches: u64| msg::RecoveryState {
+            header: Some(msg::Header { tick, sim_time_s: 0.0 }),
+            mode: mode.into(),
+            reaches,
+            ..Default::default()
+        };
+        t.on_recovery(&state(20, "bracing", 1));
+        t.on_recovery(&state(10, "reaching", 0)); // late: the mode stays the newest tick's
+        assert_eq!((t.last_mode.clone().map(|m| m.1).as_deref(), t.reaches), (Some("bracing"), 1));
     }
 }
