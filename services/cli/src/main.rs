@@ -68,6 +68,12 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// The configuration in force (the defaults, `--config FILE` and its `extends` chain, and the
+    /// BRACE_ZENOH_* environment): every key with its value, as TOML or JSON.
+    Config {
+        #[arg(long)]
+        json: bool,
+    },
     /// The service graph (services/graph.toml): every node, the keys it reads, writes, serves and
     /// queries, and when a stack runs it.
     Graph {
@@ -273,6 +279,17 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
     let ctx = CmdContext { root, config, config_path, model_path };
     match cli.command {
         Cmd::Model { json } => model_cmd(&ctx.model_path, json)?,
+        Cmd::Config { json } => {
+            let mut shown = ctx.config.clone();
+            // A bearer token is a secret: say only that one is set.
+            if !shown.gateway.token.is_empty() {
+                shown.gateway.token = "(set)".into();
+            }
+            match json {
+                true => println!("{}", serde_json::to_string_pretty(&shown)?),
+                false => print!("{}", shown.to_toml()?),
+            }
+        }
         Cmd::Graph { json, mermaid, compose } => graph_cmd(&ctx.config, json, mermaid, compose)?,
         Cmd::Run(args) => run_cmd(ctx, args).await?,
         Cmd::Bench { which } => bench_cmd(ctx, which).await?,

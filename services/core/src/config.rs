@@ -3,11 +3,11 @@
 
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::Controller;
 
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct BraceConfig {
     pub robot_id: String,
@@ -36,6 +36,13 @@ impl BraceConfig {
     }
 }
 
+impl BraceConfig {
+    /// The configuration as TOML: every key with its value (what `brace config` prints).
+    pub fn to_toml(&self) -> anyhow::Result<String> {
+        Ok(toml::to_string(self)?)
+    }
+}
+
 impl Default for BraceConfig {
     fn default() -> Self {
         BraceConfig {
@@ -51,7 +58,7 @@ impl Default for BraceConfig {
     }
 }
 
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ZenohConfig {
     /// The launcher listens here; the simulator and standalone services connect here.
@@ -80,7 +87,7 @@ impl Default for ZenohConfig {
 
 /// The stepping service's step limits and forward speed feedback (services/stepping/src/planner.rs,
 /// `StepParams`). Lateral distances are between the feet, in the heading frame.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SteppingConfig {
     /// Nominal lateral distance between the feet, m.
@@ -243,7 +250,7 @@ fn check_ranges(section: &str, checks: &[(&str, f64, f64, f64)]) -> Result<(), S
     Ok(())
 }
 
-#[derive(Debug, Clone, Deserialize, Default, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, Default, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ControlConfig {
     pub stand: StandConfig,
@@ -254,7 +261,7 @@ pub struct ControlConfig {
 /// The stance leg's joint level under srb-mpc-hlip (services/control/src/hlip.rs). `hlip`, the
 /// paper's baseline, runs [`SrbStanceConfig::BASELINE`] whatever this says. The default is
 /// [`SrbStanceConfig::STEADY`].
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SrbStanceConfig {
     /// Torso damping through the stance hip (roll, pitch, yaw), N m s/rad.
@@ -318,7 +325,7 @@ impl SrbStanceConfig {
 }
 
 /// The recovery mode under srb-mpc-hlip (services/control/src/recovery.rs).
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct RecoveryConfig {
     pub enabled: bool,
@@ -459,7 +466,7 @@ impl RecoveryConfig {
     }
 }
 
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct StandConfig {
     pub kp_leg: [f64; 5],
@@ -482,7 +489,7 @@ impl Default for StandConfig {
 }
 
 /// The MPC's tunables; every one is in config/brace.toml under [mpc].
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MpcConfig {
     /// Horizon length, steps.
@@ -626,7 +633,7 @@ impl MpcConfig {
     }
 }
 
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
     pub max_abs_tilt_rad: f64,
@@ -686,7 +693,7 @@ impl Default for RunConfig {
 }
 
 /// The gateway (services/gateway): REST, WebSocket telemetry and the dashboard.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct GatewayConfig {
     /// Address to bind. Anything but loopback needs a bearer token (`token` or BRACE_GATEWAY_TOKEN).
@@ -844,6 +851,20 @@ mod tests {
         assert_eq!(c.control.recovery, d.control.recovery, "[control.recovery] matches the defaults");
         assert_eq!(c.control.srb_stance, d.control.srb_stance, "[control.srb_stance] matches the defaults");
         assert_eq!(BraceConfig { sim: toml::Table::new(), ..c }, d, "no section left out above");
+    }
+
+    #[test]
+    fn the_configuration_printed_as_toml_reads_back_the_same() {
+        let root = crate::repo_root();
+        for file in ["config/brace.toml", "config/paper-roll-band.toml"] {
+            let (c, _) = BraceConfig::load(Some(&root.join(file)), &root).unwrap();
+            let back: BraceConfig = toml::from_str(&c.to_toml().unwrap()).unwrap();
+            assert_eq!(back, c, "{file}");
+        }
+        let text = BraceConfig::default().to_toml().unwrap();
+        assert!(
+            text.contains("[control.recovery]") && text.contains("speed_feedback_controllers = [\"srb-mpc-hlip\"]")
+        );
     }
 
     #[test]
