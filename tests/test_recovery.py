@@ -316,3 +316,12 @@ def test_late_and_reordered_feedback_gives_the_same_trajectory_in_lockstep(tmp_p
     assert on_time["recoveries"] >= 1 and not on_time["fell"], on_time
     assert late["trajectory_sha256"] == on_time["trajectory_sha256"], (on_time, late)
     assert late["recoveries"] == on_time["recoveries"] and late["ticks"] == on_time["ticks"]
+
+
+def test_perception_reads_its_config_section(tmp_path):
+    """[perception] reaches the node: walls must be 20 m long to count, so the corridor's walls are
+    not seen and the 100 N push is met by stepping alone, no hand raised."""
+    config = tmp_path / "blind-config.toml"
+    config.write_text(f'extends = "{REPO / "config" / "brace.toml"}"\n[perception]\nmin_line_length_m = 20.0\n')
+    r, _ = run(tmp_path, config, "blind", CORRIDOR, PUSH_FROM_LEFT, duration_s=4.0)
+    assert r["recovery_reaches"] == 0 and r["recovery_steps_without_wall"] >= 1, r

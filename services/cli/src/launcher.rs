@@ -344,7 +344,7 @@ pub fn spawn_service(
 ) -> JoinHandle<Result<()>> {
     let StartFor { scenario, controller, realtime } = start;
     match name {
-        "estimator" => tokio::spawn(brace_estimator::node::run(session, keys, model, shutdown)),
+        "estimator" => tokio::spawn(brace_estimator::node::run(session, keys, model, config.estimator, shutdown)),
         "stepping" => {
             let schedule = scenario.commands.clone();
             let stepping = config.stepping.clone();
@@ -358,7 +358,7 @@ pub fn spawn_service(
             let enabled = controller.uses_mpc();
             tokio::spawn(brace_mpc::node::run(session, keys, model, config.mpc.clone(), lockstep, enabled, shutdown))
         }
-        "perception" => tokio::spawn(brace_perception::node::run(session, keys, shutdown)),
+        "perception" => tokio::spawn(brace_perception::node::run(session, keys, config.perception, shutdown)),
         "control" => {
             tokio::spawn(brace_control::node::run(session, keys, model, config, controller, !realtime, shutdown))
         }

@@ -19,6 +19,8 @@ pub struct BraceConfig {
     pub mpc: MpcConfig,
     pub run: RunConfig,
     pub gateway: GatewayConfig,
+    pub estimator: EstimatorConfig,
+    pub perception: PerceptionConfig,
 }
 
 /// The `[sim]` defaults as config/brace.toml states them (the simulator's own defaults are
@@ -54,6 +56,8 @@ impl Default for BraceConfig {
             mpc: MpcConfig::default(),
             run: RunConfig::default(),
             gateway: GatewayConfig::default(),
+            estimator: EstimatorConfig::default(),
+            perception: PerceptionConfig::default(),
         }
     }
 }
@@ -784,6 +788,8 @@ impl BraceConfig {
         config.control.recovery.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         config.control.srb_stance.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         config.gateway.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
+        config.estimator.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
+        config.perception.validate().map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
         Ok((config, Some(path)))
     }
 }
@@ -828,6 +834,99 @@ fn merge_tables(base: &mut toml::Table, over: toml::Table) {
                 base.insert(key, value);
             }
         }
+    }
+}
+
+/// The estimator's Kalman filter noise, standard deviations (services/estimator).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorConfig {
+    /// Accelerometer (after bias), m/s².
+    pub accel_noise_m_s2: f64,
+    /// Drift of a foot in contact, m/√s.
+    pub foot_contact_drift_m_sqrt_s: f64,
+    /// Motion of a foot in swing, m/√s.
+    pub foot_swing_motion_m_sqrt_s: f64,
+    /// Leg kinematics measurement (encoders, model), m.
+    pub kinematics_noise_m: f64,
+    /// Foot height on the ground while in contact, m.
+    pub ground_height_noise_m: f64,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        EstimatorConfig {
+            accel_noise_m_s2: 0.5,
+            foot_contact_drift_m_sqrt_s: 0.002,
+            foot_swing_motion_m_sqrt_s: 2.0,
+            kinematics_noise_m: 0.003,
+            ground_height_noise_m: 0.005,
+        }
+    }
+}
+
+impl EstimatorConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let values = [
+            ("accel_noise_m_s2", self.accel_noise_m_s2, 1e-6, 100.0),
+            ("foot_contact_drift_m_sqrt_s", self.foot_contact_drift_m_sqrt_s, 1e-6, 10.0),
+            ("foot_swing_motion_m_sqrt_s", self.foot_swing_motion_m_sqrt_s, 1e-6, 100.0),
+            ("kinematics_noise_m", self.kinematics_noise_m, 1e-6, 1.0),
+            ("ground_height_noise_m", self.ground_height_noise_m, 1e-6, 1.0),
+        ];
+        check_ranges("estimator", &values)
+    }
+}
+
+/// Wall extraction from the LiDAR scans (services/perception): split-and-merge, then Pfister's
+/// weighted line fit.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PerceptionConfig {
+    /// A segment splits where a point lies farther than this from its chord, m.
+    pub min_split_dist_m: f64,
+    /// Points farther than this from the fitted line are dropped and the fit repeated, m.
+    pub outlier_dist_m: f64,
+    /// Consecutive points farther apart than this start a new segment, m.
+    pub max_line_gap_m: f64,
+    /// A wall needs at least this length and this many points.
+    pub min_line_length_m: f64,
+    pub min_line_points: usize,
+    /// Sensor noise for the fit's weights: range std, m; bearing std, rad.
+    pub range_std_m: f64,
+    pub bearing_std_rad: f64,
+    /// The iterated fit stops when the line's angle and offset change less than this.
+    pub fit_tolerance: f64,
+}
+
+impl Default for PerceptionConfig {
+    fn default() -> Self {
+        PerceptionConfig {
+            min_split_dist_m: 0.05,
+            outlier_dist_m: 0.05,
+            max_line_gap_m: 0.4,
+            min_line_length_m: 0.5,
+            min_line_points: 9,
+            range_std_m: 0.005,
+            bearing_std_rad: 0.001,
+            fit_tolerance: 1e-4,
+        }
+    }
+}
+
+impl PerceptionConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let values = [
+            ("min_split_dist_m", self.min_split_dist_m, 1e-4, 1.0),
+            ("outlier_dist_m", self.outlier_dist_m, 1e-4, 1.0),
+            ("max_line_gap_m", self.max_line_gap_m, 1e-3, 5.0),
+            ("min_line_length_m", self.min_line_length_m, 0.0, 20.0),
+            ("min_line_points", self.min_line_points as f64, 2.0, 1000.0),
+            ("range_std_m", self.range_std_m, 1e-6, 1.0),
+            ("bearing_std_rad", self.bearing_std_rad, 1e-6, 1.0),
+            ("fit_tolerance", self.fit_tolerance, 1e-12, 1.0),
+        ];
+        check_ranges("perception", &values)
     }
 }
 
@@ -972,6 +1071,15 @@ mod tests {
         let on = RecoveryConfig { enabled: true, ..c.control.recovery.clone() };
         assert_eq!(on, d.control.recovery);
         assert_eq!((c.mpc, c.control.stand.kd_leg), (d.mpc, d.control.stand.kd_leg));
+    }
+
+    #[test]
+    fn estimator_and_perception_values_out_of_range_are_errors() {
+        assert!(EstimatorConfig::default().validate().is_ok() && PerceptionConfig::default().validate().is_ok());
+        let deaf = EstimatorConfig { kinematics_noise_m: 0.0, ..EstimatorConfig::default() };
+        assert!(deaf.validate().unwrap_err().contains("estimator.kinematics_noise_m"));
+        let lone = PerceptionConfig { min_line_points: 1, ..PerceptionConfig::default() };
+        assert!(lone.validate().unwrap_err().contains("perception.min_line_points"));
     }
 
     #[test]

@@ -29,13 +29,20 @@ pub struct FilterNoise {
 }
 
 impl Default for FilterNoise {
+    /// `[estimator]`'s defaults.
     fn default() -> Self {
+        FilterNoise::from(&brace_core::config::EstimatorConfig::default())
+    }
+}
+
+impl From<&brace_core::config::EstimatorConfig> for FilterNoise {
+    fn from(c: &brace_core::config::EstimatorConfig) -> Self {
         FilterNoise {
-            accel_m_s2: 0.5,
-            foot_contact_m_sqrt_s: 0.002,
-            foot_swing_m_sqrt_s: 2.0,
-            kinematics_m: 0.003,
-            ground_height_m: 0.005,
+            accel_m_s2: c.accel_noise_m_s2,
+            foot_contact_m_sqrt_s: c.foot_contact_drift_m_sqrt_s,
+            foot_swing_m_sqrt_s: c.foot_swing_motion_m_sqrt_s,
+            kinematics_m: c.kinematics_noise_m,
+            ground_height_m: c.ground_height_noise_m,
         }
     }
 }

@@ -23,8 +23,14 @@ struct TickState {
     rejected: u64,
 }
 
-pub async fn run(session: Session, keys: Keys, model: Arc<RobotModel>, shutdown: watch::Receiver<bool>) -> Result<()> {
-    let core = Estimator::new(model, FilterNoise::default())?;
+pub async fn run(
+    session: Session,
+    keys: Keys,
+    model: Arc<RobotModel>,
+    config: brace_core::config::EstimatorConfig,
+    shutdown: watch::Receiver<bool>,
+) -> Result<()> {
+    let core = Estimator::new(model, FilterNoise::from(&config))?;
     let publisher = Arc::new(tick_publisher(&session, &keys.estimator_state).await?);
     let state =
         Arc::new(Mutex::new(TickState { core, out: BaseState::default(), replay: TickReplay::default(), rejected: 0 }));

@@ -36,16 +36,23 @@ pub struct LineParams {
 }
 
 impl Default for LineParams {
+    /// `[perception]`'s defaults.
     fn default() -> Self {
+        LineParams::from(&brace_core::config::PerceptionConfig::default())
+    }
+}
+
+impl From<&brace_core::config::PerceptionConfig> for LineParams {
+    fn from(c: &brace_core::config::PerceptionConfig) -> Self {
         LineParams {
-            min_split_dist_m: 0.05,
-            outlier_dist_m: 0.05,
-            max_line_gap_m: 0.4,
-            min_line_length_m: 0.5,
-            min_line_points: 9,
-            range_std_m: 0.005,
-            bearing_std_rad: 0.001,
-            fit_tolerance: 1e-4,
+            min_split_dist_m: c.min_split_dist_m,
+            outlier_dist_m: c.outlier_dist_m,
+            max_line_gap_m: c.max_line_gap_m,
+            min_line_length_m: c.min_line_length_m,
+            min_line_points: c.min_line_points,
+            range_std_m: c.range_std_m,
+            bearing_std_rad: c.bearing_std_rad,
+            fit_tolerance: c.fit_tolerance,
         }
     }
 }

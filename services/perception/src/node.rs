@@ -73,8 +73,13 @@ impl Pairing {
     }
 }
 
-pub async fn run(session: Session, keys: Keys, shutdown: watch::Receiver<bool>) -> Result<()> {
-    let finder = WallFinder::new(LineParams::default());
+pub async fn run(
+    session: Session,
+    keys: Keys,
+    config: brace_core::config::PerceptionConfig,
+    shutdown: watch::Receiver<bool>,
+) -> Result<()> {
+    let finder = WallFinder::new(LineParams::from(&config));
     let publisher = tick_publisher(&session, &keys.perception_walls).await?;
     let (tx, mut rx) = mpsc::unbounded_channel::<Input>();
     let tx_scan = tx.clone();
