@@ -379,19 +379,11 @@ async fn run_cmd(ctx: CmdContext, args: RunArgs) -> Result<()> {
 
 /// `brace bench`: benchmarks that print figures.
 async fn bench_cmd(ctx: CmdContext, which: BenchCmd) -> Result<()> {
-    let CmdContext { root, config, config_path, .. } = ctx;
-    match which {
+    let (out, json) = match which {
         BenchCmd::Mpc { json, states, formulation, every, dump_qp, dump_count, no_time_limit } => {
-            use brace_mpc::Formulation;
-            let formulations = match formulation.as_str() {
-                "sparse" => vec![Formulation::Sparse],
-                "condensed" => vec![Formulation::Condensed],
-                "auto" => vec![Formulation::Auto],
-                "both" => vec![Formulation::Sparse, Formulation::Condensed],
-                "all" => vec![Formulation::Sparse, Formulation::Condensed, Formulation::Auto],
-                other => anyhow::bail!("--formulation {other:?}: one of sparse, condensed, auto, both, all"),
-            };
-            let out = bench_mpc::run(bench_mpc::BenchOptions {
+            let formulations = parse_formulations(&formulation)?;
+            let CmdContext { root, config, config_path, .. } = ctx;
+            let options = bench_mpc::BenchOptions {
                 root,
                 config,
                 config_path,
@@ -401,21 +393,17 @@ async fn bench_cmd(ctx: CmdContext, which: BenchCmd) -> Result<()> {
                 dump_qp,
                 dump_count,
                 no_time_limit,
-            })
-            .await?;
-            if json {
-                println!("{}", serde_json::to_string(&out)?);
-            } else {
-                println!("{}", serde_json::to_string_pretty(&out)?);
-            }
+            };
+            (serde_json::to_value(bench_mpc::run(options).await?)?, json)
         }
         BenchCmd::Gateway { json, phase, warmup, rounds, rate, connections, scenario, controller, browser } => {
             check_controller(&controller)?;
             if !(phase > 0.0 && rate > 0.0 && rate <= 20_000.0 && connections > 0 && connections <= 256) {
                 anyhow::bail!("--phase > 0, --rate in (0, 20000], --connections in 1..=256");
             }
-            let out = bench_gateway::run(bench_gateway::GatewayBenchOptions {
-                root: root.clone(),
+            let CmdContext { root, config, config_path, .. } = ctx;
+            let options = bench_gateway::GatewayBenchOptions {
+                root,
                 config,
                 config_path,
                 scenario,
@@ -426,57 +414,64 @@ async fn bench_cmd(ctx: CmdContext, which: BenchCmd) -> Result<()> {
                 rate_per_s: rate,
                 connections,
                 browser,
-            })
-            .await?;
-            if json {
-                println!("{out}");
-            } else {
-                println!("{}", serde_json::to_string_pretty(&out)?);
-            }
+            };
+            (bench_gateway::run(options).await?, json)
         }
         BenchCmd::Perception { json, duration } => {
             if !(duration > 0.0 && duration <= 60.0) {
                 anyhow::bail!("--duration must be in (0, 60] s");
             }
-            let out = bench_perception::run(root.clone(), config, config_path, duration).await?;
-            if json {
-                println!("{out}");
-            } else {
-                println!("{}", serde_json::to_string_pretty(&out)?);
-            }
+            (bench_perception::run(ctx.root, ctx.config, ctx.config_path, duration).await?, json)
         }
-        BenchCmd::Loop { json, duration } => {
-            let (mut scenario, _) = brace_core::scenario::load(&root, "stand")?;
-            runner::apply_overrides(&mut scenario, None, Some(duration), None, None)?;
-            let s = runner::run(runner::RunOptions {
-                root,
-                config,
-                config_path,
-                scenario,
-                quiet_sim: true,
-                truth_csv: None,
-                record: None,
-                sim_lockstep_spin_us: None,
-            })
-            .await?;
-            let out = json!({
-                "rtf": s.rtf,
-                "rtt_p50_us": s.rtt_p50_us,
-                "rtt_p99_us": s.rtt_p99_us,
-                "rtt_max_us": s.rtt_max_us,
-                "ticks": s.ticks,
-                "control_rate_hz": s.control_rate_hz,
-                "simulated_s": duration,
-                "fell": s.fell,
-            });
-            if json {
-                println!("{out}");
-            } else {
-                println!("{}", serde_json::to_string_pretty(&out)?);
-            }
-        }
+        BenchCmd::Loop { json, duration } => (bench_loop(ctx, duration).await?, json),
+    };
+    if json {
+        println!("{out}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&out)?);
     }
     Ok(())
+}
+
+/// `--formulation`: sparse, condensed, auto (the service's), both (sparse and condensed) or all.
+fn parse_formulations(name: &str) -> Result<Vec<brace_mpc::Formulation>> {
+    use brace_mpc::Formulation;
+    Ok(match name {
+        "sparse" => vec![Formulation::Sparse],
+        "condensed" => vec![Formulation::Condensed],
+        "auto" => vec![Formulation::Auto],
+        "both" => vec![Formulation::Sparse, Formulation::Condensed],
+        "all" => vec![Formulation::Sparse, Formulation::Condensed, Formulation::Auto],
+        other => anyhow::bail!("--formulation {other:?}: one of sparse, condensed, auto, both, all"),
+    })
+}
+
+/// `brace bench loop`: a lockstep `stand` run's real-time factor and round trip.
+async fn bench_loop(ctx: CmdContext, duration: f64) -> Result<serde_json::Value> {
+    let CmdContext { root, config, config_path, .. } = ctx;
+    let (mut scenario, _) = brace_core::scenario::load(&root, "stand")?;
+    runner::apply_overrides(&mut scenario, None, Some(duration), None, None)?;
+    let s = runner::run(runner::RunOptions {
+        root,
+        config,
+        config_path,
+        scenario,
+        quiet_sim: true,
+        truth_csv: None,
+        record: None,
+        sim_lockstep_spin_us: None,
+    })
+    .await?;
+    Ok(json!({
+        "rtf": s.rtf,
+        "rtt_p50_us": s.rtt_p50_us,
+        "rtt_p99_us": s.rtt_p99_us,
+        "rtt_max_us": s.rtt_max_us,
+        "ticks": s.ticks,
+        "control_rate_hz": s.control_rate_hz,
+        "simulated_s": duration,
+        "fell": s.fell,
+    }))
 }
 
 /// `brace service NAME`: one service as its own process, until Ctrl-C.
