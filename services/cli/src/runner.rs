@@ -10,7 +10,7 @@ use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{self, BaseState, GroundTruth, SimState, SimStatus};
-use brace_core::node::{decode, wait_alive};
+use brace_core::node::{decode, tick_of, wait_alive};
 use serde::Serialize;
 
 use crate::evaluate::{EstimateErrors, Evaluator, Failure};
@@ -123,7 +123,7 @@ impl Recorder {
         let mut out = Vec::new();
         let mut seen = std::collections::HashSet::new();
         for state in self.states {
-            let tick = state.header.map(|h| h.tick).unwrap_or(0);
+            let tick = tick_of(state.header);
             if !seen.insert(tick) {
                 continue; // a re-sent tick
             }
@@ -357,10 +357,6 @@ async fn drive(
     let ev = evaluator.context("no ground truth received")?;
     let status = final_status.unwrap_or_default();
     Ok(tally.summary(&scenario, config, &ev, &status, wall_s, control_dt))
-}
-
-fn tick_of(header: Option<msg::Header>) -> u64 {
-    header.map(|h| h.tick).unwrap_or(0)
 }
 
 /// What a run's messages add up to besides the truth's evaluation: the estimator's errors, the

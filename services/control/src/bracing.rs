@@ -8,16 +8,13 @@ use std::sync::Arc;
 
 use brace_core::config::BraceConfig;
 use brace_core::msg::{self, BaseState, JointCommand, StepPlan};
+use brace_core::node::tick_of;
 use brace_core::{Kinematics, RobotModel};
 use nalgebra::{Vector2, Vector3};
 use prost::Message;
 
 use crate::ik::{Arm, solve_arm};
 use crate::recovery::{Inputs, Mode, Recovery, RecoveryParams};
-
-pub(crate) fn tick_of(header: Option<msg::Header>) -> u64 {
-    header.map(|h| h.tick).unwrap_or(0)
-}
 
 /// Lockstep: control at tick k braces with the walls of the newest scan at or before k − this, and
 /// waits for them (perception answers a scan after its tick's estimate): deterministic walls.
@@ -123,10 +120,12 @@ impl Bracing {
     }
 
     /// `wanted`, stamped with the tick it answers, to publish on control/gait.
-    fn gait_request(&mut self, header: Option<msg::Header>, wanted: msg::GaitCommand) -> Vec<u8> {
-        let stamped = msg::GaitCommand { header, ..wanted.clone() };
+    fn gait_request(&mut self, header: Option<msg::Header>, mut wanted: msg::GaitCommand) -> Vec<u8> {
+        wanted.header = header;
+        let bytes = wanted.encode_to_vec();
+        wanted.header = None;
         self.gait_sent = wanted;
-        stamped.encode_to_vec()
+        bytes
     }
 
     /// Runs the recovery for this tick and adds the arm's command to `out`. `measured` is the

@@ -269,35 +269,34 @@ impl HlipController {
         out: &mut JointCommand,
     ) {
         let finite = |v: &Vector3<f64>| v.iter().all(|x| x.is_finite());
-        if params.stance_joint_velocity_targets
-            && let Some(v) = state.base_velocity_world_m_s
-        {
-            // The base as the stance IK wants it: level at its height, at the estimated horizontal
-            // velocity, turning at the commanded rate.
+        // The base as the stance IK wants it: level at its height, at the estimated horizontal
+        // velocity, turning at the commanded rate.
+        let stance = state.base_velocity_world_m_s.filter(|_| params.stance_joint_velocity_targets).map(|v| {
             let v = Vector3::new(v.x, v.y, 0.0);
             let w = Vector3::new(0.0, 0.0, inp.wz_command);
-            let qd = crate::ik::stance_joint_velocities(model, q_stance, &self.legs[inp.stance], &v, &w);
-            for (c, &j) in self.legs[inp.stance].joints.iter().enumerate() {
-                out.qd_des_rad_s[j] = qd[c];
+            crate::ik::stance_joint_velocities(model, q_stance, &self.legs[inp.stance], &v, &w)
+        });
+        // The swing IK's base is the estimated one, so its estimated motion carries the foot. The
+        // foot's yaw target follows the heading, which turns at the commanded rate (a catch-up after
+        // a push, swing_yaw_target_rad's, is left to the position gains).
+        let swing = match (
+            params.swing_joint_velocity_targets,
+            state.base_velocity_world_m_s,
+            state.angular_velocity_world_rad_s,
+            plan.swing_reference_velocity_world_m_s,
+        ) {
+            (true, Some(v), Some(w), Some(foot_v)) => {
+                let (v, w, foot_v) = (v.to_vector(), w.to_vector(), foot_v.to_vector());
+                (finite(&v) && finite(&w) && finite(&foot_v) && inp.wz_command.is_finite()).then(|| {
+                    let leg = &self.legs[inp.swing];
+                    crate::ik::leg_joint_velocities(model, q_swing, leg, &v, &w, &foot_v, inp.wz_command)
+                })
             }
-        }
-        if params.swing_joint_velocity_targets
-            && let (Some(v), Some(w), Some(foot_v)) = (
-                state.base_velocity_world_m_s,
-                state.angular_velocity_world_rad_s,
-                plan.swing_reference_velocity_world_m_s,
-            )
-        {
-            // The swing IK's base is the estimated one, so its estimated motion carries the foot. The
-            // foot's yaw target follows the heading, which turns at the commanded rate (a catch-up
-            // after a push, swing_yaw_target_rad's, is left to the position gains).
-            let (v, w, foot_v) = (v.to_vector(), w.to_vector(), foot_v.to_vector());
-            if finite(&v) && finite(&w) && finite(&foot_v) && inp.wz_command.is_finite() {
-                let leg = &self.legs[inp.swing];
-                let qd = crate::ik::leg_joint_velocities(model, q_swing, leg, &v, &w, &foot_v, inp.wz_command);
-                for (c, &j) in self.legs[inp.swing].joints.iter().enumerate() {
-                    out.qd_des_rad_s[j] = qd[c];
-                }
+            _ => None,
+        };
+        for (leg, qd) in [(inp.stance, stance), (inp.swing, swing)] {
+            for (qd, &j) in qd.iter().flat_map(|qd| qd.iter()).zip(&self.legs[leg].joints) {
+                out.qd_des_rad_s[j] = *qd;
             }
         }
     }

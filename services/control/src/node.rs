@@ -22,7 +22,7 @@ use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{self, BaseState, JointCommand, StepPlan};
 use brace_core::node::{
-    TickAction, TickReplay, TickSlot, decode, mpc_answers_tick, stay_alive_until_shutdown, tick_publisher,
+    TickAction, TickReplay, TickSlot, decode, mpc_answers_tick, stay_alive_until_shutdown, tick_of, tick_publisher,
 };
 use brace_core::{Controller, RobotModel};
 use prost::Message;
@@ -30,7 +30,7 @@ use tokio::sync::watch;
 use zenoh::{Session, Wait};
 
 use crate::StandController;
-use crate::bracing::{Bracing, tick_of};
+use crate::bracing::Bracing;
 use crate::hlip::{HlipController, HlipParams};
 use crate::recovery::Mode;
 
@@ -207,8 +207,10 @@ impl Outputs {
         let delayed = |salt: u64| {
             // A fixed spread over ticks (not random: the test compares two runs' hashes, and the
             // delays themselves must not matter).
-            let h = (a.tick.wrapping_add(salt)).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40;
-            (self.feedback_delay_max_us > 0).then(|| Duration::from_micros(h % (self.feedback_delay_max_us + 1)))
+            (self.feedback_delay_max_us > 0).then(|| {
+                let h = (a.tick.wrapping_add(salt)).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40;
+                Duration::from_micros(h % (self.feedback_delay_max_us + 1))
+            })
         };
         for (payload, publisher, what, salt) in
             [(a.recovery, &self.recovery, "recovery state", 1), (a.gait, &self.gait, "gait request", 2)]

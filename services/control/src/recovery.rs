@@ -289,7 +289,13 @@ impl Recovery {
         self.pushed(inp)
             .then(|| self.plan_brace(self.fall_side(inp), inp))
             .flatten()
-            .filter(|_| self.slow_enough(inp) && !self.touched_a_wall_walking(inp.t_s) && !self.too_strong_for_the_hand)
+            .filter(|_| self.hand_may_reach(inp))
+    }
+
+    /// A hand may reach for a wall now: the body moves sideways slowly enough, no hand touched a
+    /// wall while walking within the window, and this recovery did not begin too strong for it.
+    fn hand_may_reach(&self, inp: &Inputs) -> bool {
+        self.slow_enough(inp) && !self.touched_a_wall_walking(inp.t_s) && !self.too_strong_for_the_hand
     }
 
     /// The CoM's lateral acceleration over the last LATERAL_ACCEL_WINDOW_S (0 until it is filled).
@@ -379,9 +385,7 @@ impl Recovery {
                     self.too_strong_for_the_hand = true;
                     Mode::Stepping { since_s: t, settled_since_s: None }
                 }
-                Some(_) if !self.slow_enough(inp) || self.touched_a_wall_walking(t) => {
-                    Mode::Stepping { since_s: t, settled_since_s: None }
-                }
+                Some(_) if !self.hand_may_reach(inp) => Mode::Stepping { since_s: t, settled_since_s: None },
                 Some(b) => {
                     self.brace = Some(b);
                     self.reaches += 1;

@@ -31,10 +31,12 @@ impl BraceConfig {
     /// A number of the simulator's section: the configured value, else the shipped default.
     pub fn sim_number(&self, key: &str) -> Option<f64> {
         let number = |v: &toml::Value| v.as_float().or(v.as_integer().map(|i| i as f64));
-        self.sim.get(key).and_then(number).or_else(|| {
-            let shipped: toml::Table = toml::from_str(SHIPPED).ok()?;
-            shipped.get("sim")?.get(key).and_then(number)
-        })
+        static SHIPPED_SIM: std::sync::OnceLock<toml::Table> = std::sync::OnceLock::new();
+        let shipped = SHIPPED_SIM.get_or_init(|| {
+            let file: toml::Table = toml::from_str(SHIPPED).unwrap_or_default();
+            file.get("sim").and_then(|s| s.as_table()).cloned().unwrap_or_default()
+        });
+        self.sim.get(key).and_then(number).or_else(|| shipped.get(key).and_then(number))
     }
 }
 

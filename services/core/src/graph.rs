@@ -13,6 +13,12 @@ use crate::keys::Keys;
 const GRAPH: &str = include_str!("../../graph.toml");
 const CATALOGUE: &str = include_str!("../../../proto/keys.toml");
 
+/// proto/keys.toml as a table (its typed reading, and the test that it parses, are crate::keys's).
+fn catalogue() -> &'static toml::Table {
+    static PARSED: OnceLock<toml::Table> = OnceLock::new();
+    PARSED.get_or_init(|| toml::from_str(CATALOGUE).expect("proto/keys.toml parses"))
+}
+
 /// What runs a node.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -108,7 +114,7 @@ impl Graph {
     /// node that writes or serves it, or comes from outside the stack (the catalogue's `from`
     /// names tools: `cmd/*`).
     pub fn check(&self) -> Result<(), String> {
-        let catalogue: toml::Table = toml::from_str(CATALOGUE).map_err(|e| format!("proto/keys.toml: {e}"))?;
+        let catalogue = catalogue();
         let mut names = BTreeSet::new();
         for node in &self.nodes {
             if !names.insert(node.name.as_str()) {
@@ -230,9 +236,7 @@ impl Graph {
 
 /// The full key expression of catalogue entry `name` for `keys`' robot, and its message.
 pub fn key_expr(keys: &Keys, name: &str) -> Option<(String, String)> {
-    static CATALOGUE_PARSED: OnceLock<toml::Table> = OnceLock::new();
-    let catalogue = CATALOGUE_PARSED.get_or_init(|| toml::from_str(CATALOGUE).unwrap_or_default());
-    let entry = catalogue.get(name)?;
+    let entry = catalogue().get(name)?;
     let key = entry.get("key")?.as_str()?;
     let message = entry.get("message").and_then(|m| m.as_str()).unwrap_or_default();
     Some((format!("brace/{}/{key}", keys.robot_id), message.to_string()))

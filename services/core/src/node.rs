@@ -141,6 +141,11 @@ pub fn mpc_answers_tick(
             && matches!((plan_stance, newest_answer_stance), (Some(plan), Some(answer)) if plan != answer))
 }
 
+/// The tick a message answers (0 without a header: a message from before the first tick).
+pub fn tick_of(header: Option<crate::msg::Header>) -> u64 {
+    header.map(|h| h.tick).unwrap_or(0)
+}
+
 /// The newest message of one input of a per-tick join: a node that answers tick k from several
 /// inputs keeps one slot per input and answers once every slot holds tick k. Older ticks are dropped;
 /// tick 0 (a new run) always replaces.

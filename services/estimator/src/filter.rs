@@ -13,39 +13,8 @@ use nalgebra::{SMatrix, SVector, Vector3};
 pub type State = SVector<f64, 12>;
 type Cov = SMatrix<f64, 12, 12>;
 
-/// Noise parameters, standard deviations.
-#[derive(Debug, Clone, Copy)]
-pub struct FilterNoise {
-    /// Accelerometer (after bias), m/s².
-    pub accel_m_s2: f64,
-    /// Drift of a foot in contact, m/√s.
-    pub foot_contact_m_sqrt_s: f64,
-    /// Motion of a foot in swing, m/√s.
-    pub foot_swing_m_sqrt_s: f64,
-    /// Leg kinematics measurement (encoders, model), m.
-    pub kinematics_m: f64,
-    /// Foot height on the ground while in contact, m.
-    pub ground_height_m: f64,
-}
-
-impl Default for FilterNoise {
-    /// `[estimator]`'s defaults.
-    fn default() -> Self {
-        FilterNoise::from(&brace_core::config::EstimatorConfig::default())
-    }
-}
-
-impl From<&brace_core::config::EstimatorConfig> for FilterNoise {
-    fn from(c: &brace_core::config::EstimatorConfig) -> Self {
-        FilterNoise {
-            accel_m_s2: c.accel_noise_m_s2,
-            foot_contact_m_sqrt_s: c.foot_contact_drift_m_sqrt_s,
-            foot_swing_m_sqrt_s: c.foot_swing_motion_m_sqrt_s,
-            kinematics_m: c.kinematics_noise_m,
-            ground_height_m: c.ground_height_noise_m,
-        }
-    }
-}
+/// The filter's noise, standard deviations: `[estimator]` of the configuration.
+pub type FilterNoise = brace_core::config::EstimatorConfig;
 
 #[derive(Debug, Clone)]
 pub struct BaseFilter {
@@ -85,7 +54,7 @@ impl BaseFilter {
         self.x.fixed_rows_mut::<3>(0).copy_from(&p);
         self.x.fixed_rows_mut::<3>(3).copy_from(&v);
         let mut q = Cov::zeros();
-        let sa2 = self.noise.accel_m_s2.powi(2);
+        let sa2 = self.noise.accel_noise_m_s2.powi(2);
         for i in 0..3 {
             // Discrete white-noise acceleration model.
             q[(i, i)] = sa2 * dt_s.powi(4) / 4.0;
@@ -94,7 +63,8 @@ impl BaseFilter {
             q[(3 + i, 3 + i)] = sa2 * dt_s * dt_s;
         }
         for (side, &in_contact) in contact.iter().enumerate() {
-            let s = if in_contact { self.noise.foot_contact_m_sqrt_s } else { self.noise.foot_swing_m_sqrt_s };
+            let s =
+                if in_contact { self.noise.foot_contact_drift_m_sqrt_s } else { self.noise.foot_swing_motion_m_sqrt_s };
             for i in 0..3 {
                 q[(6 + 3 * side + i, 6 + 3 * side + i)] = s * s * dt_s;
             }
@@ -106,7 +76,7 @@ impl BaseFilter {
     /// contact, the ground height: the foot point stands `sole_lift_m` above the ground (0 for a flat
     /// foot, more when the foot rolls on its toe or heel).
     pub fn update(&mut self, foot_rel_world_m: [Vector3<f64>; 2], sole_lift_m: [f64; 2], contact: [bool; 2]) {
-        let rk = self.noise.kinematics_m.powi(2);
+        let rk = self.noise.kinematics_noise_m.powi(2);
         for side in 0..2 {
             for axis in 0..3 {
                 // z = p_foot[axis] − p_imu[axis]
@@ -118,7 +88,7 @@ impl BaseFilter {
             if contact[side] {
                 let mut h = SMatrix::<f64, 1, 12>::zeros();
                 h[(0, 6 + 3 * side + 2)] = 1.0;
-                self.scalar_update(&h, sole_lift_m[side], self.noise.ground_height_m.powi(2));
+                self.scalar_update(&h, sole_lift_m[side], self.noise.ground_height_noise_m.powi(2));
             }
         }
     }

@@ -14,7 +14,6 @@ use tokio::sync::watch;
 use zenoh::{Session, Wait};
 
 use crate::Estimator;
-use crate::filter::FilterNoise;
 
 struct TickState {
     core: Estimator,
@@ -30,7 +29,7 @@ pub async fn run(
     config: brace_core::config::EstimatorConfig,
     shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
-    let core = Estimator::new(model, FilterNoise::from(&config))?;
+    let core = Estimator::new(model, config)?;
     let publisher = Arc::new(tick_publisher(&session, &keys.estimator_state).await?);
     let state =
         Arc::new(Mutex::new(TickState { core, out: BaseState::default(), replay: TickReplay::default(), rejected: 0 }));

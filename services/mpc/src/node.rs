@@ -13,7 +13,7 @@ use brace_core::config::MpcConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{self, BaseState, StepPlan, Vec3};
 use brace_core::node::{
-    TickAction, TickReplay, TickSlot, decode, mpc_answers_tick, stay_alive_until_shutdown, tick_publisher,
+    TickAction, TickReplay, TickSlot, decode, mpc_answers_tick, stay_alive_until_shutdown, tick_of, tick_publisher,
 };
 use nalgebra::Vector3;
 use prost::Message;
@@ -75,7 +75,7 @@ impl MpcService {
         hands: &[Option<crate::HandContact>; 2],
     ) -> msg::MpcSolution {
         self.solves += 1;
-        let tick = state.header.map(|h| h.tick).unwrap_or(0);
+        let tick = tick_of(state.header);
         self.last_answer = Some((tick, plan.stance_foot));
         let mut out = msg::MpcSolution {
             header: state.header,
@@ -197,10 +197,6 @@ fn offer_and_answer(
     {
         tracing::error!("publish MPC solution: {e}");
     }
-}
-
-fn tick_of(h: Option<msg::Header>) -> u64 {
-    h.map(|h| h.tick).unwrap_or(0)
 }
 
 /// Runs the MPC service until `shutdown` turns true.

@@ -18,44 +18,8 @@ pub struct ScanPoint {
     pub index: usize,
 }
 
-#[derive(Debug, Clone, PartialEq)]
-pub struct LineParams {
-    /// A segment splits where a point lies farther than this from its chord, m.
-    pub min_split_dist_m: f64,
-    /// Points farther than this from the fitted line are dropped and the fit repeated, m.
-    pub outlier_dist_m: f64,
-    /// Consecutive points farther apart than this start a new segment, m.
-    pub max_line_gap_m: f64,
-    pub min_line_length_m: f64,
-    pub min_line_points: usize,
-    /// Sensor noise for the weights: range std, m; bearing std, rad.
-    pub range_std_m: f64,
-    pub bearing_std_rad: f64,
-    /// The iterated fit stops when alpha and r change less than this.
-    pub fit_tolerance: f64,
-}
-
-impl Default for LineParams {
-    /// `[perception]`'s defaults.
-    fn default() -> Self {
-        LineParams::from(&brace_core::config::PerceptionConfig::default())
-    }
-}
-
-impl From<&brace_core::config::PerceptionConfig> for LineParams {
-    fn from(c: &brace_core::config::PerceptionConfig) -> Self {
-        LineParams {
-            min_split_dist_m: c.min_split_dist_m,
-            outlier_dist_m: c.outlier_dist_m,
-            max_line_gap_m: c.max_line_gap_m,
-            min_line_length_m: c.min_line_length_m,
-            min_line_points: c.min_line_points,
-            range_std_m: c.range_std_m,
-            bearing_std_rad: c.bearing_std_rad,
-            fit_tolerance: c.fit_tolerance,
-        }
-    }
-}
+/// The line extraction's thresholds and noise: `[perception]` of the configuration.
+pub type LineParams = brace_core::config::PerceptionConfig;
 
 /// A fitted line with its support.
 #[derive(Debug, Clone, PartialEq)]

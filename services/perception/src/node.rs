@@ -9,12 +9,12 @@ use std::time::Instant;
 use anyhow::Result;
 use brace_core::keys::Keys;
 use brace_core::msg::{BaseState, LidarScan};
-use brace_core::node::{decode, stay_alive_until_shutdown, tick_publisher};
+use brace_core::node::{decode, stay_alive_until_shutdown, tick_of, tick_publisher};
 use prost::Message;
 use tokio::sync::{mpsc, watch};
 use zenoh::Session;
 
-use crate::{LineParams, WallFinder};
+use crate::WallFinder;
 
 enum Input {
     Scan(LidarScan),
@@ -29,10 +29,6 @@ pub struct Pairing {
 }
 
 const KEEP: usize = 16;
-
-fn tick_of(h: Option<brace_core::msg::Header>) -> u64 {
-    h.map(|h| h.tick).unwrap_or(0)
-}
 
 impl Pairing {
     /// A scan whose pose is here now, with that pose.
@@ -79,7 +75,7 @@ pub async fn run(
     config: brace_core::config::PerceptionConfig,
     shutdown: watch::Receiver<bool>,
 ) -> Result<()> {
-    let finder = WallFinder::new(LineParams::from(&config));
+    let finder = WallFinder::new(config);
     let publisher = tick_publisher(&session, &keys.perception_walls).await?;
     let (tx, mut rx) = mpsc::unbounded_channel::<Input>();
     let tx_scan = tx.clone();

@@ -16,7 +16,7 @@ use anyhow::Result;
 use brace_core::config::SteppingConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{BaseState, ControllerCommand, GaitCommand, ScheduledVelocity, StepPlan, VelocityCommand};
-use brace_core::node::{TickAction, TickReplay, TickSlot, decode, stay_alive_until_shutdown, tick_publisher};
+use brace_core::node::{TickAction, TickReplay, TickSlot, decode, stay_alive_until_shutdown, tick_of, tick_publisher};
 use brace_core::{Controller, RobotModel};
 use nalgebra::Vector3;
 use prost::Message;
@@ -50,10 +50,10 @@ impl PendingGait {
         PendingGait { fast_steps: g.fast_steps, hold_still: g.hold_still, clearances, hand_force_world_n }
     }
 
-    fn apply_to(&self, planner: &mut StepPlanner) {
+    fn apply_to(self, planner: &mut StepPlanner) {
         planner.fast_steps = self.fast_steps;
         planner.hold_still = self.hold_still;
-        planner.clearances = self.clearances.clone();
+        planner.clearances = self.clearances;
         planner.hand_force_world_n = self.hand_force_world_n;
     }
 }
@@ -88,22 +88,25 @@ struct TickState {
 impl TickState {
     /// The plan bytes to publish for `estimate`, once its tick's inputs are here.
     fn plan_for(&mut self, estimate: BaseState) -> Option<Vec<u8>> {
-        let tick = estimate.header.map(|h| h.tick).unwrap_or(0);
+        let tick = tick_of(estimate.header);
         match self.replay.check(tick) {
             TickAction::Replay(bytes) => return Some(bytes),
             TickAction::Ignore => return None,
             TickAction::Compute => {}
         }
+        // Each request applies once (from the tick after the one it answers): a later tool's cmd/gait
+        // is not undone by an old request.
+        let fresh = |t: u64| self.last_request_applied != Some(t);
         let request = match tick {
             0 => None,
             _ if self.lockstep && self.requests_expected => match self.requests.at(tick - 1) {
-                Some(r) => Some((tick - 1, r.clone())),
+                Some(r) => fresh(tick - 1).then(|| (tick - 1, r.clone())),
                 None => {
                     self.parked = Some(estimate);
                     return None;
                 }
             },
-            _ => self.requests.latest_up_to(tick - 1).map(|(t, r)| (t, r.clone())),
+            _ => self.requests.latest_up_to(tick - 1).filter(|(t, _)| fresh(*t)).map(|(t, r)| (t, r.clone())),
         };
         self.parked = None;
         if tick == 0 {
@@ -112,13 +115,10 @@ impl TickState {
             PendingGait::of(&GaitCommand::default()).apply_to(&mut self.planner);
             self.last_request_applied = None;
         }
-        // Each request applies once (from the tick after the one it answers): a later tool's cmd/gait
-        // is not undone by an old request.
-        let request = request.filter(|(t, _)| self.last_request_applied != Some(*t));
-        if let Some((t, _)) = &request {
-            self.last_request_applied = Some(*t);
-        }
-        let request = request.map(|(_, r)| r);
+        let request = request.map(|(t, r)| {
+            self.last_request_applied = Some(t);
+            r
+        });
         let t = estimate.header.map(|h| h.sim_time_s).unwrap_or(0.0);
         let (command, rejected) = self.commands.lock().map(|c| (c.at(t), c.rejected)).unwrap_or(([0.0; 3], 0));
         if let Some(g) = self.external.take().or(request) {
@@ -142,7 +142,7 @@ impl TickState {
 
     /// A gait request from control: the parked estimate's plan, if it was waiting for this one.
     fn on_request(&mut self, request: &GaitCommand) -> Option<Vec<u8>> {
-        let tick = request.header.map(|h| h.tick).unwrap_or(0);
+        let tick = tick_of(request.header);
         self.requests.offer(tick, PendingGait::of(request));
         let parked = self.parked.take()?;
         self.plan_for(parked)
