@@ -3,8 +3,10 @@
 import dataclasses
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import field, make_dataclass
 from pathlib import Path
+
+from brace_sim import REPO_ROOT
 
 MAX_EXTENDS_DEPTH = 8
 
@@ -35,28 +37,25 @@ def _merge(base: dict, over: dict) -> None:
             base[key] = value
 
 
-@dataclass
-class SimConfig:
-    control_decimation: int = 2
-    lidar_rate_hz: float = 20.0
-    lidar_beams: int = 360
-    lidar_range_min_m: float = 0.1
-    lidar_range_max_m: float = 8.0
-    lidar_range_noise_std_m: float = 0.005
-    lidar_dropout_fraction: float = 0.0
-    imu_gyro_noise_std_rad_s: float = 0.002
-    imu_gyro_bias_rad_s: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    imu_accel_noise_std_m_s2: float = 0.02
-    imu_accel_bias_m_s2: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    imu_orientation_noise_std_rad: float = 0.001
-    joint_position_noise_std_rad: float = 0.0
-    joint_velocity_noise_std_rad_s: float = 0.0
-    lockstep_timeout_s: float = 10.0
-    lockstep_resend_s: float = 0.2
-    lockstep_spin_us: float = 1000.0
-    realtime_command_deadline_s: float = 0.02
-    realtime_damping_nm_s_per_rad: float = 2.0
-    status_period_s: float = 1.0
+SHIPPED_CONFIG_PATH = REPO_ROOT / "config" / "brace.toml"
+
+
+def _shipped_sim_defaults() -> dict:
+    """The [sim] defaults: config/brace.toml's, which is the services' declaration of every key
+    rendered (services/core/src/config; `brace config --defaults`), so both sides share one source."""
+    with open(SHIPPED_CONFIG_PATH, "rb") as f:
+        return tomllib.load(f)["sim"]
+
+
+def _field(value):
+    """A dataclass field whose type and default are the shipped value's."""
+    if isinstance(value, list):
+        return list[float], field(default_factory=lambda v=value: list(v))
+    return type(value), field(default=value)
+
+
+class _SimConfigRules:
+    """The simulator's checks on its section (the services check only the keys' types)."""
 
     def validate(self) -> None:
         def check(name: str, ok: bool, what: str) -> None:
@@ -99,3 +98,9 @@ class SimConfig:
         if path is None:
             return SimConfig()
         return SimConfig.from_table(load_document(path).get("sim", {}))
+
+
+# The fields are the shipped [sim] keys, with their types and values as defaults.
+SimConfig = make_dataclass(
+    "SimConfig", [(name, *_field(value)) for name, value in _shipped_sim_defaults().items()], bases=(_SimConfigRules,)
+)

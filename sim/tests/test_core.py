@@ -1,11 +1,13 @@
 """The simulator core without any transport: motor drivers, input checks, pushes, walls, sensors."""
 
 import dataclasses
+import json
 import math
-from pathlib import Path
+import subprocess
 
 import numpy as np
 import pytest
+from conftest import brace_env
 
 from brace_sim.config import SimConfig, load_document
 from brace_sim.core import InvalidCommand, MotorCommand, Simulator
@@ -157,11 +159,16 @@ def test_config_refuses_unknown_keys_and_bad_values():
         SimConfig.from_table({"control_decimation": 3})
 
 
-def test_config_brace_toml_states_every_sim_default():
-    """config/brace.toml's [sim] section is the simulator's defaults, key for key (the services read
-    the same section's numbers, falling back on that file)."""
-    shipped = load_document(Path(__file__).resolve().parents[2] / "config" / "brace.toml")["sim"]
-    assert shipped == dataclasses.asdict(SimConfig())
+def test_the_simulators_defaults_are_the_services_declared_ones(brace_bin):
+    """The simulator's [sim] keys, their types and defaults are those the services declare
+    (services/core/src/config, printed by `brace config --defaults`): one source for both."""
+    out = subprocess.run(
+        [str(brace_bin), "config", "--defaults", "--json"], env=brace_env(), capture_output=True, text=True, check=True
+    )
+    declared = json.loads(out.stdout)["sim"]
+    ours = dataclasses.asdict(SimConfig())
+    assert ours == declared
+    assert {k: type(v) for k, v in ours.items()} == {k: type(v) for k, v in declared.items()}, "int and float kept"
 
 
 def test_a_config_extends_its_base_key_by_key_as_the_services_read_it(tmp_path):

@@ -17,7 +17,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use brace_core::config::BraceConfig;
+use brace_core::config::{BraceConfig, documented_toml};
 use brace_core::keys::Keys;
 use brace_core::node::{Role, open_session};
 use brace_core::{Kinematics, RobotModel};
@@ -69,10 +69,14 @@ enum Cmd {
         json: bool,
     },
     /// The configuration in force (the defaults, `--config FILE` and its `extends` chain, and the
-    /// BRACE_ZENOH_* environment): every key with its value, as TOML or JSON.
+    /// BRACE_ZENOH_* environment): every key with its doc, its range and its value, as TOML, or as
+    /// JSON.
     Config {
         #[arg(long)]
         json: bool,
+        /// The built-in defaults instead (config/brace.toml is this output).
+        #[arg(long)]
+        defaults: bool,
     },
     /// The service graph (services/graph.toml): every node, the keys it reads, writes, serves and
     /// queries, and when a stack runs it.
@@ -279,15 +283,15 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
     let ctx = CmdContext { root, config, config_path, model_path };
     match cli.command {
         Cmd::Model { json } => model_cmd(&ctx.model_path, json)?,
-        Cmd::Config { json } => {
-            let mut shown = ctx.config.clone();
+        Cmd::Config { json, defaults } => {
+            let mut shown = if defaults { BraceConfig::default() } else { ctx.config.clone() };
             // A bearer token is a secret: say only that one is set.
             if !shown.gateway.token.is_empty() {
                 shown.gateway.token = "(set)".into();
             }
             match json {
                 true => println!("{}", serde_json::to_string_pretty(&shown)?),
-                false => print!("{}", shown.to_toml()?),
+                false => print!("{}", documented_toml(&shown).map_err(anyhow::Error::msg)?),
             }
         }
         Cmd::Graph { json, mermaid, compose } => graph_cmd(&ctx.config, json, mermaid, compose)?,

@@ -242,8 +242,8 @@ impl Bracing {
 
 /// Control ticks between LiDAR scans: the simulator scans every round(1 / (rate dt)) physics steps.
 fn scan_period_ticks(config: &BraceConfig, model: &RobotModel) -> u64 {
-    let rate_hz = config.sim_number("lidar_rate_hz").unwrap_or(20.0);
-    let decimation = config.sim_number("control_decimation").unwrap_or(2.0);
+    let rate_hz = config.sim.lidar_rate_hz;
+    let decimation = f64::from(config.sim.control_decimation);
     let steps = (1.0 / (rate_hz * model.timestep_s)).round().max(1.0);
     ((steps / decimation.max(1.0)).round() as u64).max(1)
 }

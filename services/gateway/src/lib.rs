@@ -20,7 +20,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use brace_core::config::{BraceConfig, GatewayConfig};
+use brace_core::config::{BraceConfig, GatewayConfig, Section};
 use brace_core::keys::Keys;
 use tokio::sync::{mpsc, watch};
 use zenoh::Session;
@@ -90,7 +90,7 @@ impl Gateway {
     /// the Zenoh callbacks only park payloads (see [`live::Inbox`]).
     pub async fn start(session: &Session, keys: &Keys, opts: Options, shutdown: watch::Receiver<bool>) -> Result<Self> {
         let cfg = opts.config.gateway.clone();
-        cfg.validate().map_err(anyhow::Error::msg)?;
+        cfg.check_ranges("gateway").map_err(anyhow::Error::msg)?;
         let token = token_from(&cfg);
         let addr = bind_address(&cfg, opts.port.unwrap_or(cfg.port), token.as_deref())?;
         let listener =
