@@ -8,6 +8,8 @@ mod evaluate;
 mod graph;
 mod kinematics_cmd;
 mod launcher;
+mod recording;
+mod replay;
 mod runner;
 mod stats;
 mod sweep;
@@ -98,6 +100,42 @@ enum Cmd {
         #[arg(long, default_value = "stand")]
         controller: String,
     },
+    /// Record a running stack's pub/sub traffic (`brace up`, containers, any peer on the configured
+    /// endpoint) to an MCAP file, until --duration, SIGINT or SIGTERM (each finishes the file).
+    Record {
+        /// The MCAP file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Key expressions to record (default: every key of the robot, brace/<robot_id>/**); one
+        /// not starting with "brace/" is taken under brace/<robot_id>/ (sim/*, control/joint_cmd).
+        #[arg(long, num_args = 1..)]
+        keys: Vec<String>,
+        /// Stop after this many seconds of wall time.
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Print the recording's figures as one JSON object on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Replay a recording's inputs of one node (alone, on a private session, tick by tick in
+    /// lockstep) and compare its outputs with the recorded ones. Exit status 0 only with no
+    /// mismatch.
+    Replay {
+        /// An MCAP file written by `brace run --record F.mcap` or `brace record`.
+        recording: PathBuf,
+        /// The node: estimator, stepping, mpc, perception or control.
+        #[arg(long)]
+        node: String,
+        /// Replay up to this tick (inclusive).
+        #[arg(long)]
+        until_tick: Option<u64>,
+        /// Floating-point fields may differ by this much (absolute); 0 (default): bit-identical.
+        #[arg(long, default_value_t = 0.0)]
+        tolerance: f64,
+        /// Print the report as one JSON object on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Benchmarks that print figures.
     Bench {
         #[command(subcommand)]
@@ -140,7 +178,9 @@ struct RunArgs {
     /// Write the ground-truth trajectory as CSV (one row per control tick).
     #[arg(long)]
     truth_csv: Option<PathBuf>,
-    /// Record every tick's estimate and step plan (length-delimited RecordedTick messages).
+    /// Record the run: F.mcap gets every message on every key, truth included and marked as such
+    /// (MCAP, protobuf schemas embedded); any other path each tick's estimate, step plan, MPC answer,
+    /// recovery state and joint command (length-delimited RecordedTick messages).
     #[arg(long)]
     record: Option<PathBuf>,
     /// Run the scenario's mirror image about the x-z plane (walls swap sides; the y components of
@@ -272,6 +312,8 @@ struct CmdContext {
     root: PathBuf,
     config: BraceConfig,
     config_path: Option<PathBuf>,
+    /// Whether `--config` or BRACE_CONFIG named the file (not the shipped default).
+    config_given: bool,
     model_path: PathBuf,
 }
 
@@ -280,7 +322,8 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
     let (mut config, config_path) = BraceConfig::load(cli.config.as_deref(), &root)?;
     brace_core::node::apply_env(&mut config.zenoh);
     let model_path = root.join(brace_core::model::DEFAULT_MODEL_PATH);
-    let ctx = CmdContext { root, config, config_path, model_path };
+    let config_given = cli.config.is_some() || std::env::var_os("BRACE_CONFIG").is_some();
+    let ctx = CmdContext { root, config, config_path, config_given, model_path };
     match cli.command {
         Cmd::Model { json } => model_cmd(&ctx.model_path, json)?,
         Cmd::Config { json, defaults } => {
@@ -297,6 +340,10 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
         Cmd::Graph { json, mermaid, compose } => graph_cmd(&ctx.config, json, mermaid, compose)?,
         Cmd::Run(args) => run_cmd(ctx, args).await?,
         Cmd::Bench { which } => bench_cmd(ctx, which).await?,
+        Cmd::Replay { recording, node, until_tick, tolerance, json } => {
+            return replay_cmd(ctx, recording, node, until_tick, tolerance, json).await;
+        }
+        Cmd::Record { out, keys, duration, json } => record_cmd(&ctx.config, &out, &keys, duration, json).await?,
         Cmd::Service { name, controller } => service_cmd(ctx, name, controller).await?,
         Cmd::Sweep(args) => sweep_cmd(ctx, args).await?,
         Cmd::Compare { dirs, json } => compare_cmd(&dirs, json)?,
@@ -476,6 +523,89 @@ async fn bench_loop(ctx: CmdContext, duration: f64) -> Result<serde_json::Value>
         "simulated_s": duration,
         "fell": s.fell,
     }))
+}
+
+/// `brace replay F.mcap --node NAME`: the report, and exit status 1 on any mismatch.
+async fn replay_cmd(
+    ctx: CmdContext,
+    recording: PathBuf,
+    node: String,
+    until_tick: Option<u64>,
+    tolerance: f64,
+    json: bool,
+) -> Result<std::process::ExitCode> {
+    // The recording's own configuration unless one is given on the command line.
+    let config = ctx.config_given.then_some(ctx.config);
+    let opts = replay::ReplayOptions { root: ctx.root, recording, node, config, until_tick, tolerance };
+    let report = replay::replay_node(opts).await?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        eprintln!(
+            "brace replay {}: {} ticks, {} messages compared, {} mismatches ({} missing, {} extra), {:.2} s, {:.0} ticks/s",
+            report.node,
+            report.ticks_replayed,
+            report.messages_compared,
+            report.mismatches,
+            report.missing,
+            report.extra,
+            report.wall_s,
+            report.ticks_per_s
+        );
+        if let Some(d) = &report.first_divergence {
+            eprintln!(
+                "  first divergence: tick {} {} {}: recorded {} replayed {}",
+                d.tick, d.key, d.field, d.recorded, d.replayed
+            );
+        }
+    }
+    Ok(if report.mismatches == 0 { std::process::ExitCode::SUCCESS } else { std::process::ExitCode::from(1) })
+}
+
+/// `brace record`: a live stack's traffic to an MCAP file, until `duration_s`, SIGINT or SIGTERM.
+async fn record_cmd(
+    config: &BraceConfig,
+    out: &std::path::Path,
+    exprs: &[String],
+    duration_s: Option<f64>,
+    json: bool,
+) -> Result<()> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let keys = Keys::new(&config.robot_id)?;
+    let prefix = format!("brace/{}/", config.robot_id);
+    let mut exprs: Vec<String> =
+        exprs.iter().map(|e| if e.starts_with("brace/") { e.clone() } else { format!("{prefix}{e}") }).collect();
+    if exprs.is_empty() {
+        exprs.push(format!("{prefix}**"));
+    }
+    let session = open_session(&config.zenoh, Role::Member).await?;
+    let recorder = recording::Recorder::start(&session, &keys, &exprs, out, "brace record (live)", config).await?;
+    eprintln!("brace record: {} -> {} (SIGINT or SIGTERM ends it)", exprs.join(" "), out.display());
+    let (mut interrupt, mut terminate) = (signal(SignalKind::interrupt())?, signal(SignalKind::terminate())?);
+    let until = async {
+        match duration_s {
+            Some(s) => tokio::time::sleep(std::time::Duration::from_secs_f64(s.max(0.0))).await,
+            None => std::future::pending().await,
+        }
+    };
+    tokio::select! {
+        _ = until => {}
+        _ = interrupt.recv() => {}
+        _ = terminate.recv() => {}
+    }
+    let stats = recorder.stop().await?;
+    let _ = session.close().await;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&stats)?);
+    } else {
+        eprintln!(
+            "brace record: {} messages on {} channels in {}",
+            stats.messages,
+            stats.channels.len(),
+            out.display()
+        );
+    }
+    Ok(())
 }
 
 /// `brace service NAME`: one service as its own process, until Ctrl-C.

@@ -76,6 +76,9 @@ pub struct RunSummary {
     pub rtt_p99_us: f64,
     pub rtt_max_us: f64,
     pub trajectory_sha256: String,
+    /// With `--record F.mcap`: the recording's path, messages and messages per topic.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recording: Option<crate::recording::RecordingStats>,
 }
 
 pub struct RunOptions {
@@ -86,7 +89,9 @@ pub struct RunOptions {
     pub quiet_sim: bool,
     /// Write every truth sample as CSV here (t, CoM, CoM velocity, roll, pitch, yaw, push force).
     pub truth_csv: Option<PathBuf>,
-    /// Write every tick's estimate and step plan here (length-delimited `RecordedTick` messages).
+    /// Record the run here: a path ending in `.mcap` gets every message on every key (an MCAP
+    /// file, see [`crate::recording`]); any other, each tick's estimate, step plan, MPC answer,
+    /// recovery state and joint command (length-delimited `RecordedTick` messages).
     pub record: Option<PathBuf>,
     /// Overrides the simulator's `[sim] lockstep_spin_us` (see [`crate::sweep::lockstep_spin_us`]).
     pub sim_lockstep_spin_us: Option<f64>,
@@ -145,6 +150,16 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     // A private robot id as well: two runs side by side share no key even if their networks met.
     let robot_id = format!("{}-run{}-{port}", config.robot_id, std::process::id());
     let keys = Keys::new(&robot_id)?;
+    let (mcap, record) = match record {
+        Some(path) if crate::recording::is_mcap(&path) => {
+            let everything = [format!("brace/{robot_id}/**")];
+            let source = "brace run (lockstep)";
+            let recorder =
+                crate::recording::Recorder::start(&session, &keys, &everything, &path, source, &config).await?;
+            (Some(recorder), None)
+        }
+        other => (None, other),
+    };
     let truth_sub = launcher::fifo_subscriber(&session, &keys.sim_truth, 1 << 16).await?;
     let estimate_sub = launcher::fifo_subscriber(&session, &keys.estimator_state, 1 << 16).await?;
     let status_sub = launcher::fifo_subscriber(&session, &keys.sim_status, 1024).await?;
@@ -198,9 +213,14 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     }
     sim.shutdown(&session, &keys, Duration::from_secs(5)).await;
     let stopped = services.stop().await;
+    let recording = match mcap {
+        Some(recorder) => Some(recorder.stop().await?),
+        None => None,
+    };
     let _ = session.close().await;
-    let summary = result?;
+    let mut summary = result?;
     stopped?;
+    summary.recording = recording;
     Ok(summary)
 }
 
@@ -483,6 +503,7 @@ impl RunTally {
             rtt_p99_us: rtt.p99_us,
             rtt_max_us: rtt.max_us,
             trajectory_sha256: ev.trajectory_sha256(),
+            recording: None,
         }
     }
 }

@@ -94,6 +94,12 @@ impl TickState {
     fn on_walls(&mut self, list: msg::WallList) -> Option<Answer> {
         self.bracing.offer_walls(list);
         let tick = self.state.latest_up_to(u64::MAX).map(|(t, _)| t)?;
+        // Walls answer a tick that waits for them; they are not the simulator asking again, so a tick
+        // answered already is not sent twice (the traffic of a lockstep run must not depend on
+        // whether a scan's walls came before or after that tick's answer).
+        if self.replay.check(tick) != TickAction::Compute {
+            return None;
+        }
         self.answer(tick)
     }
 

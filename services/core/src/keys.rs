@@ -108,10 +108,39 @@ impl Keys {
         format!("{}/*", self.alive_prefix)
     }
 
+    /// The message published on `key` (a full key expression of this robot), from the catalogue:
+    /// its name in brace.proto (`SensorFrame`), or None for a key that is not published as one
+    /// message (a queryable's, a liveliness token's) or not ours.
+    pub fn message_of(&self, key: &str) -> Option<&'static str> {
+        let rest = key.strip_prefix("brace/")?.strip_prefix(self.robot_id.as_str())?.strip_prefix('/')?;
+        published_messages().iter().find(|(k, _)| k == rest).map(|(_, m)| m.as_str())
+    }
+
     /// The service name in a liveliness key, if it is one of ours.
     pub fn service_of_alive_key<'a>(&self, key: &'a str) -> Option<&'a str> {
         key.strip_prefix(&self.alive_prefix)?.strip_prefix('/')
     }
+}
+
+/// Every catalogue key published as one message: (the key under `brace/<robot-id>/`, the message's
+/// name). Entries whose `message` is not a bare name (queries `A -> B`, tokens) are left out, and
+/// sim/scene, both a queryable and a put of `Scenario`, is kept as the put.
+fn published_messages() -> &'static [(String, String)] {
+    static PUBLISHED: std::sync::OnceLock<Vec<(String, String)>> = std::sync::OnceLock::new();
+    PUBLISHED.get_or_init(|| {
+        let table: toml::Table = toml::from_str(CATALOGUE).expect("proto/keys.toml parses");
+        let field = |entry: &toml::Value, name: &str| entry.get(name).and_then(|v| v.as_str()).map(str::to_string);
+        table
+            .values()
+            .filter_map(|entry| {
+                let (key, message) = (field(entry, "key")?, field(entry, "message")?);
+                let bare = message.split(';').next()?.trim();
+                let name = bare.strip_prefix("(empty) -> ").unwrap_or(bare);
+                let simple = !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric());
+                (simple && !message.contains("->") || key == "sim/scene").then(|| (key, name.to_string()))
+            })
+            .collect()
+    })
 }
 
 #[cfg(test)]
@@ -125,6 +154,11 @@ mod tests {
         assert_eq!(k.joint_cmd, "brace/r1/control/joint_cmd");
         assert_eq!(k.alive("control"), "brace/r1/alive/control");
         assert_eq!(k.service_of_alive_key("brace/r1/alive/sim"), Some("sim"));
+        assert_eq!(k.message_of("brace/r1/sim/sensors"), Some("SensorFrame"));
+        assert_eq!(k.message_of("brace/r1/sim/scene"), Some("Scenario"));
+        assert_eq!(k.message_of("brace/r1/cmd/gait"), Some("GaitCommand"));
+        assert_eq!(k.message_of("brace/r1/sim/push"), None, "a queryable");
+        assert_eq!(k.message_of("brace/r2/sim/sensors"), None, "another robot's");
         assert!(Keys::new("a/b").is_err());
         assert!(Keys::new("").is_err());
     }

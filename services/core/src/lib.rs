@@ -20,6 +20,12 @@ pub mod scenario;
 pub mod msg {
     include!(concat!(env!("OUT_DIR"), "/brace.v1.rs"));
 
+    /// The messages' protobuf package: a message's full name is `brace.v1.<Name>`.
+    pub const PACKAGE: &str = "brace.v1";
+
+    /// proto/brace.proto compiled: an encoded `google.protobuf.FileDescriptorSet`.
+    pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/brace_descriptor_set.bin"));
+
     impl Vec3 {
         pub fn from_array(v: [f64; 3]) -> Self {
             Vec3 { x: v[0], y: v[1], z: v[2] }

@@ -1,0 +1,394 @@
+//! `brace replay F.mcap --node NAME`: one node alone on a private session, fed the inputs the
+//! recording holds for it tick by tick in lockstep (tick k's inputs, then its outputs of tick k),
+//! each output compared with the recorded one. Bit-identical is the bar for a deterministic node;
+//! fields that measure the machine's own time (a solve's duration) are not compared, and
+//! `tolerance` loosens floating-point fields.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use brace_core::config::BraceConfig;
+use brace_core::graph::{Graph, Runs, key_expr};
+use brace_core::keys::Keys;
+use brace_core::node::{tick_publisher, wait_alive};
+use brace_core::{RobotModel, msg};
+use prost::Message;
+use prost_reflect::{DynamicMessage, MessageDescriptor, ReflectMessage, Value};
+use serde::Serialize;
+
+use crate::launcher;
+use crate::recording::{Recorded, message_descriptor, read_header, read_mcap};
+
+/// Fields that measure wall time on the machine that ran the node: never the same twice.
+pub const WALL_CLOCK_FIELDS: &[&str] = &["brace.v1.MpcSolution.solve_us", "brace.v1.WallList.compute_us"];
+
+/// How long a node may take to answer one tick before the replay calls the output missing.
+const ANSWER_TIMEOUT: Duration = Duration::from_secs(10);
+
+pub struct ReplayOptions {
+    pub root: PathBuf,
+    pub recording: PathBuf,
+    pub node: String,
+    /// The configuration the node runs with: `--config`, else the one the recording was made with.
+    pub config: Option<BraceConfig>,
+    pub until_tick: Option<u64>,
+    /// Floating-point fields may differ by this much (absolute); 0: bit-identical.
+    pub tolerance: f64,
+}
+
+/// Where a replayed output first differs from the recorded one.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Divergence {
+    pub tick: u64,
+    /// The key under brace/<robot_id>/ (mpc/solution).
+    pub key: String,
+    /// The field path within the message (`wrenches[1].force_world_n.y`); "" for a whole message
+    /// missing or unexpected.
+    pub field: String,
+    pub recorded: String,
+    pub replayed: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ReplayReport {
+    pub node: String,
+    pub recording: PathBuf,
+    /// Whether the recording ended properly (a killed recorder's file reads up to its last chunk).
+    pub recording_complete: bool,
+    /// The configuration the node ran with: "recording" or the file given.
+    pub config: String,
+    pub ticks_replayed: u64,
+    pub messages_published: u64,
+    pub messages_compared: u64,
+    pub mismatches: u64,
+    /// Recorded outputs the node did not give within the answer timeout (the replay stops there).
+    pub missing: u64,
+    /// Outputs the node gave that the recording does not hold.
+    pub extra: u64,
+    pub first_divergence: Option<Divergence>,
+    /// Per field, what counts as equal: "ignored (wall time)" or the float tolerance.
+    pub tolerances: BTreeMap<String, String>,
+    pub wall_s: f64,
+    pub ticks_per_s: f64,
+    /// Simulated time replayed over wall time.
+    pub realtime_factor: f64,
+}
+
+/// A recorded message with the tick it belongs to (its header's, else the latest one before it).
+struct Ticked<'a> {
+    tick: u64,
+    /// The key under brace/<robot_id>/.
+    key: String,
+    message: &'a Recorded,
+}
+
+/// The robot id of a recording's topics (brace/<robot_id>/...).
+fn robot_of(messages: &[Recorded]) -> Result<String> {
+    let topic = &messages.first().context("the recording holds no message")?.topic;
+    let id = topic.strip_prefix("brace/").and_then(|r| r.split('/').next());
+    id.map(str::to_string).with_context(|| format!("topic {topic:?} is not brace/<robot_id>/..."))
+}
+
+/// Every message with its tick and key, in file order.
+fn ticked<'a>(messages: &'a [Recorded], robot_id: &str) -> Vec<Ticked<'a>> {
+    let prefix = format!("brace/{robot_id}/");
+    let mut latest = 0;
+    messages
+        .iter()
+        .filter_map(|m| {
+            let key = m.topic.strip_prefix(&prefix)?.to_string();
+            let descriptor = m.message.as_deref().and_then(message_descriptor);
+            let tick = descriptor.and_then(|d| read_header(&d, &m.data).ok().flatten()).map(|h| h.tick);
+            if let Some(t) = tick {
+                latest = t;
+            }
+            Some(Ticked { tick: tick.unwrap_or(latest), key, message: m })
+        })
+        .collect()
+}
+
+/// The keys (under brace/<robot_id>/) of catalogue entries `names`.
+fn rest_keys(names: &[String]) -> Vec<String> {
+    let probe = Keys::new("r").expect("a valid robot id");
+    names
+        .iter()
+        .filter_map(|n| key_expr(&probe, n))
+        .map(|(k, _)| k.trim_start_matches("brace/r/").to_string())
+        .collect()
+}
+
+pub async fn replay_node(opts: ReplayOptions) -> Result<ReplayReport> {
+    let ReplayOptions { root, recording, node, config, until_tick, tolerance } = opts;
+    let graph_node = Graph::get().node(&node).filter(|n| n.runs == Runs::Rust && n.in_control_loop());
+    let Some(graph_node) = graph_node else {
+        anyhow::bail!("--node {node:?}: one of {}", Graph::get().control_loop_services().join(", "));
+    };
+    let (messages, complete) = read_mcap(&recording)?;
+    let recorded_robot = robot_of(&messages)?;
+    let ticked = ticked(&messages, &recorded_robot);
+    let (inputs, outputs) = (rest_keys(&graph_node.reads), rest_keys(&graph_node.writes));
+
+    let (config_source, mut config) = match config {
+        Some(c) => ("--config".to_string(), c),
+        None => ("recording".to_string(), crate::recording::read_config(&recording)?),
+    };
+    let scene_key = rest_keys(&["sim_scene".to_string()]).remove(0);
+    let scenario = ticked
+        .iter()
+        .find(|m| m.key == scene_key)
+        .map(|m| msg::Scenario::decode(m.message.data.as_slice()))
+        .context("the recording holds no sim/scene (the scenario a run starts with)")??;
+    let controller = brace_core::scenario::controller(&scenario)?;
+
+    let last_tick = until_tick.unwrap_or(u64::MAX);
+    let mut feed: BTreeMap<u64, Vec<&Ticked>> = BTreeMap::new();
+    let mut expected: BTreeMap<u64, Vec<&Ticked>> = BTreeMap::new();
+    let mut seen = std::collections::HashSet::new();
+    for m in ticked.iter().filter(|m| m.tick <= last_tick) {
+        // The simulator's truth is for evaluation only: it is never an input.
+        if inputs.contains(&m.key) && !m.message.truth {
+            feed.entry(m.tick).or_default().push(m);
+        } else if outputs.contains(&m.key) && seen.insert((m.key.clone(), m.tick)) {
+            // A node re-sends an answer the simulator asked for again: the first one counts.
+            expected.entry(m.tick).or_default().push(m);
+        }
+    }
+
+    let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
+    let (session, port) = launcher::open_private_hub(&mut config.zenoh).await?;
+    let keys = Keys::new(&format!("{recorded_robot}-replay{}-{port}", std::process::id()))?;
+    let full = |rest: &str| format!("brace/{}/{rest}", keys.robot_id);
+    let (answers_tx, mut answers) = tokio::sync::mpsc::unbounded_channel::<(String, Vec<u8>)>();
+    let mut subscribers = Vec::new();
+    for rest in &outputs {
+        let (tx, rest_key) = (answers_tx.clone(), rest.clone());
+        let sub = session
+            .declare_subscriber(full(rest))
+            .callback(move |s| {
+                let _ = tx.send((rest_key.clone(), s.payload().to_bytes().into_owned()));
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("subscribe {rest}: {e}"))?;
+        subscribers.push(sub);
+    }
+    let mut publishers = HashMap::new();
+    for rest in &inputs {
+        publishers.insert(rest.clone(), tick_publisher(&session, &full(rest)).await?);
+    }
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let start = launcher::StartFor { scenario: &scenario, controller, realtime: false };
+    let task = launcher::spawn_service(&node, session.clone(), keys.clone(), model, config, start, stop_rx);
+    wait_alive(&session, &keys, &[node.as_str()], Duration::from_secs(30)).await.context("starting the node")?;
+
+    let mut replayed: HashMap<(String, u64), Vec<u8>> = HashMap::new();
+    let mut extra: Vec<(String, u64)> = Vec::new();
+    let mut on_answer = |key: String, bytes: Vec<u8>, replayed: &mut HashMap<(String, u64), Vec<u8>>| {
+        let header = message_of_key(&key).and_then(|d| read_header(&d, &bytes).ok().flatten());
+        let tick = header.map_or(u64::MAX, |h| h.tick);
+        if !seen.contains(&(key.clone(), tick)) {
+            extra.push((key.clone(), tick));
+        }
+        replayed.entry((key, tick)).or_insert(bytes);
+    };
+    let ticks: Vec<u64> =
+        feed.keys().chain(expected.keys()).copied().collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+    let started = Instant::now();
+    let (mut published, mut missing, mut ticks_replayed) = (0u64, Vec::new(), 0u64);
+    let (mut first_sim_ns, mut last_sim_ns) = (None, 0u64);
+    'ticks: for tick in &ticks {
+        for m in feed.get(tick).into_iter().flatten() {
+            publishers[&m.key]
+                .put(m.message.data.clone())
+                .await
+                .map_err(|e| anyhow::anyhow!("publish {}: {e}", m.key))?;
+            published += 1;
+            first_sim_ns.get_or_insert(m.message.publish_time_ns);
+            last_sim_ns = last_sim_ns.max(m.message.publish_time_ns);
+        }
+        ticks_replayed += 1;
+        for want in expected.get(tick).into_iter().flatten() {
+            let slot = (want.key.clone(), *tick);
+            let deadline = tokio::time::Instant::now() + ANSWER_TIMEOUT;
+            while !replayed.contains_key(&slot) {
+                match tokio::time::timeout_at(deadline, answers.recv()).await {
+                    Ok(Some((key, bytes))) => on_answer(key, bytes, &mut replayed),
+                    _ => {
+                        missing.push(slot);
+                        break 'ticks;
+                    }
+                }
+            }
+        }
+    }
+    let wall_s = started.elapsed().as_secs_f64();
+    // Anything the node still says after the last tick.
+    while let Ok(Ok(Some((key, bytes)))) =
+        tokio::time::timeout(Duration::from_millis(100), answers.recv()).await.map(Ok::<_, ()>)
+    {
+        on_answer(key, bytes, &mut replayed);
+    }
+    let _ = stop_tx.send(true);
+    let _ = tokio::time::timeout(Duration::from_secs(5), task).await;
+    for s in subscribers {
+        let _ = s.undeclare().await;
+    }
+    let _ = session.close().await;
+
+    let mut report = ReplayReport {
+        node,
+        recording,
+        recording_complete: complete,
+        config: config_source,
+        ticks_replayed,
+        messages_published: published,
+        messages_compared: 0,
+        mismatches: 0,
+        missing: missing.len() as u64,
+        extra: extra.len() as u64,
+        first_divergence: None,
+        tolerances: tolerances(&outputs, tolerance),
+        wall_s,
+        ticks_per_s: ticks_replayed as f64 / wall_s.max(1e-9),
+        realtime_factor: first_sim_ns.map_or(0.0, |f| (last_sim_ns - f) as f64 * 1e-9 / wall_s.max(1e-9)),
+    };
+    let mut divergences = Vec::new();
+    for (tick, wants) in &expected {
+        for want in wants {
+            let Some(got) = replayed.get(&(want.key.clone(), *tick)) else { continue };
+            report.messages_compared += 1;
+            if let Some((field, recorded, replayed)) = first_difference(&want.key, &want.message.data, got, tolerance) {
+                report.mismatches += 1;
+                divergences.push(Divergence { tick: *tick, key: want.key.clone(), field, recorded, replayed });
+            }
+        }
+    }
+    for (key, tick) in missing.iter().chain(&extra) {
+        let is_missing = missing.contains(&(key.clone(), *tick));
+        let (recorded, replayed) = if is_missing { ("a message", "none") } else { ("none", "a message") };
+        divergences.push(Divergence {
+            tick: *tick,
+            key: key.clone(),
+            field: String::new(),
+            recorded: recorded.into(),
+            replayed: replayed.into(),
+        });
+    }
+    report.mismatches += report.missing + report.extra;
+    report.first_divergence = divergences.into_iter().min_by_key(|d| d.tick);
+    Ok(report)
+}
+
+/// The descriptor of the message published on `key` (under brace/<robot_id>/).
+fn message_of_key(key: &str) -> Option<MessageDescriptor> {
+    Keys::new("r").ok()?.message_of(&format!("brace/r/{key}")).and_then(message_descriptor)
+}
+
+/// What counts as equal, per field of the outputs' messages that is not compared bit for bit.
+fn tolerances(outputs: &[String], tolerance: f64) -> BTreeMap<String, String> {
+    let mut out = BTreeMap::new();
+    for d in outputs.iter().filter_map(|k| message_of_key(k)) {
+        for f in WALL_CLOCK_FIELDS.iter().filter(|f| f.starts_with(&format!("{}.", d.full_name()))) {
+            out.insert(f.to_string(), "ignored (wall time on the machine that ran it)".into());
+        }
+    }
+    if tolerance > 0.0 {
+        out.insert("every float and double field".into(), format!("within {tolerance} (absolute)"));
+    }
+    out
+}
+
+/// The first field where `replayed` differs from `recorded` (both of `key`'s message): its path and
+/// both values. None when they agree (bit for bit, or but for wall-time fields and the tolerance).
+pub fn first_difference(
+    key: &str,
+    recorded: &[u8],
+    replayed: &[u8],
+    tolerance: f64,
+) -> Option<(String, String, String)> {
+    if recorded == replayed {
+        return None;
+    }
+    let Some(d) = message_of_key(key) else {
+        return Some((String::new(), format!("{} bytes", recorded.len()), format!("{} bytes", replayed.len())));
+    };
+    let (a, b) = match (DynamicMessage::decode(d.clone(), recorded), DynamicMessage::decode(d, replayed)) {
+        (Ok(a), Ok(b)) => (a, b),
+        _ => return Some((String::new(), "undecodable".into(), "undecodable".into())),
+    };
+    message_difference(&a, &b, "", tolerance)
+}
+
+fn message_difference(
+    a: &DynamicMessage,
+    b: &DynamicMessage,
+    path: &str,
+    tol: f64,
+) -> Option<(String, String, String)> {
+    for field in a.descriptor().fields() {
+        if WALL_CLOCK_FIELDS.contains(&field.full_name()) {
+            continue;
+        }
+        let name = if path.is_empty() { field.name().to_string() } else { format!("{path}.{}", field.name()) };
+        let (va, vb) = (a.get_field(&field), b.get_field(&field));
+        if let Some(d) = value_difference(&va, &vb, &name, tol) {
+            return Some(d);
+        }
+    }
+    None
+}
+
+fn value_difference(a: &Value, b: &Value, path: &str, tol: f64) -> Option<(String, String, String)> {
+    let differ = || Some((path.to_string(), format!("{a:?}"), format!("{b:?}")));
+    match (a, b) {
+        (Value::Message(ma), Value::Message(mb)) => message_difference(ma, mb, path, tol),
+        (Value::List(la), Value::List(lb)) => {
+            if la.len() != lb.len() {
+                return Some((format!("{path}.len"), la.len().to_string(), lb.len().to_string()));
+            }
+            la.iter().zip(lb).enumerate().find_map(|(i, (x, y))| value_difference(x, y, &format!("{path}[{i}]"), tol))
+        }
+        (Value::F64(x), Value::F64(y)) => (!floats_agree(*x, *y, tol)).then(differ).flatten(),
+        (Value::F32(x), Value::F32(y)) => (!floats_agree(f64::from(*x), f64::from(*y), tol)).then(differ).flatten(),
+        _ => (a != b).then(differ).flatten(),
+    }
+}
+
+/// Equal bit for bit (NaN included), or within `tol` when it is above 0.
+fn floats_agree(x: f64, y: f64, tol: f64) -> bool {
+    x.to_bits() == y.to_bits() || (tol > 0.0 && (x - y).abs() <= tol)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_first_difference_names_the_field_path_and_wall_time_is_not_compared() {
+        let solution = |x: f64, solve_us: f64| msg::MpcSolution {
+            header: Some(msg::Header { tick: 4, sim_time_s: 0.008 }),
+            ok: true,
+            right_foot_force_world_n: Some(msg::Vec3::from_array([x, 0.0, 100.0])),
+            solve_us,
+            ..Default::default()
+        };
+        let bytes = |m: msg::MpcSolution| m.encode_to_vec();
+        let key = "mpc/solution";
+        assert_eq!(first_difference(key, &bytes(solution(1.0, 300.0)), &bytes(solution(1.0, 300.0)), 0.0), None);
+        assert_eq!(
+            first_difference(key, &bytes(solution(1.0, 300.0)), &bytes(solution(1.0, 450.0)), 0.0),
+            None,
+            "solve time"
+        );
+        let (field, recorded, replayed) =
+            first_difference(key, &bytes(solution(1.0, 300.0)), &bytes(solution(1.0 + 1e-9, 300.0)), 0.0).unwrap();
+        assert_eq!(field, "right_foot_force_world_n.x");
+        assert!(recorded.contains("1.0") && replayed.contains("1.000000001"), "{recorded} {replayed}");
+        assert_eq!(first_difference(key, &bytes(solution(1.0, 0.0)), &bytes(solution(1.0 + 1e-9, 0.0)), 1e-6), None);
+        let list =
+            |n: usize| msg::WallList { walls: vec![Default::default(); n], ..Default::default() }.encode_to_vec();
+        assert_eq!(first_difference("perception/walls", &list(2), &list(1), 0.0).unwrap().0, "walls.len");
+    }
+}
