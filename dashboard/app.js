@@ -105,6 +105,7 @@ function onFrame(f) {
   $("mode").textContent = mode + detail + (f.controller ? ` · ${f.controller}` : "");
   $("mode").dataset.mode = mode;
   $("clock").textContent = `t = ${f.t_s.toFixed(2)} s · tick ${f.tick}` + (f.scenario ? ` · ${f.scenario}` : "");
+  $("replay").hidden = !f.replay;
   $("fallen").hidden = !f.fallen;
   $("fallen-reason").textContent = f.fallen_reason || "";
   if (f.controller && document.activeElement !== $("controller")) $("controller").value = f.controller;

@@ -236,3 +236,50 @@ def test_a_live_recorder_finishes_its_file_on_sigterm_and_a_killed_one_leaves_it
         assert len(read) > 1000 and read == sorted(read), (len(read), cut_short)
     finally:
         stack.close()
+
+
+def test_a_recording_played_to_the_stack_shows_on_the_dashboard_marked_as_a_replay(braced, tmp_path):
+    import websockets.sync.client
+
+    path, _ = braced
+    e = env() | {"BRACE_ZENOH_ENDPOINT": f"tcp/127.0.0.1:{free_port()}"}
+    config = tmp_path / "gateway.toml"
+    config.write_text(f'extends = "{Path(e["BRACE_ROOT"]) / "config" / "brace.toml"}"\n[gateway]\nport = 0\n')
+    play = subprocess.Popen(
+        [str(BRACE), "replay", str(path), "--to-stack", "--speed", "0.5", "--json"],
+        env=e,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    gateway = subprocess.Popen(
+        [str(BRACE), "--config", str(config), "service", "gateway"], env=e, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        lines = []
+        while len(lines) < 50 and (not lines or "dashboard and REST API on http://" not in lines[-1]):
+            lines.append(gateway.stderr.readline())
+        line = lines[-1]
+        assert "dashboard and REST API on http://" in line, lines
+        url = line.split(" on ", 1)[1].strip().replace("http://", "ws://") + "api/v1/telemetry"
+        with websockets.sync.client.connect(url, open_timeout=10) as ws:
+            frames = [json.loads(ws.recv(timeout=10)) for _ in range(30)]
+        running = [f for f in frames if f["tick"] is not None]
+        # A gateway that joins mid-way knows it is a replay from the player's next status (5 Hz),
+        # and from then on every frame says so.
+        marked = [f["replay"] for f in running]
+        assert marked and marked[-1] and marked == sorted(marked), marked
+        ticks = [f["tick"] for f in running]
+        assert ticks == sorted(ticks) and ticks[-1] > ticks[0], ticks
+        assert running[-1]["scenario"] == "braced" and len(running[-1]["walls"]) == 2, running[-1]
+        out, err = play.communicate(timeout=60)
+        assert play.returncode == 0, err
+        report = json.loads(out)
+        assert report["messages_published"] > 10_000 and abs(report["achieved_speed"] - 0.5) < 0.1, report
+    finally:
+        for p in (play, gateway):
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()

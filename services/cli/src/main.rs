@@ -124,8 +124,15 @@ enum Cmd {
         /// An MCAP file written by `brace run --record F.mcap` or `brace record`.
         recording: PathBuf,
         /// The node: estimator, stepping, mpc, perception or control.
+        #[arg(long, required_unless_present = "to_stack", conflicts_with = "to_stack")]
+        node: Option<String>,
+        /// Play the whole recording onto the configured endpoint instead (for the dashboard and
+        /// the 3D view), marked as a replay.
         #[arg(long)]
-        node: String,
+        to_stack: bool,
+        /// With --to-stack: this many times the recorded simulated time.
+        #[arg(long, default_value_t = 1.0, requires = "to_stack")]
+        speed: f64,
         /// Replay up to this tick (inclusive).
         #[arg(long)]
         until_tick: Option<u64>,
@@ -340,7 +347,17 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
         Cmd::Graph { json, mermaid, compose } => graph_cmd(&ctx.config, json, mermaid, compose)?,
         Cmd::Run(args) => run_cmd(ctx, args).await?,
         Cmd::Bench { which } => bench_cmd(ctx, which).await?,
-        Cmd::Replay { recording, node, until_tick, tolerance, json } => {
+        Cmd::Replay { recording, node: None, speed, json, .. } => {
+            let report = replay::play_to_stack(recording, ctx.config, speed).await?;
+            match json {
+                true => println!("{}", serde_json::to_string_pretty(&report)?),
+                false => eprintln!(
+                    "brace replay: {} messages as robot {:?}, {:.1} s simulated in {:.1} s",
+                    report.messages_published, report.robot_id, report.sim_s, report.wall_s
+                ),
+            }
+        }
+        Cmd::Replay { recording, node: Some(node), until_tick, tolerance, json, .. } => {
             return replay_cmd(ctx, recording, node, until_tick, tolerance, json).await;
         }
         Cmd::Record { out, keys, duration, json } => record_cmd(&ctx.config, &out, &keys, duration, json).await?,

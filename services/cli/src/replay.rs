@@ -18,6 +18,7 @@ use brace_core::{RobotModel, msg};
 use prost::Message;
 use prost_reflect::{DynamicMessage, MessageDescriptor, ReflectMessage, Value};
 use serde::Serialize;
+use zenoh::Wait;
 
 use crate::launcher;
 use crate::recording::{Recorded, message_descriptor, read_header, read_mcap};
@@ -279,6 +280,111 @@ pub async fn replay_node(opts: ReplayOptions) -> Result<ReplayReport> {
     report.mismatches += report.missing + report.extra;
     report.first_divergence = divergences.into_iter().min_by_key(|d| d.tick);
     Ok(report)
+}
+
+/// How often `--to-stack` says it is a replay: a dashboard that joins later knows within this.
+const STATUS_PERIOD: Duration = Duration::from_millis(200);
+
+/// What `brace replay --to-stack` played.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlaybackReport {
+    pub recording: PathBuf,
+    /// The robot id the messages were published under (the configuration's).
+    pub robot_id: String,
+    pub messages_published: u64,
+    /// Simulated time played, s, and the wall time it took.
+    pub sim_s: f64,
+    pub wall_s: f64,
+    /// The speed asked for and the one reached (simulated over wall time).
+    pub speed: f64,
+    pub achieved_speed: f64,
+    /// Whether it stopped early (SIGINT or SIGTERM).
+    pub interrupted: bool,
+}
+
+/// Plays every message of a recording onto the configured endpoint at `speed` times the simulated
+/// time, under the configured robot id, so the dashboard and the 3D view show it. The recorded
+/// sim/status is replaced by one saying `TIMING_MODE_REPLAY` (the dashboard marks the data as a
+/// replay). Listens on the endpoint when nothing else does (a dashboard can then join it), else
+/// joins the stack that does.
+pub async fn play_to_stack(recording: PathBuf, config: BraceConfig, speed: f64) -> Result<PlaybackReport> {
+    use brace_core::node::{Role, open_session};
+    use tokio::signal::unix::{SignalKind, signal};
+    anyhow::ensure!(speed.is_finite() && speed > 0.0, "--speed {speed} must be > 0");
+    let (messages, _) = read_mcap(&recording)?;
+    let recorded_robot = robot_of(&messages)?;
+    let keys = Keys::new(&config.robot_id)?;
+    let session = match open_session(&config.zenoh, Role::Hub).await {
+        Ok(s) => s,
+        Err(_) => open_session(&config.zenoh, Role::Member).await?,
+    };
+    let (from, to) = (format!("brace/{recorded_robot}/"), format!("brace/{}/", keys.robot_id));
+    // The dashboard and the 3D view ask the simulator for the scene (the walls): the recording's answers.
+    let scene = messages.iter().find(|m| m.topic == format!("{from}sim/scene")).map(|m| m.data.clone());
+    let scene_key = keys.sim_scene.clone();
+    let _scene_queryable = session
+        .declare_queryable(keys.sim_scene.clone())
+        .callback(move |query| {
+            if let Some(bytes) = &scene {
+                let _ = query.reply(scene_key.clone(), bytes.clone()).wait();
+            }
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("serve {}: {e}", keys.sim_scene))?;
+    let mut publishers = HashMap::new();
+    let status_publisher = tick_publisher(&session, &keys.sim_status).await?;
+    let status = |state: msg::SimState, header: Option<msg::Header>| msg::SimStatus {
+        header,
+        state: state as i32,
+        mode: msg::TimingMode::Replay as i32,
+        ..Default::default()
+    };
+    let (mut interrupt, mut terminate) = (signal(SignalKind::interrupt())?, signal(SignalKind::terminate())?);
+    let started = Instant::now();
+    let first_ns = messages.first().map_or(0, |m| m.publish_time_ns);
+    let (mut published, mut last_ns, mut interrupted) = (0u64, first_ns, false);
+    let mut next_status = started;
+    for m in &messages {
+        if m.topic == format!("{from}sim/status") {
+            continue; // the original run's; this one is a replay
+        }
+        let Some(rest) = m.topic.strip_prefix(&from) else { continue };
+        let due = started + Duration::from_secs_f64(m.publish_time_ns.saturating_sub(first_ns) as f64 * 1e-9 / speed);
+        tokio::select! {
+            _ = tokio::time::sleep_until(due.into()) => {}
+            _ = interrupt.recv() => { interrupted = true; break; }
+            _ = terminate.recv() => { interrupted = true; break; }
+        }
+        if Instant::now() >= next_status {
+            let header = Some(msg::Header { tick: 0, sim_time_s: m.publish_time_ns as f64 * 1e-9 });
+            status_publisher
+                .put(status(msg::SimState::Running, header).encode_to_vec())
+                .await
+                .map_err(anyhow::Error::msg)?;
+            next_status += STATUS_PERIOD;
+        }
+        if !publishers.contains_key(rest) {
+            publishers.insert(rest.to_string(), tick_publisher(&session, &format!("{to}{rest}")).await?);
+        }
+        publishers[rest].put(m.data.clone()).await.map_err(|e| anyhow::anyhow!("publish {rest}: {e}"))?;
+        published += 1;
+        last_ns = last_ns.max(m.publish_time_ns);
+    }
+    let header = Some(msg::Header { tick: 0, sim_time_s: last_ns as f64 * 1e-9 });
+    status_publisher.put(status(msg::SimState::Finished, header).encode_to_vec()).await.map_err(anyhow::Error::msg)?;
+    let wall_s = started.elapsed().as_secs_f64();
+    let sim_s = (last_ns - first_ns) as f64 * 1e-9;
+    let _ = session.close().await;
+    Ok(PlaybackReport {
+        recording,
+        robot_id: keys.robot_id,
+        messages_published: published,
+        sim_s,
+        wall_s,
+        speed,
+        achieved_speed: sim_s / wall_s.max(1e-9),
+        interrupted,
+    })
 }
 
 /// The descriptor of the message published on `key` (under brace/<robot_id>/).

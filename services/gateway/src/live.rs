@@ -239,6 +239,11 @@ impl Live {
         self.commanded_controller.clone().or_else(|| self.controller.clone())
     }
 
+    /// Whether the data is a recording played back (`brace replay --to-stack` says so in its status).
+    pub fn is_replay(&self) -> bool {
+        self.status.as_ref().is_some_and(|s| s.mode == msg::TimingMode::Replay as i32)
+    }
+
     /// Newest tick seen on sim/truth.
     pub fn tick(&self) -> Option<u64> {
         self.last_truth_tick
@@ -433,6 +438,7 @@ impl Live {
             "t_s": h.sim_time_s,
             "publish_unix_time_s": self.truth.as_ref().map(|t| t.publish_unix_time_s),
             "mode": self.mode(),
+            "replay": self.is_replay(),
             "controller": self.controller,
             "fallen": self.fallen.is_some(),
             "fallen_reason": self.fallen.as_ref().map(|f| f.reason),
@@ -554,6 +560,21 @@ mod tests {
         assert_eq!(pts.len(), 1, "beams without a hit are left out");
         assert!((pts[0][0].as_f64().unwrap() - 1.0).abs() < 1e-3 && (pts[0][1].as_f64().unwrap() - 0.5).abs() < 1e-3);
         assert!(live.telemetry_frame().get("lidar_points_world_xy_m").is_none(), "each scan is sent once");
+    }
+
+    #[test]
+    fn a_frame_is_marked_as_a_replay_only_while_the_status_says_so() {
+        let mut live = Live::default();
+        live.on_truth(truth(5, 0.7, 0.0), &RunConfig::default());
+        let status = |mode: msg::TimingMode| SimStatus {
+            state: msg::SimState::Running as i32,
+            mode: mode as i32,
+            ..Default::default()
+        };
+        live.status = Some(status(msg::TimingMode::RealTime));
+        assert_eq!(live.telemetry_frame()["replay"], false);
+        live.status = Some(status(msg::TimingMode::Replay));
+        assert_eq!(live.telemetry_frame()["replay"], true);
     }
 
     #[test]
