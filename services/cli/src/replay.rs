@@ -4,7 +4,7 @@
 //! fields that measure the machine's own time (a solve's duration) are not compared, and
 //! `tolerance` loosens floating-point fields.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -72,6 +72,9 @@ pub struct ReplayReport {
     pub first_divergence: Option<Divergence>,
     /// Per field, what counts as equal: "ignored (wall time)" or the float tolerance.
     pub tolerances: BTreeMap<String, String>,
+    /// Wall time to start the node alone, s (not in the figures below).
+    pub startup_s: f64,
+    /// Wall time from the first tick's inputs to the last tick's outputs, s.
     pub wall_s: f64,
     pub ticks_per_s: f64,
     /// Simulated time replayed over wall time.
@@ -121,6 +124,68 @@ fn rest_keys(names: &[String]) -> Vec<String> {
         .collect()
 }
 
+/// For each tick, the recorded messages the replay feeds the node and the outputs it waits for.
+struct Schedule<'a> {
+    feed: BTreeMap<u64, Vec<&'a Ticked<'a>>>,
+    expected: BTreeMap<u64, Vec<&'a Ticked<'a>>>,
+    /// Every (key, tick) the recording holds an output for.
+    slots: HashSet<(String, u64)>,
+    /// The node's input and output keys (under brace/<robot_id>/).
+    inputs: Vec<String>,
+    outputs: Vec<String>,
+}
+
+impl<'a> Schedule<'a> {
+    fn new(ticked: &'a [Ticked<'a>], inputs: Vec<String>, outputs: Vec<String>, last_tick: u64) -> Self {
+        let mut s =
+            Schedule { feed: BTreeMap::new(), expected: BTreeMap::new(), slots: HashSet::new(), inputs, outputs };
+        for m in ticked.iter().filter(|m| m.tick <= last_tick) {
+            // The simulator's truth is for evaluation only: it is never an input.
+            if s.inputs.contains(&m.key) && !m.message.truth {
+                s.feed.entry(m.tick).or_default().push(m);
+            } else if s.outputs.contains(&m.key) && s.slots.insert((m.key.clone(), m.tick)) {
+                // A node re-sends an answer when the simulator asks again: the first one counts.
+                s.expected.entry(m.tick).or_default().push(m);
+            }
+        }
+        s
+    }
+
+    /// Every tick with an input or an output, in order.
+    fn ticks(&self) -> Vec<u64> {
+        self.feed.keys().chain(self.expected.keys()).copied().collect::<BTreeSet<_>>().into_iter().collect()
+    }
+}
+
+/// What the node answered during a replay.
+#[derive(Default)]
+struct Answers {
+    /// Its first answer per (key, tick).
+    replayed: HashMap<(String, u64), Vec<u8>>,
+    /// Recorded outputs it did not give within [`ANSWER_TIMEOUT`] (the replay stops at the first).
+    missing: Vec<(String, u64)>,
+    /// Outputs the recording does not hold.
+    extra: Vec<(String, u64)>,
+    ticks_replayed: u64,
+    published: u64,
+    /// The simulated time the fed messages span, s.
+    sim_s: f64,
+    /// Wall time to start the node, s, and to replay every tick, s.
+    startup_s: f64,
+    ticks_s: f64,
+}
+
+impl Answers {
+    fn take(&mut self, key: String, bytes: Vec<u8>, slots: &HashSet<(String, u64)>) {
+        let header = message_of_key(&key).and_then(|d| read_header(&d, &bytes).ok().flatten());
+        let tick = header.map_or(u64::MAX, |h| h.tick);
+        if !slots.contains(&(key.clone(), tick)) {
+            self.extra.push((key.clone(), tick));
+        }
+        self.replayed.entry((key, tick)).or_insert(bytes);
+    }
+}
+
 pub async fn replay_node(opts: ReplayOptions) -> Result<ReplayReport> {
     let ReplayOptions { root, recording, node, config, until_tick, tolerance } = opts;
     let graph_node = Graph::get().node(&node).filter(|n| n.runs == Runs::Rust && n.in_control_loop());
@@ -130,9 +195,7 @@ pub async fn replay_node(opts: ReplayOptions) -> Result<ReplayReport> {
     let (messages, complete) = read_mcap(&recording)?;
     let recorded_robot = robot_of(&messages)?;
     let ticked = ticked(&messages, &recorded_robot);
-    let (inputs, outputs) = (rest_keys(&graph_node.reads), rest_keys(&graph_node.writes));
-
-    let (config_source, mut config) = match config {
+    let (config_source, config) = match config {
         Some(c) => ("--config".to_string(), c),
         None => ("recording".to_string(), crate::recording::read_config(&recording)?),
     };
@@ -142,29 +205,50 @@ pub async fn replay_node(opts: ReplayOptions) -> Result<ReplayReport> {
         .find(|m| m.key == scene_key)
         .map(|m| msg::Scenario::decode(m.message.data.as_slice()))
         .context("the recording holds no sim/scene (the scenario a run starts with)")??;
-    let controller = brace_core::scenario::controller(&scenario)?;
+    let (inputs, outputs) = (rest_keys(&graph_node.reads), rest_keys(&graph_node.writes));
+    let schedule = Schedule::new(&ticked, inputs, outputs, until_tick.unwrap_or(u64::MAX));
 
-    let last_tick = until_tick.unwrap_or(u64::MAX);
-    let mut feed: BTreeMap<u64, Vec<&Ticked>> = BTreeMap::new();
-    let mut expected: BTreeMap<u64, Vec<&Ticked>> = BTreeMap::new();
-    let mut seen = std::collections::HashSet::new();
-    for m in ticked.iter().filter(|m| m.tick <= last_tick) {
-        // The simulator's truth is for evaluation only: it is never an input.
-        if inputs.contains(&m.key) && !m.message.truth {
-            feed.entry(m.tick).or_default().push(m);
-        } else if outputs.contains(&m.key) && seen.insert((m.key.clone(), m.tick)) {
-            // A node re-sends an answer the simulator asked for again: the first one counts.
-            expected.entry(m.tick).or_default().push(m);
-        }
-    }
+    let answers = run_alone(&root, &node, &recorded_robot, config, &scenario, &schedule).await?;
+    let wall_s = answers.ticks_s;
+    let (compared, divergences) = compare_outputs(&schedule, &answers, tolerance);
+    Ok(ReplayReport {
+        node,
+        recording,
+        recording_complete: complete,
+        config: config_source,
+        ticks_replayed: answers.ticks_replayed,
+        messages_published: answers.published,
+        messages_compared: compared,
+        mismatches: divergences.len() as u64,
+        missing: answers.missing.len() as u64,
+        extra: answers.extra.len() as u64,
+        first_divergence: divergences.into_iter().min_by_key(|d| d.tick),
+        tolerances: tolerances(&schedule.outputs, tolerance),
+        startup_s: answers.startup_s,
+        wall_s,
+        ticks_per_s: answers.ticks_replayed as f64 / wall_s.max(1e-9),
+        realtime_factor: answers.sim_s / wall_s.max(1e-9),
+    })
+}
 
+/// Starts `node` alone on a private session and feeds it the schedule tick by tick: tick k's inputs,
+/// then wait for each of its recorded outputs of tick k.
+async fn run_alone(
+    root: &std::path::Path,
+    node: &str,
+    recorded_robot: &str,
+    mut config: BraceConfig,
+    scenario: &msg::Scenario,
+    schedule: &Schedule<'_>,
+) -> Result<Answers> {
+    let started = Instant::now();
     let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
     let (session, port) = launcher::open_private_hub(&mut config.zenoh).await?;
     let keys = Keys::new(&format!("{recorded_robot}-replay{}-{port}", std::process::id()))?;
     let full = |rest: &str| format!("brace/{}/{rest}", keys.robot_id);
-    let (answers_tx, mut answers) = tokio::sync::mpsc::unbounded_channel::<(String, Vec<u8>)>();
+    let (answers_tx, mut incoming) = tokio::sync::mpsc::unbounded_channel::<(String, Vec<u8>)>();
     let mut subscribers = Vec::new();
-    for rest in &outputs {
+    for rest in &schedule.outputs {
         let (tx, rest_key) = (answers_tx.clone(), rest.clone());
         let sub = session
             .declare_subscriber(full(rest))
@@ -176,110 +260,80 @@ pub async fn replay_node(opts: ReplayOptions) -> Result<ReplayReport> {
         subscribers.push(sub);
     }
     let mut publishers = HashMap::new();
-    for rest in &inputs {
+    for rest in &schedule.inputs {
         publishers.insert(rest.clone(), tick_publisher(&session, &full(rest)).await?);
     }
+    let controller = brace_core::scenario::controller(scenario)?;
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let start = launcher::StartFor { scenario: &scenario, controller, realtime: false };
-    let task = launcher::spawn_service(&node, session.clone(), keys.clone(), model, config, start, stop_rx);
-    wait_alive(&session, &keys, &[node.as_str()], Duration::from_secs(30)).await.context("starting the node")?;
+    let start = launcher::StartFor { scenario, controller, realtime: false };
+    let task = launcher::spawn_service(node, session.clone(), keys.clone(), model, config, start, stop_rx);
+    wait_alive(&session, &keys, &[node], Duration::from_secs(30)).await.context("starting the node")?;
 
-    let mut replayed: HashMap<(String, u64), Vec<u8>> = HashMap::new();
-    let mut extra: Vec<(String, u64)> = Vec::new();
-    let mut on_answer = |key: String, bytes: Vec<u8>, replayed: &mut HashMap<(String, u64), Vec<u8>>| {
-        let header = message_of_key(&key).and_then(|d| read_header(&d, &bytes).ok().flatten());
-        let tick = header.map_or(u64::MAX, |h| h.tick);
-        if !seen.contains(&(key.clone(), tick)) {
-            extra.push((key.clone(), tick));
+    let mut answers = Answers { startup_s: started.elapsed().as_secs_f64(), ..Default::default() };
+    let ticks_started = Instant::now();
+    let mut sim_span: Option<(u64, u64)> = None;
+    'ticks: for tick in schedule.ticks() {
+        for m in schedule.feed.get(&tick).into_iter().flatten() {
+            let bytes = m.message.data.clone();
+            publishers[&m.key].put(bytes).await.map_err(|e| anyhow::anyhow!("publish {}: {e}", m.key))?;
+            answers.published += 1;
+            let t = m.message.publish_time_ns;
+            sim_span = Some(sim_span.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
         }
-        replayed.entry((key, tick)).or_insert(bytes);
-    };
-    let ticks: Vec<u64> =
-        feed.keys().chain(expected.keys()).copied().collect::<std::collections::BTreeSet<_>>().into_iter().collect();
-    let started = Instant::now();
-    let (mut published, mut missing, mut ticks_replayed) = (0u64, Vec::new(), 0u64);
-    let (mut first_sim_ns, mut last_sim_ns) = (None, 0u64);
-    'ticks: for tick in &ticks {
-        for m in feed.get(tick).into_iter().flatten() {
-            publishers[&m.key]
-                .put(m.message.data.clone())
-                .await
-                .map_err(|e| anyhow::anyhow!("publish {}: {e}", m.key))?;
-            published += 1;
-            first_sim_ns.get_or_insert(m.message.publish_time_ns);
-            last_sim_ns = last_sim_ns.max(m.message.publish_time_ns);
-        }
-        ticks_replayed += 1;
-        for want in expected.get(tick).into_iter().flatten() {
-            let slot = (want.key.clone(), *tick);
+        answers.ticks_replayed += 1;
+        for want in schedule.expected.get(&tick).into_iter().flatten() {
+            let slot = (want.key.clone(), tick);
             let deadline = tokio::time::Instant::now() + ANSWER_TIMEOUT;
-            while !replayed.contains_key(&slot) {
-                match tokio::time::timeout_at(deadline, answers.recv()).await {
-                    Ok(Some((key, bytes))) => on_answer(key, bytes, &mut replayed),
+            while !answers.replayed.contains_key(&slot) {
+                match tokio::time::timeout_at(deadline, incoming.recv()).await {
+                    Ok(Some((key, bytes))) => answers.take(key, bytes, &schedule.slots),
                     _ => {
-                        missing.push(slot);
+                        answers.missing.push(slot);
                         break 'ticks;
                     }
                 }
             }
         }
     }
-    let wall_s = started.elapsed().as_secs_f64();
+    answers.ticks_s = ticks_started.elapsed().as_secs_f64();
     // Anything the node still says after the last tick.
-    while let Ok(Ok(Some((key, bytes)))) =
-        tokio::time::timeout(Duration::from_millis(100), answers.recv()).await.map(Ok::<_, ()>)
-    {
-        on_answer(key, bytes, &mut replayed);
+    while let Ok(Some((key, bytes))) = tokio::time::timeout(Duration::from_millis(100), incoming.recv()).await {
+        answers.take(key, bytes, &schedule.slots);
     }
+    answers.sim_s = sim_span.map_or(0.0, |(a, b)| (b - a) as f64 * 1e-9);
     let _ = stop_tx.send(true);
     let _ = tokio::time::timeout(Duration::from_secs(5), task).await;
     for s in subscribers {
         let _ = s.undeclare().await;
     }
     let _ = session.close().await;
+    Ok(answers)
+}
 
-    let mut report = ReplayReport {
-        node,
-        recording,
-        recording_complete: complete,
-        config: config_source,
-        ticks_replayed,
-        messages_published: published,
-        messages_compared: 0,
-        mismatches: 0,
-        missing: missing.len() as u64,
-        extra: extra.len() as u64,
-        first_divergence: None,
-        tolerances: tolerances(&outputs, tolerance),
-        wall_s,
-        ticks_per_s: ticks_replayed as f64 / wall_s.max(1e-9),
-        realtime_factor: first_sim_ns.map_or(0.0, |f| (last_sim_ns - f) as f64 * 1e-9 / wall_s.max(1e-9)),
-    };
+/// Each recorded output against the node's answer: how many were compared, and every divergence
+/// (a differing field, a missing answer, an answer the recording does not hold).
+fn compare_outputs(schedule: &Schedule<'_>, answers: &Answers, tolerance: f64) -> (u64, Vec<Divergence>) {
+    let mut compared = 0;
     let mut divergences = Vec::new();
-    for (tick, wants) in &expected {
+    for (tick, wants) in &schedule.expected {
         for want in wants {
-            let Some(got) = replayed.get(&(want.key.clone(), *tick)) else { continue };
-            report.messages_compared += 1;
+            let Some(got) = answers.replayed.get(&(want.key.clone(), *tick)) else { continue };
+            compared += 1;
             if let Some((field, recorded, replayed)) = first_difference(&want.key, &want.message.data, got, tolerance) {
-                report.mismatches += 1;
                 divergences.push(Divergence { tick: *tick, key: want.key.clone(), field, recorded, replayed });
             }
         }
     }
-    for (key, tick) in missing.iter().chain(&extra) {
-        let is_missing = missing.contains(&(key.clone(), *tick));
-        let (recorded, replayed) = if is_missing { ("a message", "none") } else { ("none", "a message") };
-        divergences.push(Divergence {
-            tick: *tick,
-            key: key.clone(),
-            field: String::new(),
-            recorded: recorded.into(),
-            replayed: replayed.into(),
-        });
-    }
-    report.mismatches += report.missing + report.extra;
-    report.first_divergence = divergences.into_iter().min_by_key(|d| d.tick);
-    Ok(report)
+    let whole = |(key, tick): &(String, u64), recorded: &str, replayed: &str| Divergence {
+        tick: *tick,
+        key: key.clone(),
+        field: String::new(),
+        recorded: recorded.into(),
+        replayed: replayed.into(),
+    };
+    divergences.extend(answers.missing.iter().map(|slot| whole(slot, "a message", "none")));
+    divergences.extend(answers.extra.iter().map(|slot| whole(slot, "none", "a message")));
+    (compared, divergences)
 }
 
 /// How often `--to-stack` says it is a replay: a dashboard that joins later knows within this.
