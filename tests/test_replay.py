@@ -221,7 +221,8 @@ def test_a_live_recorder_finishes_its_file_on_sigterm_and_a_killed_one_leaves_it
 
         killed = tmp_path / "killed.mcap"
         rec = start_recorder(killed, stack.port, robot)
-        stack.publish_for(3.5)
+        first_killed_tick = stack.tick
+        stack.publish_for(6.0)
         rec.kill()
         rec.communicate(timeout=30)
         read, cut_short = [], False
@@ -232,8 +233,10 @@ def test_a_live_recorder_finishes_its_file_on_sigterm_and_a_killed_one_leaves_it
                         read.append(pb.SensorFrame.FromString(record.data).header.tick)
             except Exception:
                 cut_short = True  # the chunk open when it was killed
-        # Chunks close at least every second: all but about the last second of 3.5 s at 500 Hz.
-        assert len(read) > 1000 and read == sorted(read), (len(read), cut_short)
+        # Chunks close at least every second: all but the last second of the 6 s published (and what
+        # came before the recorder had subscribed) reads back.
+        published = stack.tick - first_killed_tick
+        assert published / 2 < len(read) <= published and read == sorted(read), (len(read), published, cut_short)
     finally:
         stack.close()
 
