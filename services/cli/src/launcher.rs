@@ -138,6 +138,27 @@ const PRIVATE_HUB_ATTEMPTS: usize = 5;
 /// returns the session and the port. Between `free_port` releasing a port and zenoh binding it,
 /// another process (a second sweep beside this one) can take it: a bind that fails with "address
 /// already in use" is retried on a fresh port; any other error is returned at once.
+/// SIGINT and SIGTERM, caught from its creation on: either one stops a long-running command.
+pub struct StopSignals {
+    interrupt: tokio::signal::unix::Signal,
+    terminate: tokio::signal::unix::Signal,
+}
+
+impl StopSignals {
+    pub fn new() -> Result<Self> {
+        use tokio::signal::unix::{SignalKind, signal};
+        Ok(StopSignals { interrupt: signal(SignalKind::interrupt())?, terminate: signal(SignalKind::terminate())? })
+    }
+
+    /// Until the next SIGINT or SIGTERM.
+    pub async fn recv(&mut self) {
+        tokio::select! {
+            _ = self.interrupt.recv() => {}
+            _ = self.terminate.recv() => {}
+        }
+    }
+}
+
 pub async fn open_private_hub(zenoh: &mut brace_core::config::ZenohConfig) -> Result<(zenoh::Session, u16)> {
     let mut last = None;
     for _ in 0..PRIVATE_HUB_ATTEMPTS {

@@ -587,7 +587,6 @@ async fn record_cmd(
     duration_s: Option<f64>,
     json: bool,
 ) -> Result<()> {
-    use tokio::signal::unix::{SignalKind, signal};
     let keys = Keys::new(&config.robot_id)?;
     let prefix = format!("brace/{}/", config.robot_id);
     let mut exprs: Vec<String> =
@@ -598,7 +597,7 @@ async fn record_cmd(
     let session = open_session(&config.zenoh, Role::Member).await?;
     let recorder = recording::Recorder::start(&session, &keys, &exprs, out, "brace record (live)", config).await?;
     eprintln!("brace record: {} -> {} (SIGINT or SIGTERM ends it)", exprs.join(" "), out.display());
-    let (mut interrupt, mut terminate) = (signal(SignalKind::interrupt())?, signal(SignalKind::terminate())?);
+    let mut stop = launcher::StopSignals::new()?;
     let until = async {
         match duration_s {
             Some(s) => tokio::time::sleep(std::time::Duration::from_secs_f64(s.max(0.0))).await,
@@ -607,8 +606,7 @@ async fn record_cmd(
     };
     tokio::select! {
         _ = until => {}
-        _ = interrupt.recv() => {}
-        _ = terminate.recv() => {}
+        _ = stop.recv() => {}
     }
     let stats = recorder.stop().await?;
     let _ = session.close().await;

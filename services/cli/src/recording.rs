@@ -283,21 +283,46 @@ pub struct Recorded {
     pub data: Vec<u8>,
 }
 
-/// Every message of a recording in file order; a file cut short (its writer killed) reads up to its
-/// last complete chunk, and `complete` says whether it ended properly.
-pub fn read_mcap(path: &Path) -> Result<(Vec<Recorded>, bool)> {
+/// A recording as read: its messages in file order, whether it ended properly (a file cut short, its
+/// writer killed, reads up to its last complete chunk), and the configuration it was made with.
+pub struct Recording {
+    pub messages: Vec<Recorded>,
+    pub complete: bool,
+    /// The file metadata's configuration (TOML), if it holds one.
+    config: Option<String>,
+}
+
+impl Recording {
+    /// The configuration the recording was made with.
+    pub fn config(&self) -> Result<BraceConfig> {
+        let text = self.config.as_deref().context("no recorded configuration (pass --config)")?;
+        toml::from_str(text).context("the recorded configuration")
+    }
+}
+
+/// Reads a recording (the file once).
+pub fn read_mcap(path: &Path) -> Result<Recording> {
     let bytes = std::fs::read(path).with_context(|| format!("read {}", path.display()))?;
+    let mut config = None;
+    // The metadata comes first, outside the chunks.
+    for record in mcap::read::LinearReader::new(&bytes)? {
+        match record {
+            Ok(mcap::records::Record::Metadata(m)) if m.name == "brace" => {
+                config = m.metadata.get(CONFIG_METADATA).cloned();
+                break;
+            }
+            Ok(mcap::records::Record::Chunk { .. }) | Err(_) => break,
+            Ok(_) => {}
+        }
+    }
+    let prefix = format!("{}.", msg::PACKAGE);
     let mut messages = Vec::new();
     let mut complete = true;
     for item in mcap::MessageStream::new(&bytes).with_context(|| format!("{}: not an MCAP file", path.display()))? {
-        let m = match item {
-            Ok(m) => m,
-            Err(_) => {
-                complete = false;
-                break;
-            }
+        let Ok(m) = item else {
+            complete = false;
+            break;
         };
-        let prefix = format!("{}.", msg::PACKAGE);
         let message = m.channel.schema.as_ref().and_then(|s| s.name.strip_prefix(&prefix)).map(str::to_string);
         messages.push(Recorded {
             topic: m.channel.topic.clone(),
@@ -307,21 +332,7 @@ pub fn read_mcap(path: &Path) -> Result<(Vec<Recorded>, bool)> {
             data: m.data.into_owned(),
         });
     }
-    Ok((messages, complete))
-}
-
-/// The configuration a recording was made with (its file metadata).
-pub fn read_config(path: &Path) -> Result<BraceConfig> {
-    let bytes = std::fs::read(path).with_context(|| format!("read {}", path.display()))?;
-    for record in mcap::read::LinearReader::new(&bytes)? {
-        let Ok(mcap::records::Record::Metadata(m)) = record else {
-            continue;
-        };
-        if let Some(text) = m.metadata.get(CONFIG_METADATA).filter(|_| m.name == "brace") {
-            return toml::from_str(text).with_context(|| format!("{}: the recorded configuration", path.display()));
-        }
-    }
-    anyhow::bail!("{}: no recorded configuration (pass --config)", path.display())
+    Ok(Recording { messages, complete, config })
 }
 
 /// Whether `path` names an MCAP file (by its extension).
@@ -371,7 +382,8 @@ mod tests {
         }
         let stats = file.finish().unwrap();
         assert_eq!((stats.messages, stats.unknown_messages, stats.channels.len()), (3, 1, 3));
-        let (read, complete) = read_mcap(&path).unwrap();
+        let recording = read_mcap(&path).unwrap();
+        let (read, complete) = (&recording.messages, recording.complete);
         assert!(complete);
         assert_eq!(
             read.iter().map(|m| m.topic.as_str()).collect::<Vec<_>>(),
@@ -387,11 +399,11 @@ mod tests {
             (Some("GroundTruth"), 6_000_000, true)
         );
         assert_eq!((read[2].message.as_deref(), read[2].data.as_slice()), (None, [1u8, 2, 3].as_slice()));
-        assert_eq!(read_config(&path).unwrap(), BraceConfig::default());
+        assert_eq!(recording.config().unwrap(), BraceConfig::default());
         // Cut short (its writer killed), a file reads up to where it is whole.
         let bytes = std::fs::read(&path).unwrap();
         std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
-        assert!(read_mcap(&path).is_ok_and(|(_, complete)| !complete));
+        assert!(read_mcap(&path).is_ok_and(|r| !r.complete));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

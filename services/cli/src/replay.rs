@@ -192,12 +192,13 @@ pub async fn replay_node(opts: ReplayOptions) -> Result<ReplayReport> {
     let Some(graph_node) = graph_node else {
         anyhow::bail!("--node {node:?}: one of {}", Graph::get().control_loop_services().join(", "));
     };
-    let (messages, complete) = read_mcap(&recording)?;
-    let recorded_robot = robot_of(&messages)?;
-    let ticked = ticked(&messages, &recorded_robot);
+    let file = read_mcap(&recording)?;
+    let (messages, complete) = (&file.messages, file.complete);
+    let recorded_robot = robot_of(messages)?;
+    let ticked = ticked(messages, &recorded_robot);
     let (config_source, config) = match config {
         Some(c) => ("--config".to_string(), c),
-        None => ("recording".to_string(), crate::recording::read_config(&recording)?),
+        None => ("recording".to_string(), file.config().with_context(|| recording.display().to_string())?),
     };
     let scene_key = rest_keys(&["sim_scene".to_string()]).remove(0);
     let scenario = ticked
@@ -363,9 +364,8 @@ pub struct PlaybackReport {
 /// joins the stack that does.
 pub async fn play_to_stack(recording: PathBuf, config: BraceConfig, speed: f64) -> Result<PlaybackReport> {
     use brace_core::node::{Role, open_session};
-    use tokio::signal::unix::{SignalKind, signal};
     anyhow::ensure!(speed.is_finite() && speed > 0.0, "--speed {speed} must be > 0");
-    let (messages, _) = read_mcap(&recording)?;
+    let messages = read_mcap(&recording)?.messages;
     let recorded_robot = robot_of(&messages)?;
     let keys = Keys::new(&config.robot_id)?;
     let session = match open_session(&config.zenoh, Role::Hub).await {
@@ -393,21 +393,21 @@ pub async fn play_to_stack(recording: PathBuf, config: BraceConfig, speed: f64) 
         mode: msg::TimingMode::Replay as i32,
         ..Default::default()
     };
-    let (mut interrupt, mut terminate) = (signal(SignalKind::interrupt())?, signal(SignalKind::terminate())?);
+    let mut stop = launcher::StopSignals::new()?;
+    let recorded_status = format!("{from}sim/status");
     let started = Instant::now();
     let first_ns = messages.first().map_or(0, |m| m.publish_time_ns);
     let (mut published, mut last_ns, mut interrupted) = (0u64, first_ns, false);
     let mut next_status = started;
     for m in &messages {
-        if m.topic == format!("{from}sim/status") {
+        if m.topic == recorded_status {
             continue; // the original run's; this one is a replay
         }
         let Some(rest) = m.topic.strip_prefix(&from) else { continue };
         let due = started + Duration::from_secs_f64(m.publish_time_ns.saturating_sub(first_ns) as f64 * 1e-9 / speed);
         tokio::select! {
             _ = tokio::time::sleep_until(due.into()) => {}
-            _ = interrupt.recv() => { interrupted = true; break; }
-            _ = terminate.recv() => { interrupted = true; break; }
+            _ = stop.recv() => { interrupted = true; break; }
         }
         if Instant::now() >= next_status {
             let header = Some(msg::Header { tick: 0, sim_time_s: m.publish_time_ns as f64 * 1e-9 });
@@ -443,7 +443,7 @@ pub async fn play_to_stack(recording: PathBuf, config: BraceConfig, speed: f64) 
 
 /// The descriptor of the message published on `key` (under brace/<robot_id>/).
 fn message_of_key(key: &str) -> Option<MessageDescriptor> {
-    Keys::new("r").ok()?.message_of(&format!("brace/r/{key}")).and_then(message_descriptor)
+    brace_core::keys::message_under_robot(key).and_then(message_descriptor)
 }
 
 /// What counts as equal, per field of the outputs' messages that is not compared bit for bit.

@@ -29,8 +29,7 @@ pub async fn up(root: PathBuf, config: BraceConfig, config_path: Option<PathBuf>
         scenario.controller = c;
     }
     // Signals are caught from the start: a Ctrl-C while the stack comes up stops it cleanly too.
-    let mut sigint = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())?;
-    let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    let mut stop = launcher::StopSignals::new()?;
     let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
     let keys = Keys::new(&config.robot_id)?;
     let session = open_session(&config.zenoh, Role::Hub)
@@ -84,8 +83,7 @@ pub async fn up(root: PathBuf, config: BraceConfig, config_path: Option<PathBuf>
         eprintln!("brace up: Ctrl-C stops everything");
         loop {
             tokio::select! {
-                _ = sigint.recv() => break,
-                _ = sigterm.recv() => break,
+                _ = stop.recv() => break,
                 s = status_sub.recv_async() => {
                     let Ok(s) = s else { break };
                     if let Ok(st) = decode::<SimStatus>(&s) {

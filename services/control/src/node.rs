@@ -94,35 +94,32 @@ impl TickState {
     fn on_walls(&mut self, list: msg::WallList) -> Option<Answer> {
         self.bracing.offer_walls(list);
         let tick = self.state.latest_up_to(u64::MAX).map(|(t, _)| t)?;
-        // Walls answer a tick that waits for them; they are not the simulator asking again, so a tick
-        // answered already is not sent twice (the traffic of a lockstep run must not depend on
-        // whether a scan's walls came before or after that tick's answer).
-        if self.replay.check(tick) != TickAction::Compute {
-            return None;
-        }
-        self.answer(tick)
+        self.answer(tick, false)
     }
 
     fn on_state(&mut self, state: BaseState) -> Option<Answer> {
         let tick = tick_of(state.header);
         self.state.offer(tick, state);
-        self.answer(tick)
+        self.answer(tick, true)
     }
 
     fn on_plan(&mut self, plan: StepPlan) -> Option<Answer> {
         let tick = tick_of(plan.header);
         self.plan.offer(tick, plan);
-        self.answer(tick)
+        self.answer(tick, false)
     }
 
     fn on_mpc(&mut self, solution: msg::MpcSolution) -> Option<Answer> {
         let tick = tick_of(solution.header);
         self.mpc.offer(tick, solution);
-        self.answer(tick)
+        self.answer(tick, false)
     }
 
-    /// The answer for `tick` once every input of that tick is here.
-    fn answer(&mut self, tick: u64) -> Option<Answer> {
+    /// The answer for `tick` once every input of that tick is here. A tick answered already is sent
+    /// again only for `resend` (a re-sent state: the simulator asking again); another input of that
+    /// tick coming after its answer (a scan's walls, say) sends nothing, so a lockstep run's traffic
+    /// does not depend on arrival order.
+    fn answer(&mut self, tick: u64, resend: bool) -> Option<Answer> {
         let state = self.state.at(tick)?;
         let plan = self.plan.at(tick);
         let active = self.controller.active;
@@ -153,7 +150,9 @@ impl TickState {
             _ => None,
         };
         match self.replay.check(tick) {
-            TickAction::Replay(bytes) => return Some(Answer { tick, joint: bytes, recovery: None, gait: None }),
+            TickAction::Replay(bytes) => {
+                return resend.then_some(Answer { tick, joint: bytes, recovery: None, gait: None });
+            }
             TickAction::Ignore => return None,
             TickAction::Compute => {}
         }

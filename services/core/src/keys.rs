@@ -113,13 +113,19 @@ impl Keys {
     /// message (a queryable's, a liveliness token's) or not ours.
     pub fn message_of(&self, key: &str) -> Option<&'static str> {
         let rest = key.strip_prefix("brace/")?.strip_prefix(self.robot_id.as_str())?.strip_prefix('/')?;
-        published_messages().iter().find(|(k, _)| k == rest).map(|(_, m)| m.as_str())
+        message_under_robot(rest)
     }
 
     /// The service name in a liveliness key, if it is one of ours.
     pub fn service_of_alive_key<'a>(&self, key: &'a str) -> Option<&'a str> {
         key.strip_prefix(&self.alive_prefix)?.strip_prefix('/')
     }
+}
+
+/// The message published on `rest`, a key under `brace/<robot-id>/` (`sim/sensors`): see
+/// [`Keys::message_of`].
+pub fn message_under_robot(rest: &str) -> Option<&'static str> {
+    published_messages().iter().find(|(k, _)| k == rest).map(|(_, m)| m.as_str())
 }
 
 /// Every catalogue key published as one message: (the key under `brace/<robot-id>/`, the message's

@@ -66,19 +66,31 @@ impl Default for BraceConfig {
 }
 
 impl BraceConfig {
+    /// Every section with its path, in config/brace.toml's order.
+    pub fn sections(&self) -> [(&'static str, &dyn Section); 11] {
+        [
+            ("zenoh", &self.zenoh),
+            ("sim", &self.sim),
+            ("control.stand", &self.control.stand),
+            ("control.recovery", &self.control.recovery),
+            ("control.srb_stance", &self.control.srb_stance),
+            ("stepping", &self.stepping),
+            ("mpc", &self.mpc),
+            ("run", &self.run),
+            ("gateway", &self.gateway),
+            ("estimator", &self.estimator),
+            ("perception", &self.perception),
+        ]
+    }
+
     /// Every section's range check, then the checks that tie keys together.
     pub fn validate(&self) -> Result<(), String> {
-        self.zenoh.check_ranges("zenoh")?;
-        self.sim.check_ranges("sim")?;
-        self.control.stand.check_ranges("control.stand")?;
-        self.control.recovery.validate()?;
-        self.control.srb_stance.check_ranges("control.srb_stance")?;
-        self.stepping.validate()?;
-        self.mpc.validate()?;
-        self.run.check_ranges("run")?;
-        self.gateway.check_ranges("gateway")?;
-        self.estimator.check_ranges("estimator")?;
-        self.perception.check_ranges("perception")
+        for (path, section) in self.sections() {
+            section.check_ranges(path)?;
+        }
+        self.control.recovery.relations()?;
+        self.stepping.relations()?;
+        self.mpc.relations()
     }
 }
 
@@ -89,21 +101,12 @@ pub fn documented_toml(config: &BraceConfig) -> Result<String, String> {
     for line in HEADER {
         out.push_str(&format!("#{line}\n"));
     }
-    let root = toml::Table::try_from(config).map_err(|e| e.to_string())?;
-    let root_values: toml::Table = root.into_iter().filter(|(k, _)| ROOT_KEYS.iter().any(|d| d.key == k)).collect();
+    let root_values = toml::Table::from_iter([("robot_id".to_string(), config.robot_id.clone().into())]);
     out.push('\n');
     section::render_keys(&mut out, ROOT_KEYS, &root_values)?;
-    section::render_section(&mut out, "zenoh", &config.zenoh)?;
-    section::render_section(&mut out, "sim", &config.sim)?;
-    section::render_section(&mut out, "control.stand", &config.control.stand)?;
-    section::render_section(&mut out, "control.recovery", &config.control.recovery)?;
-    section::render_section(&mut out, "control.srb_stance", &config.control.srb_stance)?;
-    section::render_section(&mut out, "stepping", &config.stepping)?;
-    section::render_section(&mut out, "mpc", &config.mpc)?;
-    section::render_section(&mut out, "run", &config.run)?;
-    section::render_section(&mut out, "gateway", &config.gateway)?;
-    section::render_section(&mut out, "estimator", &config.estimator)?;
-    section::render_section(&mut out, "perception", &config.perception)?;
+    for (path, s) in config.sections() {
+        section::render_section(&mut out, path, s)?;
+    }
     Ok(out)
 }
 
@@ -281,8 +284,13 @@ config_section! {
 }
 
 impl RecoveryConfig {
+    /// Its ranges and the checks that tie its keys together.
     pub fn validate(&self) -> Result<(), String> {
         self.check_ranges("control.recovery")?;
+        self.relations()
+    }
+
+    fn relations(&self) -> Result<(), String> {
         if self.min_hold_s > self.max_hold_s {
             return Err(format!(
                 "control.recovery.min_hold_s = {} must not exceed max_hold_s = {}",
@@ -423,8 +431,13 @@ impl SteppingConfig {
         if controller == Controller::SrbMpcHlip { self.srb_mpc_hlip_swing_apex_m } else { self.swing_apex_m }
     }
 
+    /// Its ranges and the checks that tie its keys together.
     pub fn validate(&self) -> Result<(), String> {
         self.check_ranges("stepping")?;
+        self.relations()
+    }
+
+    fn relations(&self) -> Result<(), String> {
         if !matches!(self.first_swing_foot.as_str(), "left" | "right") {
             return Err(format!(
                 "stepping.first_swing_foot = {:?} must be \"left\" or \"right\"",
@@ -520,8 +533,13 @@ config_section! {
 }
 
 impl MpcConfig {
+    /// Its ranges and the checks that tie its keys together.
     pub fn validate(&self) -> Result<(), String> {
         self.check_ranges("mpc")?;
+        self.relations()
+    }
+
+    fn relations(&self) -> Result<(), String> {
         if !self.input_blocks.is_empty()
             && (self.input_blocks.contains(&0) || self.input_blocks.iter().sum::<usize>() != self.horizon)
         {
@@ -792,36 +810,24 @@ mod tests {
 
     #[test]
     fn every_key_is_documented_once_with_a_range_that_holds_its_default() {
-        fn keys<S: Section + Default>(path: &str) -> Vec<String> {
-            let table = toml::Table::try_from(S::default()).unwrap();
-            assert_eq!(table.len(), S::KEYS.len(), "[{path}]: every key declared once");
-            for key in S::KEYS {
+        let defaults = BraceConfig::default();
+        let mut all = Vec::new();
+        for (path, s) in defaults.sections() {
+            let table = s.to_table().unwrap();
+            assert_eq!(table.len(), s.keys().len(), "[{path}]: every key declared once");
+            for key in s.keys() {
                 assert!(table.contains_key(key.key), "[{path}] {}", key.key);
                 assert!(!key.doc.is_empty() && key.doc.iter().all(|l| l.starts_with(' ') && l.len() <= 100));
                 if let Some((lo, hi)) = key.range {
                     assert!(lo <= hi, "[{path}] {}", key.key);
                 }
             }
-            assert!(S::default().check_ranges(path).is_ok(), "[{path}]'s defaults are within their ranges");
-            S::KEYS.iter().map(|k| format!("{path}.{}", k.key)).collect()
+            assert!(s.check_ranges(path).is_ok(), "[{path}]'s defaults are within their ranges");
+            all.extend(s.keys().iter().map(|k| format!("{path}.{}", k.key)));
         }
-        let all = [
-            keys::<ZenohConfig>("zenoh"),
-            keys::<SimConfig>("sim"),
-            keys::<StandConfig>("control.stand"),
-            keys::<RecoveryConfig>("control.recovery"),
-            keys::<SrbStanceConfig>("control.srb_stance"),
-            keys::<SteppingConfig>("stepping"),
-            keys::<MpcConfig>("mpc"),
-            keys::<RunConfig>("run"),
-            keys::<GatewayConfig>("gateway"),
-            keys::<EstimatorConfig>("estimator"),
-            keys::<PerceptionConfig>("perception"),
-        ]
-        .concat();
         // Every key of the configuration is rendered: the printed defaults read back equal.
-        let printed = documented_toml(&BraceConfig::default()).unwrap();
-        assert_eq!(toml::from_str::<BraceConfig>(&printed).unwrap(), BraceConfig::default());
+        let printed = documented_toml(&defaults).unwrap();
+        assert_eq!(toml::from_str::<BraceConfig>(&printed).unwrap(), defaults);
         assert!(all.len() > 100, "{}", all.len());
     }
 

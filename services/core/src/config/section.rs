@@ -3,8 +3,6 @@
 //! serde form), its `Default`, its range check, and the documented TOML that `brace config
 //! --defaults` prints and config/brace.toml holds.
 
-use serde::Serialize;
-
 /// A key of a section: its name, its doc (one entry per line), and the range a number (or each
 /// element of an array of numbers) must lie in.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -15,11 +13,13 @@ pub struct KeyDoc {
 }
 
 /// A config section declared with [`config_section!`].
-pub trait Section: Serialize {
+pub trait Section {
     /// What the section configures, one entry per line.
-    const DOC: &'static [&'static str];
+    fn doc(&self) -> &'static [&'static str];
     /// Its keys in the order they are documented.
-    const KEYS: &'static [KeyDoc];
+    fn keys(&self) -> &'static [KeyDoc];
+    /// Its values, key by key.
+    fn to_table(&self) -> Result<toml::Table, String>;
     /// Every number within its key's range (`section` names the section in the error).
     fn check_ranges(&self, section: &str) -> Result<(), String>;
 }
@@ -106,14 +106,23 @@ macro_rules! config_section {
         }
 
         impl $crate::config::section::Section for $name {
-            const DOC: &'static [&'static str] = &[$($section_doc),+];
-            const KEYS: &'static [$crate::config::section::KeyDoc] = &[$(
-                $crate::config::section::KeyDoc {
-                    key: stringify!($field),
-                    doc: &[$($doc),+],
-                    range: config_section!(@range $($lo, $hi)?),
-                },
-            )*];
+            fn doc(&self) -> &'static [&'static str] {
+                &[$($section_doc),+]
+            }
+
+            fn keys(&self) -> &'static [$crate::config::section::KeyDoc] {
+                &[$(
+                    $crate::config::section::KeyDoc {
+                        key: stringify!($field),
+                        doc: &[$($doc),+],
+                        range: config_section!(@range $($lo, $hi)?),
+                    },
+                )*]
+            }
+
+            fn to_table(&self) -> Result<toml::Table, String> {
+                toml::Table::try_from(self).map_err(|e| e.to_string())
+            }
 
             #[allow(unused_variables)]
             fn check_ranges(&self, section: &str) -> Result<(), String> {
@@ -130,14 +139,14 @@ macro_rules! config_section {
 
 /// A section's keys as documented TOML: `[path]`, the section's doc, then each key's doc, its
 /// range, and its value in `values` (the section serialized).
-pub fn render_section<S: Section>(out: &mut String, path: &str, values: &S) -> Result<(), String> {
-    let table = toml::Table::try_from(values).map_err(|e| format!("[{path}]: {e}"))?;
+pub fn render_section(out: &mut String, path: &str, section: &dyn Section) -> Result<(), String> {
+    let table = section.to_table().map_err(|e| format!("[{path}]: {e}"))?;
     out.push_str(&format!("\n[{path}]\n"));
-    for line in S::DOC {
+    for line in section.doc() {
         out.push_str(&comment(line));
     }
     out.push('\n');
-    render_keys(out, S::KEYS, &table)
+    render_keys(out, section.keys(), &table)
 }
 
 /// Each of `keys` with its doc, its range and its value in `table`, in the order of `keys`.
