@@ -2,6 +2,7 @@
 node replayed alone against it, a changed parameter caught at the tick it first shows, two
 recordings of one run (one on a loaded machine) the same, and a live recorder stopped or killed."""
 
+import contextlib
 import json
 import os
 import signal
@@ -241,15 +242,15 @@ def test_a_live_recorder_finishes_its_file_on_sigterm_and_a_killed_one_leaves_it
         stack.close()
 
 
-def test_a_recording_played_to_the_stack_shows_on_the_dashboard_marked_as_a_replay(braced, tmp_path):
-    import websockets.sync.client
-
-    path, _ = braced
+@contextlib.contextmanager
+def played_to_a_gateway(path: Path, tmp_path: Path, speed: float):
+    """`brace replay --to-stack` of `path` at `speed` on a private endpoint, with a gateway on it:
+    yields (the environment, the player's process, the gateway's WebSocket URL)."""
     e = env() | {"BRACE_ZENOH_ENDPOINT": f"tcp/127.0.0.1:{free_port()}"}
     config = tmp_path / "gateway.toml"
     config.write_text(f'extends = "{Path(e["BRACE_ROOT"]) / "config" / "brace.toml"}"\n[gateway]\nport = 0\n')
     play = subprocess.Popen(
-        [str(BRACE), "replay", str(path), "--to-stack", "--speed", "0.5", "--json"],
+        [str(BRACE), "replay", str(path), "--to-stack", "--speed", str(speed), "--json"],
         env=e,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -264,7 +265,21 @@ def test_a_recording_played_to_the_stack_shows_on_the_dashboard_marked_as_a_repl
             lines.append(gateway.stderr.readline())
         line = lines[-1]
         assert "dashboard and REST API on http://" in line, lines
-        url = line.split(" on ", 1)[1].strip().replace("http://", "ws://") + "api/v1/telemetry"
+        yield e, play, line.split(" on ", 1)[1].strip().replace("http://", "ws://") + "api/v1/telemetry"
+    finally:
+        for p in (play, gateway):
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_a_recording_played_to_the_stack_shows_on_the_dashboard_marked_as_a_replay(braced, tmp_path):
+    import websockets.sync.client
+
+    path, _ = braced
+    with played_to_a_gateway(path, tmp_path, speed=0.5) as (_, play, url):
         with websockets.sync.client.connect(url, open_timeout=10) as ws:
             frames = [json.loads(ws.recv(timeout=10)) for _ in range(30)]
         running = [f for f in frames if f["tick"] is not None]
@@ -279,10 +294,44 @@ def test_a_recording_played_to_the_stack_shows_on_the_dashboard_marked_as_a_repl
         assert play.returncode == 0, err
         report = json.loads(out)
         assert report["messages_published"] > 10_000 and abs(report["achieved_speed"] - 0.5) < 0.1, report
-    finally:
-        for p in (play, gateway):
-            p.send_signal(signal.SIGINT)
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+
+
+def test_the_gateways_recorded_telemetry_frames_replay_and_a_changed_fall_limit_is_caught_at_its_frame(
+    braced, tmp_path
+):
+    path, _ = braced
+    live = tmp_path / "live.mcap"
+    # The braced push (3 s, pushed at 2 s) played at half speed; 4 s of it recorded live.
+    with played_to_a_gateway(path, tmp_path, speed=0.5) as (e, _, _):
+        out = subprocess.run(
+            [str(BRACE), "record", "--out", str(live), "--duration", "4", "--json"],
+            env=e,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert out.returncode == 0, out.stderr
+    stats = json.loads(out.stdout)
+    frames_key = next(k for k in stats["channels"] if k.endswith("/gateway/telemetry"))
+    assert stats["channels"][frames_key] > 50 and any(k.endswith("/sim/scene") for k in stats["channels"]), stats
+
+    report = json.loads(brace("replay", str(live), "--node", "gateway", "--json", timeout=60).stdout)
+    assert report["mismatches"] == 0 and report["messages_compared"] > 50, report
+    assert report["not_compared"] < 5, report
+
+    # A fall limit at half the largest tilt the frames show: the replayed gateway calls a fall the
+    # recorded one did not, first at the first compared frame past the limit.
+    with live.open("rb") as f:
+        frames = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[frames_key])]
+    compared = [f for f in frames if f["truth"] is not None][report["not_compared"] :]
+    tilts = [max(abs(f["truth"]["rpy_rad"][0]), abs(f["truth"]["rpy_rad"][1])) for f in compared]
+    limit = max(tilts) / 2
+    strict = tmp_path / "strict.toml"
+    defaults = Path(env()["BRACE_ROOT"]) / "config" / "brace.toml"
+    strict.write_text(f'extends = "{defaults}"\n[run]\nmax_abs_tilt_rad = {limit}\n')
+    out = brace("--config", str(strict), "replay", str(live), "--node", "gateway", "--json", check=False, timeout=60)
+    changed = json.loads(out.stdout)
+    assert out.returncode == 1 and changed["mismatches"] > 0, changed
+    first = changed["first_divergence"]
+    expected_tick = next(f["tick"] for f, tilt in zip(compared, tilts, strict=True) if tilt > limit)
+    assert (first["key"], first["field"], first["tick"]) == ("gateway/telemetry", "fallen", expected_tick), first

@@ -31,6 +31,7 @@ class Keys:
     cmd_velocity: str
     cmd_gait: str
     cmd_controller: str
+    gateway_telemetry: str
     alive_prefix: str
 
     @staticmethod
@@ -62,6 +63,7 @@ class Keys:
             cmd_velocity=full["cmd_velocity"],
             cmd_gait=full["cmd_gait"],
             cmd_controller=full["cmd_controller"],
+            gateway_telemetry=full["gateway_telemetry"],
             alive_prefix=full["alive"],
         )
 

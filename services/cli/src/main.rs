@@ -10,6 +10,7 @@ mod kinematics_cmd;
 mod launcher;
 mod recording;
 mod replay;
+mod replay_frames;
 mod runner;
 mod stats;
 mod sweep;
@@ -123,7 +124,8 @@ enum Cmd {
     Replay {
         /// An MCAP file written by `brace run --record F.mcap` or `brace record`.
         recording: PathBuf,
-        /// The node: estimator, stepping, mpc, perception or control.
+        /// The node: estimator, stepping, mpc, perception or control; or gateway, whose telemetry
+        /// frames (in a recording of a live stack) are rebuilt from the messages they name.
         #[arg(long, required_unless_present = "to_stack", conflicts_with = "to_stack")]
         node: Option<String>,
         /// Play the whole recording onto the configured endpoint instead (for the dashboard and
@@ -596,6 +598,17 @@ async fn record_cmd(
     }
     let session = open_session(&config.zenoh, Role::Member).await?;
     let recorder = recording::Recorder::start(&session, &keys, &exprs, out, "brace record (live)", config).await?;
+    // A live stack puts sim/scene only when a run starts: the recording begins with the scene in
+    // force, so that a node's replay (which needs it) works without a reset during the recording.
+    if recording::records_key(&exprs, &keys.sim_scene)
+        && let Some(scene) = recording::query_scene(&session, &keys).await
+    {
+        recorder.write(recording::Received {
+            key: keys.sim_scene.clone(),
+            payload: scene,
+            log_time_ns: recording::now_ns(),
+        });
+    }
     eprintln!("brace record: {} -> {} (SIGINT or SIGTERM ends it)", exprs.join(" "), out.display());
     let mut stop = launcher::StopSignals::new()?;
     let until = async {

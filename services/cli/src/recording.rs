@@ -28,6 +28,9 @@ pub const TRUTH_METADATA: &str = "truth";
 /// (TOML): replay runs a node with it unless told otherwise.
 pub const CONFIG_METADATA: &str = "config";
 
+/// The message encoding of the gateway's telemetry frames (JSON text, no schema).
+pub const JSON_ENCODING: &str = "json";
+
 /// How long the writer leaves a chunk open at most.
 const FLUSH_EVERY: Duration = Duration::from_secs(1);
 
@@ -102,12 +105,33 @@ pub struct RecordingStats {
     pub undecodable_messages: u64,
 }
 
+/// What a channel's messages are.
+#[derive(Debug, Clone)]
+enum Payload {
+    /// A brace.proto message.
+    Protobuf(MessageDescriptor),
+    /// The gateway's telemetry frames (JSON with the simulated time in `t_s`).
+    TelemetryFrame,
+    /// Not a catalogued key's.
+    Unknown,
+}
+
+/// The simulated time of a telemetry frame, ns (None: it has none, or is not JSON).
+fn frame_time_ns(payload: &[u8]) -> Option<u64> {
+    #[derive(serde::Deserialize)]
+    struct FrameTime {
+        t_s: Option<f64>,
+    }
+    let t = serde_json::from_slice::<FrameTime>(payload).ok()?.t_s?;
+    Some((t.max(0.0) * 1e9).round() as u64)
+}
+
 /// An MCAP file being written: channels and schemas are added as their first message arrives.
 pub struct McapWriter {
     writer: mcap::Writer<BufWriter<File>>,
     keys: Keys,
-    /// Per topic: its channel id and the descriptor of its message (None: not a catalogued key).
-    channels: HashMap<String, (u16, Option<MessageDescriptor>)>,
+    /// Per topic: its channel id and what its messages are.
+    channels: HashMap<String, (u16, Payload)>,
     latest_sim_time_ns: u64,
     stats: RecordingStats,
 }
@@ -140,16 +164,17 @@ impl McapWriter {
 
     /// Writes one received message on its key's channel.
     pub fn write(&mut self, received: &Received) -> Result<()> {
-        let (channel_id, descriptor) = self.channel(&received.key)?;
-        let publish_time = match &descriptor {
-            Some(d) => match read_header(d, &received.payload) {
+        let (channel_id, payload) = self.channel(&received.key)?;
+        let publish_time = match &payload {
+            Payload::Protobuf(d) => match read_header(d, &received.payload) {
                 Ok(header) => header.as_ref().map(sim_time_ns),
                 Err(_) => {
                     self.stats.undecodable_messages += 1;
                     None
                 }
             },
-            None => {
+            Payload::TelemetryFrame => frame_time_ns(&received.payload),
+            Payload::Unknown => {
                 self.stats.unknown_messages += 1;
                 None
             }
@@ -170,22 +195,29 @@ impl McapWriter {
     }
 
     /// The channel of `key`, added with its schema on first use.
-    fn channel(&mut self, key: &str) -> Result<(u16, Option<MessageDescriptor>)> {
+    fn channel(&mut self, key: &str) -> Result<(u16, Payload)> {
         if let Some(c) = self.channels.get(key) {
             return Ok(c.clone());
         }
-        let descriptor = self.keys.message_of(key).and_then(message_descriptor);
-        let (schema_id, encoding) = match &descriptor {
-            Some(d) => (self.writer.add_schema(d.full_name(), "protobuf", msg::FILE_DESCRIPTOR_SET)?, "protobuf"),
-            None => (0, "application/octet-stream"),
+        let payload = match self.keys.message_of(key).and_then(message_descriptor) {
+            Some(d) => Payload::Protobuf(d),
+            None if key == self.keys.gateway_telemetry => Payload::TelemetryFrame,
+            None => Payload::Unknown,
+        };
+        let (schema_id, encoding) = match &payload {
+            Payload::Protobuf(d) => {
+                (self.writer.add_schema(d.full_name(), "protobuf", msg::FILE_DESCRIPTOR_SET)?, "protobuf")
+            }
+            Payload::TelemetryFrame => (0, JSON_ENCODING),
+            Payload::Unknown => (0, "application/octet-stream"),
         };
         let mut metadata = BTreeMap::new();
         if key == self.keys.sim_truth {
             metadata.insert(TRUTH_METADATA.to_string(), "true".to_string());
         }
         let id = self.writer.add_channel(schema_id, key, encoding, &metadata)?;
-        self.channels.insert(key.to_string(), (id, descriptor.clone()));
-        Ok((id, descriptor))
+        self.channels.insert(key.to_string(), (id, payload.clone()));
+        Ok((id, payload))
     }
 
     /// Closes the open chunk: what is written so far reads even if the process dies.
@@ -260,6 +292,11 @@ impl Recorder {
         Ok(Recorder { subscribers, sender, writer })
     }
 
+    /// Writes a message that no subscription brought (a query's answer), after what is queued.
+    pub fn write(&self, received: Received) {
+        let _ = self.sender.send(received);
+    }
+
     /// Stops listening, writes what is queued and finishes the file.
     pub async fn stop(self) -> Result<RecordingStats> {
         let Recorder { subscribers, sender, writer } = self;
@@ -270,6 +307,24 @@ impl Recorder {
         tokio::task::spawn_blocking(move || writer.join().map_err(|_| anyhow::anyhow!("the recorder panicked"))?)
             .await?
     }
+}
+
+/// Whether any of `exprs` (key expressions) matches `key`.
+pub fn records_key(exprs: &[String], key: &str) -> bool {
+    use zenoh::key_expr::KeyExpr;
+    let Ok(key) = KeyExpr::try_from(key) else { return false };
+    exprs.iter().any(|e| KeyExpr::try_from(e.as_str()).is_ok_and(|e| e.intersects(&key)))
+}
+
+/// The scene in force, as the simulator answers it on sim/scene (None: no answer within 2 s).
+pub async fn query_scene(session: &Session, keys: &Keys) -> Option<Vec<u8>> {
+    let replies = session.get(keys.sim_scene.clone()).timeout(Duration::from_secs(2)).await.ok()?;
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            return Some(sample.payload().to_bytes().into_owned());
+        }
+    }
+    None
 }
 
 /// A recorded message.

@@ -21,7 +21,7 @@ use serde::Serialize;
 use zenoh::Wait;
 
 use crate::launcher;
-use crate::recording::{Recorded, message_descriptor, read_header, read_mcap};
+use crate::recording::{Recorded, Recording, message_descriptor, read_header, read_mcap};
 
 /// Fields that measure wall time on the machine that ran the node: never the same twice.
 pub const WALL_CLOCK_FIELDS: &[&str] = &["brace.v1.MpcSolution.solve_us", "brace.v1.WallList.compute_us"];
@@ -69,6 +69,9 @@ pub struct ReplayReport {
     pub missing: u64,
     /// Outputs the node gave that the recording does not hold.
     pub extra: u64,
+    /// Recorded outputs not compared: the gateway's frames built from a message the recording
+    /// lacks, and its first complete one (what it had sent before the recording began is unknown).
+    pub not_compared: u64,
     pub first_divergence: Option<Divergence>,
     /// Per field, what counts as equal: "ignored (wall time)" or the float tolerance.
     pub tolerances: BTreeMap<String, String>,
@@ -90,7 +93,7 @@ struct Ticked<'a> {
 }
 
 /// The robot id of a recording's topics (brace/<robot_id>/...).
-fn robot_of(messages: &[Recorded]) -> Result<String> {
+pub(crate) fn robot_of(messages: &[Recorded]) -> Result<String> {
     let topic = &messages.first().context("the recording holds no message")?.topic;
     let id = topic.strip_prefix("brace/").and_then(|r| r.split('/').next());
     id.map(str::to_string).with_context(|| format!("topic {topic:?} is not brace/<robot_id>/..."))
@@ -115,7 +118,7 @@ fn ticked<'a>(messages: &'a [Recorded], robot_id: &str) -> Vec<Ticked<'a>> {
 }
 
 /// The keys (under brace/<robot_id>/) of catalogue entries `names`.
-fn rest_keys(names: &[String]) -> Vec<String> {
+pub(crate) fn rest_keys(names: &[String]) -> Vec<String> {
     let probe = Keys::new("r").expect("a valid robot id");
     names
         .iter()
@@ -186,20 +189,39 @@ impl Answers {
     }
 }
 
+/// The node whose outputs are telemetry frames (replayed through its core, see [`crate::replay_frames`]).
+pub const GATEWAY: &str = "gateway";
+
+/// The configuration a replayed node runs with, and where it came from: `--config` ("--config"),
+/// else the one the recording was made with ("recording").
+pub(crate) fn node_config(
+    file: &Recording,
+    given: Option<BraceConfig>,
+    path: &std::path::Path,
+) -> Result<(String, BraceConfig)> {
+    Ok(match given {
+        Some(c) => ("--config".to_string(), c),
+        None => ("recording".to_string(), file.config().with_context(|| path.display().to_string())?),
+    })
+}
+
 pub async fn replay_node(opts: ReplayOptions) -> Result<ReplayReport> {
     let ReplayOptions { root, recording, node, config, until_tick, tolerance } = opts;
+    if node == GATEWAY {
+        let file = read_mcap(&recording)?;
+        let (config_source, config) = node_config(&file, config, &recording)?;
+        return crate::replay_frames::replay_gateway(&file, recording, config_source, config, until_tick, tolerance);
+    }
     let graph_node = Graph::get().node(&node).filter(|n| n.runs == Runs::Rust && n.in_control_loop());
     let Some(graph_node) = graph_node else {
-        anyhow::bail!("--node {node:?}: one of {}", Graph::get().control_loop_services().join(", "));
+        let nodes = Graph::get().control_loop_services().join(", ");
+        anyhow::bail!("--node {node:?}: one of {nodes} or {GATEWAY} (its telemetry frames)");
     };
     let file = read_mcap(&recording)?;
     let (messages, complete) = (&file.messages, file.complete);
     let recorded_robot = robot_of(messages)?;
     let ticked = ticked(messages, &recorded_robot);
-    let (config_source, config) = match config {
-        Some(c) => ("--config".to_string(), c),
-        None => ("recording".to_string(), file.config().with_context(|| recording.display().to_string())?),
-    };
+    let (config_source, config) = node_config(&file, config, &recording)?;
     let scene_key = rest_keys(&["sim_scene".to_string()]).remove(0);
     let scenario = ticked
         .iter()
@@ -223,6 +245,7 @@ pub async fn replay_node(opts: ReplayOptions) -> Result<ReplayReport> {
         mismatches: divergences.len() as u64,
         missing: answers.missing.len() as u64,
         extra: answers.extra.len() as u64,
+        not_compared: 0,
         first_divergence: divergences.into_iter().min_by_key(|d| d.tick),
         tolerances: tolerances(&schedule.outputs, tolerance),
         startup_s: answers.startup_s,
@@ -517,7 +540,7 @@ fn value_difference(a: &Value, b: &Value, path: &str, tol: f64) -> Option<(Strin
 }
 
 /// Equal bit for bit (NaN included), or within `tol` when it is above 0.
-fn floats_agree(x: f64, y: f64, tol: f64) -> bool {
+pub(crate) fn floats_agree(x: f64, y: f64, tol: f64) -> bool {
     x.to_bits() == y.to_bits() || (tol > 0.0 && (x - y).abs() <= tol)
 }
 

@@ -34,6 +34,7 @@ struct Catalogue {
     cmd_velocity: Entry,
     cmd_gait: Entry,
     cmd_controller: Entry,
+    gateway_telemetry: Entry,
     alive: Entry,
 }
 
@@ -61,6 +62,8 @@ pub struct Keys {
     pub cmd_velocity: String,
     pub cmd_gait: String,
     pub cmd_controller: String,
+    /// The gateway's telemetry frames (JSON text, not a brace.proto message).
+    pub gateway_telemetry: String,
     alive_prefix: String,
 }
 
@@ -94,6 +97,7 @@ impl Keys {
             cmd_velocity: full(c.cmd_velocity),
             cmd_gait: full(c.cmd_gait),
             cmd_controller: full(c.cmd_controller),
+            gateway_telemetry: full(c.gateway_telemetry),
             alive_prefix: full(c.alive),
         })
     }

@@ -107,6 +107,10 @@ impl Gateway {
             .declare_token(keys.alive("gateway"))
             .await
             .map_err(|e| anyhow::anyhow!("liveliness token for gateway: {e}"))?;
+        let frame_publisher = session
+            .declare_publisher(keys.gateway_telemetry.clone())
+            .await
+            .map_err(|e| anyhow::anyhow!("publisher of {}: {e}", keys.gateway_telemetry))?;
         let (session, keys, url_out) = (session.clone(), keys.clone(), url.clone());
         let thread = std::thread::Builder::new().name("brace-gateway".into()).spawn(move || -> Result<()> {
             lower_this_threads_priority();
@@ -148,6 +152,7 @@ impl Gateway {
                     opts.config.run.clone(),
                     cfg.telemetry_rate_hz,
                     frames_tx,
+                    frame_publisher,
                     shutdown.clone(),
                 ));
                 tokio::spawn(node::refresh_loop(session.clone(), keys.clone(), live.clone(), shutdown.clone()));

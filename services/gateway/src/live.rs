@@ -2,7 +2,7 @@
 //! `GET /api/v1/state` and of the telemetry frames. Pure: the node feeds it decoded messages and the
 //! wall clock's readings.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 
 use brace_core::Controller;
 use brace_core::config::RunConfig;
@@ -23,6 +23,21 @@ pub struct Fall {
     pub reason: &'static str,
 }
 
+/// The catalogue entries (proto/keys.toml) the gateway reads, one [`Inbox`] slot each: what it
+/// subscribes to, the names a telemetry frame's `source_ticks` uses, and what a replay of the frames
+/// feeds back (the graph's gateway node reads exactly these).
+pub const SOURCES: [&str; 9] = [
+    "sim_truth",
+    "sim_status",
+    "sim_lidar",
+    "estimator_state",
+    "step_plan",
+    "mpc_solution",
+    "perception_walls",
+    "joint_cmd",
+    "control_recovery",
+];
+
 /// The newest raw payload of each key, as the Zenoh callbacks leave them: a callback holds this lock
 /// only to swap a buffer in (it runs on the thread that also delivers the control loop's messages, so
 /// it must never wait on JSON being built). [`Live::absorb`] decodes them when a reader needs them.
@@ -37,6 +52,30 @@ pub struct Inbox {
     pub joint_cmd: Option<Vec<u8>>,
     pub walls: Option<Vec<u8>>,
     pub recovery: Option<Vec<u8>>,
+}
+
+impl Inbox {
+    /// Parks the newest payload of catalogue entry `source`, received at `arrived_s` (s on the
+    /// node's monotonic clock); false for an entry that is not one of [`SOURCES`].
+    pub fn park(&mut self, source: &str, bytes: Vec<u8>, arrived_s: f64) -> bool {
+        let slot = match source {
+            "sim_truth" => {
+                self.truth = Some((bytes, arrived_s));
+                return true;
+            }
+            "sim_status" => &mut self.status,
+            "sim_lidar" => &mut self.lidar,
+            "estimator_state" => &mut self.estimate,
+            "step_plan" => &mut self.plan,
+            "mpc_solution" => &mut self.mpc,
+            "perception_walls" => &mut self.walls,
+            "joint_cmd" => &mut self.joint_cmd,
+            "control_recovery" => &mut self.recovery,
+            _ => return false,
+        };
+        *slot = Some(bytes);
+        true
+    }
 }
 
 #[derive(Debug, Default)]
@@ -71,6 +110,8 @@ pub struct Live {
     pub viewer_url: Option<String>,
     /// When the newest truth arrived, s on the node's monotonic clock.
     pub last_truth_wall_s: Option<f64>,
+    /// The tick of the message held from each of [`SOURCES`]: what a frame was built from.
+    source_ticks: BTreeMap<&'static str, u64>,
 }
 
 fn arr(v: &Option<Vec3>) -> [f64; 3] {
@@ -166,30 +207,46 @@ impl Live {
             self.on_truth(t, run);
             self.last_truth_wall_s = Some(arrived_s);
         }
-        if let Some(m) = take(&mut inbox.estimate) {
+        if let Some(m) = take::<BaseState>(&mut inbox.estimate) {
+            self.hold("estimator_state", m.header);
             self.estimate = Some(m);
         }
-        if let Some(m) = take(&mut inbox.plan) {
+        if let Some(m) = take::<StepPlan>(&mut inbox.plan) {
+            self.hold("step_plan", m.header);
             self.plan = Some(m);
         }
-        if let Some(m) = take(&mut inbox.mpc) {
+        if let Some(m) = take::<MpcSolution>(&mut inbox.mpc) {
+            self.hold("mpc_solution", m.header);
             self.mpc = Some(m);
         }
-        if let Some(m) = take(&mut inbox.status) {
+        if let Some(m) = take::<SimStatus>(&mut inbox.status) {
+            self.hold("sim_status", m.header);
             self.status = Some(m);
         }
-        if let Some(m) = take(&mut inbox.lidar) {
+        if let Some(m) = take::<LidarScan>(&mut inbox.lidar) {
+            self.hold("sim_lidar", m.header);
             self.lidar = Some(m);
         }
         if let Some(m) = take::<JointCommand>(&mut inbox.joint_cmd) {
+            self.hold("joint_cmd", m.header);
             self.on_joint_command(&m);
         }
-        if let Some(m) = take(&mut inbox.walls) {
+        if let Some(m) = take::<msg::WallList>(&mut inbox.walls) {
+            self.hold("perception_walls", m.header);
             self.detected = Some(m);
         }
-        if let Some(m) = take(&mut inbox.recovery) {
+        if let Some(m) = take::<msg::RecoveryState>(&mut inbox.recovery) {
+            self.hold("control_recovery", m.header);
             self.recovery = Some(m);
         }
+    }
+
+    /// Notes the tick of the message now held from `source` (none: a message without a header).
+    fn hold(&mut self, source: &'static str, header: Option<msg::Header>) {
+        match header {
+            Some(h) => self.source_ticks.insert(source, h.tick),
+            None => self.source_ticks.remove(source),
+        };
     }
 
     pub fn on_truth(&mut self, t: GroundTruth, run: &RunConfig) {
@@ -203,8 +260,12 @@ impl Live {
             self.lidar_sent_tick = None;
             self.detected = None;
             self.recovery = None;
+            for dropped in ["sim_lidar", "perception_walls", "control_recovery"] {
+                self.source_ticks.remove(dropped);
+            }
         }
         self.last_truth_tick = Some(h.tick);
+        self.hold("sim_truth", t.header);
         let com_z = t.com_position_world_m.map(|p| p.z).unwrap_or(0.0);
         let first = *self.first_com_z_m.get_or_insert(com_z);
         if self.fallen.is_none() {
@@ -456,6 +517,7 @@ impl Live {
                 .as_ref()
                 .filter(|r| r.has_target)
                 .map(|r| r3(arr(&r.hand_target_world_m))),
+            "source_ticks": self.source_ticks,
         });
         if let Some(scan) = &self.lidar {
             let tick = scan.header.map(|h| h.tick);
@@ -505,6 +567,19 @@ mod tests {
     }
 
     #[test]
+    fn the_sources_are_what_the_graph_says_the_gateway_reads_and_each_has_a_slot() {
+        let graph = brace_core::graph::Graph::get();
+        let reads: BTreeSet<&str> = graph.node("gateway").unwrap().reads.iter().map(String::as_str).collect();
+        assert_eq!(reads, SOURCES.into_iter().collect());
+        let mut inbox = Inbox::default();
+        for source in SOURCES {
+            assert!(inbox.park(source, vec![1], 0.0), "{source}");
+        }
+        assert!(inbox.truth.is_some() && inbox.recovery.is_some() && inbox.walls.is_some());
+        assert!(!inbox.park("cmd_push", vec![1], 0.0), "not read by the gateway");
+    }
+
+    #[test]
     fn absorb_decodes_only_the_newest_payload_of_each_key() {
         let mut inbox = Inbox {
             truth: Some((truth(7, 0.7, 0.0).encode_to_vec(), 1.5)),
@@ -519,6 +594,7 @@ mod tests {
             (Some(7), Some(1.5), Some("stand"))
         );
         assert!(live.status.is_none(), "an undecodable payload is dropped");
+        assert_eq!(live.telemetry_frame()["source_ticks"], json!({"sim_truth": 7}), "a command without a header");
         assert!(inbox.truth.is_none() && inbox.joint_cmd.is_none() && inbox.status.is_none());
         live.absorb(&mut inbox, &RunConfig::default());
         assert_eq!(live.tick(), Some(7), "nothing new: nothing changes");

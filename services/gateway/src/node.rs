@@ -4,7 +4,8 @@
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use anyhow::Result;
+use anyhow::{Context, Result};
+use brace_core::graph::key_expr;
 use brace_core::keys::Keys;
 use brace_core::msg;
 use prost::Message;
@@ -14,7 +15,7 @@ use zenoh::sample::SampleKind;
 
 use crate::api::ResetTarget;
 use crate::http::{BusReply, BusRequest, Outgoing};
-use crate::live::{Inbox, Live};
+use crate::live::{Inbox, Live, SOURCES};
 
 /// Subscribes to everything the dashboard shows; the returned guards keep the subscriptions. The
 /// callbacks only park the newest payload in `inbox`.
@@ -26,31 +27,22 @@ pub async fn subscribe(
     started: Instant,
 ) -> Result<Vec<Box<dyn std::any::Any + Send>>> {
     let mut guards: Vec<Box<dyn std::any::Any + Send>> = Vec::new();
-    macro_rules! park {
-        ($key:expr, |$slot:ident, $bytes:ident| $body:expr) => {{
-            let inbox = inbox.clone();
-            let sub = session
-                .declare_subscriber($key.clone())
-                .callback(move |sample| {
-                    let $bytes = sample.payload().to_bytes().into_owned();
-                    if let Ok(mut $slot) = inbox.lock() {
-                        $body;
-                    }
-                })
-                .await
-                .map_err(|e| anyhow::anyhow!("subscribe {}: {e}", $key))?;
-            guards.push(Box::new(sub));
-        }};
+    for source in SOURCES {
+        let (key, _) = key_expr(keys, source).with_context(|| format!("{source} is not in proto/keys.toml"))?;
+        let inbox = inbox.clone();
+        let sub = session
+            .declare_subscriber(key.clone())
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes().into_owned();
+                let arrived_s = started.elapsed().as_secs_f64();
+                if let Ok(mut i) = inbox.lock() {
+                    i.park(source, bytes, arrived_s);
+                }
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("subscribe {key}: {e}"))?;
+        guards.push(Box::new(sub));
     }
-    park!(keys.sim_truth, |i, b| i.truth = Some((b, started.elapsed().as_secs_f64())));
-    park!(keys.estimator_state, |i, b| i.estimate = Some(b));
-    park!(keys.step_plan, |i, b| i.plan = Some(b));
-    park!(keys.mpc_solution, |i, b| i.mpc = Some(b));
-    park!(keys.sim_status, |i, b| i.status = Some(b));
-    park!(keys.sim_lidar, |i, b| i.lidar = Some(b));
-    park!(keys.joint_cmd, |i, b| i.joint_cmd = Some(b));
-    park!(keys.perception_walls, |i, b| i.walls = Some(b));
-    park!(keys.control_recovery, |i, b| i.recovery = Some(b));
     let (live_alive, keys_alive) = (live.clone(), keys.clone());
     let alive = session
         .liveliness()
@@ -78,13 +70,16 @@ pub async fn subscribe(
     Ok(guards)
 }
 
-/// Builds a telemetry frame every 1 / `rate_hz` s into `frames` until `shutdown`.
+/// Builds a telemetry frame every 1 / `rate_hz` s (when a new tick came) into `frames`, for the
+/// WebSockets, and publishes each one on gateway/telemetry, for recorders (Zenoh sends it only
+/// where a subscriber matches), until `shutdown`.
 pub async fn telemetry_ticker(
     live: Arc<Mutex<Live>>,
     inbox: Arc<Mutex<Inbox>>,
     run: brace_core::config::RunConfig,
     rate_hz: f64,
     frames: watch::Sender<Arc<str>>,
+    publisher: zenoh::pubsub::Publisher<'static>,
     mut shutdown: watch::Receiver<bool>,
 ) {
     let mut interval = tokio::time::interval(Duration::from_secs_f64(1.0 / rate_hz));
@@ -95,18 +90,22 @@ pub async fn telemetry_ticker(
             _ = interval.tick() => {}
             _ = shutdown.changed() => return,
         }
-        let Ok(mut l) = live.lock() else { return };
-        if let Ok(mut i) = inbox.lock() {
-            l.absorb(&mut i, &run);
+        let frame = {
+            let Ok(mut l) = live.lock() else { return };
+            if let Ok(mut i) = inbox.lock() {
+                l.absorb(&mut i, &run);
+            }
+            // No new tick (no run, or the simulator paused): nothing new to send.
+            if l.tick().is_none() || l.tick() == last_tick {
+                continue;
+            }
+            last_tick = l.tick();
+            l.telemetry_frame().to_string()
+        };
+        if let Err(e) = publisher.put(frame.clone()).await {
+            tracing::warn!("publish a telemetry frame: {e}");
         }
-        // No new tick (no run, or the simulator paused): nothing new to send.
-        if l.tick().is_none() || l.tick() == last_tick {
-            continue;
-        }
-        last_tick = l.tick();
-        let frame = l.telemetry_frame();
-        drop(l);
-        frames.send_replace(Arc::from(frame.to_string()));
+        frames.send_replace(Arc::from(frame));
     }
 }
 
