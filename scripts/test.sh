@@ -2,7 +2,9 @@
 # Runs every test of brace on a fresh machine: sets up what is missing (scripts/setup.sh), then
 # formatting and lint checks, the Rust unit tests, and the Python tests (simulator core, the
 # simulator's Zenoh node, kinematics against MuJoCo, closed-loop runs through the CLI, the gateway's
-# REST / WebSocket / fuzz tests and the dashboard in headless Chromium).
+# REST / WebSocket / fuzz tests and the dashboard in headless Chromium), then the container test
+# (images built here, the stack in containers; as root it installs and starts the engine, elsewhere
+# it says why it skips).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -30,11 +32,14 @@ step "cargo clippy -D warnings"
 cargo clippy --release --workspace --all-targets --quiet -- -D warnings
 
 step "ruff"
-.venv/bin/ruff check sim tests
-.venv/bin/ruff format --check sim tests
+.venv/bin/ruff check sim tests scripts
+.venv/bin/ruff format --check sim tests scripts
 
 step "cargo test (release profile: shares the build with the binary)"
 cargo test --release --workspace --quiet
 
 step "pytest"
 .venv/bin/python -m pytest -q
+
+step "containers (scripts/containers.sh test)"
+./scripts/containers.sh test

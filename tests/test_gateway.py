@@ -14,9 +14,9 @@ import pytest
 import websockets.sync.client
 import zenoh
 
+from brace_sim.bus import zenoh_config
 from brace_sim.keys import Keys
 from brace_sim.proto import brace_pb2 as pb
-from brace_sim.service import zenoh_config
 
 from .test_up import running_stack
 

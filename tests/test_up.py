@@ -13,9 +13,9 @@ from collections.abc import Iterator
 
 import zenoh
 
+from brace_sim.bus import zenoh_config
 from brace_sim.keys import Keys
 from brace_sim.proto import brace_pb2 as pb
-from brace_sim.service import zenoh_config
 
 from .test_closed_loop import BRACE, children_of, env
 

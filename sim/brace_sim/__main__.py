@@ -13,9 +13,10 @@ from pathlib import Path
 
 import zenoh
 
+from brace_sim.bus import zenoh_config
 from brace_sim.config import SimConfig, load_document
 from brace_sim.keys import Keys
-from brace_sim.service import SimNode, zenoh_config
+from brace_sim.service import SimNode
 
 
 def main(argv: list[str] | None = None) -> int:

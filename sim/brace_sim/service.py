@@ -35,15 +35,6 @@ class RunEnded(Exception):
         self.error = error
 
 
-def zenoh_config(endpoint: str, mode: str = "peer", connect: list[str] | None = None) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", f'"{mode}"')
-    conf.insert_json5("connect/endpoints", str([endpoint, *(connect or [])]).replace("'", '"'))
-    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]' if mode == "peer" else "[]")
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
-
-
 def percentile_stats(samples_s: list[float], out: "pb.LatencyStats") -> None:
     out.samples = len(samples_s)
     if samples_s:

@@ -25,9 +25,9 @@ import viser
 import zenoh
 
 from brace_sim import world
+from brace_sim.bus import zenoh_config
 from brace_sim.keys import Keys
 from brace_sim.proto import brace_pb2 as pb
-from brace_sim.service import zenoh_config
 
 log = logging.getLogger("brace.viewer")
 

@@ -10,10 +10,11 @@ import time
 import pytest
 import zenoh
 
+from brace_sim.bus import zenoh_config
 from brace_sim.config import SimConfig
 from brace_sim.keys import Keys
 from brace_sim.proto import brace_pb2 as pb
-from brace_sim.service import SimNode, zenoh_config
+from brace_sim.service import SimNode
 
 
 def free_port() -> int:

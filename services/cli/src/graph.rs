@@ -7,18 +7,77 @@ use brace_core::keys::Keys;
 /// The header of the generated docker/compose.yaml.
 const COMPOSE_HEADER: &str = "\
 # Generated from services/graph.toml by `brace graph --compose`: do not edit; a test checks it.
-# Router-based deployment: multicast does not cross a Docker bridge, so every container connects to
-# the zenohd router in client mode. `docker compose -f docker/compose.yaml up --build`.
-# Run ./scripts/setup.sh first (the gateway image takes dashboard/node_modules from the host). The
-# gateway listens on all interfaces inside its container, so it needs a bearer token:
-# `BRACE_GATEWAY_TOKEN=... docker compose -f docker/compose.yaml up --build`; the dashboard is then on
-# http://127.0.0.1:8080/ and the 3D view on http://127.0.0.1:8081/. BRACE_CONTROLLER picks the
-# controller the services start with (default srb-mpc-hlip).
-# The simulator waits for a reset on brace/brace/sim/reset (e.g. from `brace run`/`brace up` on the host
-# pointed at the router with BRACE_ZENOH_MODE=client BRACE_ZENOH_ENDPOINT=tcp/127.0.0.1:7447).
+# Every node in its own container, all on the host's network (dockerd may run with --bridge=none):
+# the router listens on BRACE_ZENOH_ENDPOINT (default tcp/127.0.0.1:7447) and every node connects
+# to it in client mode, so that a node that stops or restarts takes no route away from the others.
+# All traffic stays on loopback. The images come from
+# `./scripts/containers.sh build` (a base image built here from Debian's packages, no registry);
+# `./scripts/containers.sh up|down` runs and stops this file. The dashboard is on
+# http://127.0.0.1:${BRACE_GATEWAY_PORT:-8080}/ (loopback, so no token is needed) and the 3D view on
+# port ${BRACE_VIEWER_PORT:-8081}; BRACE_CONTROLLER picks the controller the services start with
+# (default srb-mpc-hlip). The simulator waits for a reset: POST /api/v1/reset.
 ";
 
-const ROUTER: &str = "tcp/router:7447";
+/// The router's endpoint as every container sees it (host networking: the host's loopback).
+const ENDPOINT: &str = "${BRACE_ZENOH_ENDPOINT:-tcp/127.0.0.1:7447}";
+
+/// How compose checks a container's health (its liveliness token: `brace alive NAME`), and the
+/// container's CPU weight. Each check is a `docker exec`, whose machinery (dockerd, containerd, runc)
+/// delays the real-time loop on a small machine: checks are rare, and the stack's containers weigh
+/// more than those host processes (cgroup CPU shares; 1024 is the default).
+fn healthcheck(test: &str) -> String {
+    format!(
+        "    healthcheck: {{ test: {test}, interval: 30s, timeout: 10s, retries: 3, start_period: 30s }}\n    \
+         cpu_shares: 8192\n"
+    )
+}
+
+/// docker/compose.yaml: the router, then one container per node of the graph.
+pub fn compose(graph: &Graph) -> String {
+    let mut out = String::from(COMPOSE_HEADER);
+    out.push_str("services:\n");
+    out.push_str("  router:\n    # Zenoh router (brace router): every node connects to it in client mode\n");
+    out.push_str("    image: brace-router:latest\n    network_mode: host\n");
+    out.push_str(&format!("    environment: {{ BRACE_ZENOH_ENDPOINT: \"{ENDPOINT}\" }}\n"));
+    out.push_str("    restart: on-failure\n");
+    out.push_str(&healthcheck("[\"CMD\", \"brace\", \"alive\"]"));
+    for node in &graph.nodes {
+        out.push_str(&compose_service(node));
+    }
+    out
+}
+
+fn compose_service(node: &Node) -> String {
+    let name = &node.name;
+    let env = format!("BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: \"{ENDPOINT}\"");
+    let python_alive = format!("[\"CMD\", \".venv/bin/python\", \"-m\", \"brace_sim.alive\", \"{name}\"]");
+    let body = match (node.runs, name.as_str()) {
+        (Runs::Python, "sim") => format!(
+            "    image: brace-sim:latest\n    network_mode: host\n    environment: {{ {env} }}\n    restart: on-failure\n{}",
+            healthcheck(&python_alive)
+        ),
+        (Runs::Python, _) => format!(
+            "    image: brace-sim:latest\n    network_mode: host\n    entrypoint: [\".venv/bin/python\", \"-m\", \"brace_sim.{name}\", \
+             \"--endpoint\", \"{ENDPOINT}\", \"--port\", \"${{BRACE_VIEWER_PORT:-8081}}\"]\n    environment: {{ {env} }}\n    \
+             restart: on-failure\n{}",
+            healthcheck(&python_alive)
+        ),
+        (Runs::Rust, _) if node.needed == Needed::RealTime => format!(
+            "    image: brace-services:latest\n    network_mode: host\n    command: [\"service\", \"{name}\"]\n    \
+             environment: {{ {env}, BRACE_GATEWAY_PORT: \"${{BRACE_GATEWAY_PORT:-8080}}\" }}\n    restart: on-failure\n{}",
+            healthcheck(&format!("[\"CMD\", \"brace\", \"alive\", \"{name}\"]"))
+        ),
+        (Runs::Rust, _) => format!(
+            "    image: brace-services:latest\n    network_mode: host\n    command: [\"service\", \"{name}\", \
+             \"--controller\", \"${{BRACE_CONTROLLER:-srb-mpc-hlip}}\"]\n    environment: {{ {env} }}\n    \
+             restart: on-failure\n{}",
+            healthcheck(&format!("[\"CMD\", \"brace\", \"alive\", \"{name}\"]"))
+        ),
+    };
+    // Started, not healthy: a first check comes only after its interval. A node that finds no router
+    // yet exits and is restarted (on-failure).
+    format!("  {name}:\n    # {}\n{body}    depends_on: [router]\n", node.doc)
+}
 
 /// The table `brace graph` prints: each node, what runs it, when it is needed, and its keys.
 pub fn table(graph: &Graph, keys: &Keys) -> String {
@@ -52,44 +111,6 @@ fn key_expr(keys: &Keys, name: &str) -> String {
     brace_core::graph::key_expr(keys, name).map(|(key, _)| key).unwrap_or_else(|| name.to_string())
 }
 
-/// docker/compose.yaml: the router, then one container per node of the graph.
-pub fn compose(graph: &Graph) -> String {
-    let mut out = String::from(COMPOSE_HEADER);
-    out.push_str("services:\n");
-    out.push_str("  router:\n    build: { context: .., dockerfile: docker/Dockerfile.zenohd }\n");
-    out.push_str("    ports: [\"127.0.0.1:7447:7447\"]\n");
-    for node in &graph.nodes {
-        out.push_str(&compose_service(node));
-    }
-    out
-}
-
-fn compose_service(node: &Node) -> String {
-    let name = &node.name;
-    let client_env = format!("{{ BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: \"{ROUTER}\" }}");
-    let body = match (node.runs, name.as_str()) {
-        (Runs::Python, "sim") => format!(
-            "    build: {{ context: .., dockerfile: docker/Dockerfile.sim }}\n    command: [\"--endpoint\", \"{ROUTER}\"]\n    \
-             environment: {{ BRACE_ZENOH_MODE: client }}\n"
-        ),
-        (Runs::Python, _) => format!(
-            "    build: {{ context: .., dockerfile: docker/Dockerfile.sim }}\n    entrypoint: [\".venv/bin/python\", \"-m\", \
-             \"brace_sim.{name}\", \"--endpoint\", \"{ROUTER}\", \"--host\", \"0.0.0.0\"]\n    ports: [\"127.0.0.1:8081:8081\"]\n"
-        ),
-        (Runs::Rust, _) if node.needed == Needed::RealTime => format!(
-            "    build: {{ context: .., dockerfile: docker/Dockerfile.services }}\n    command: [\"service\", \"{name}\"]\n    \
-             environment:\n      BRACE_ZENOH_MODE: client\n      BRACE_ZENOH_ENDPOINT: \"{ROUTER}\"\n      \
-             BRACE_GATEWAY_BIND: \"0.0.0.0\"\n      BRACE_GATEWAY_TOKEN: \"${{BRACE_GATEWAY_TOKEN:?set BRACE_GATEWAY_TOKEN: \
-             the gateway refuses to listen beyond loopback without one}}\"\n    ports: [\"127.0.0.1:8080:8080\"]\n"
-        ),
-        (Runs::Rust, _) => format!(
-            "    build: {{ context: .., dockerfile: docker/Dockerfile.services }}\n    command: [\"service\", \"{name}\", \
-             \"--controller\", \"${{BRACE_CONTROLLER:-srb-mpc-hlip}}\"]\n    environment: {client_env}\n"
-        ),
-    };
-    format!("  {name}:\n    # {}\n{body}    depends_on: [router]\n", node.doc)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -113,13 +134,29 @@ mod tests {
     }
 
     #[test]
-    fn every_loop_service_starts_with_the_configured_controller_and_the_gateway_needs_a_token() {
+    fn every_container_is_on_the_host_network_with_a_healthcheck_and_loop_services_start_with_the_controller() {
         let c = compose(Graph::get());
         assert!(c.contains(
             "command: [\"service\", \"perception\", \"--controller\", \"${BRACE_CONTROLLER:-srb-mpc-hlip}\"]"
         ));
-        assert!(c.contains("command: [\"service\", \"gateway\"]") && c.contains("BRACE_GATEWAY_TOKEN:?"));
+        assert!(c.contains("command: [\"service\", \"gateway\"]") && c.contains("BRACE_GATEWAY_PORT"));
         assert!(c.contains("\"-m\", \"brace_sim.viewer\""));
+        // Host networking everywhere (no bridge), a healthcheck, a CPU weight and a restart policy
+        // for every container, and every node starts after the router.
+        let services = 1 + Graph::get().nodes.len();
+        for (needle, count) in [
+            ("    network_mode: host\n", services),
+            ("    healthcheck: { test: [\"CMD\", ", services),
+            ("    restart: on-failure\n", services),
+            ("    cpu_shares: 8192\n", services),
+            ("    depends_on: [router]\n", services - 1),
+        ] {
+            assert_eq!(c.matches(needle).count(), count, "{needle}");
+        }
+        assert!(
+            !c.contains("ports:") && !c.contains("build:"),
+            "host networking publishes no ports; images come from containers.sh"
+        );
     }
 
     /// The README's diagram is `brace graph --mermaid`'s (regenerate it there when the graph changes).

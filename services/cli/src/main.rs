@@ -101,6 +101,21 @@ enum Cmd {
         #[arg(long, default_value = "stand")]
         controller: String,
     },
+    /// A Zenoh router on the configured endpoint (multicast scouting off), until SIGINT or SIGTERM:
+    /// the hub of a deployment whose processes connect in client mode (the containers').
+    Router,
+    /// Whether services are alive (their Zenoh liveliness tokens), asked in client mode through the
+    /// configured endpoint: exit status 0 when every NAME is (with no NAME, when the endpoint
+    /// answers). The containers' healthcheck.
+    Alive {
+        /// Services (graph nodes: sim, estimator, ..., gateway, viewer).
+        names: Vec<String>,
+        /// How long to wait for the tokens, s.
+        #[arg(long, default_value_t = 2.0)]
+        timeout: f64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Record a running stack's pub/sub traffic (`brace up`, containers, any peer on the configured
     /// endpoint) to an MCAP file, until --duration, SIGINT or SIGTERM (each finishes the file).
     Record {
@@ -364,6 +379,8 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
         }
         Cmd::Record { out, keys, duration, json } => record_cmd(&ctx.config, &out, &keys, duration, json).await?,
         Cmd::Service { name, controller } => service_cmd(ctx, name, controller).await?,
+        Cmd::Router => router_cmd(&ctx.config).await?,
+        Cmd::Alive { names, timeout, json } => return alive_cmd(&ctx.config, &names, timeout, json).await,
         Cmd::Sweep(args) => sweep_cmd(ctx, args).await?,
         Cmd::Compare { dirs, json } => compare_cmd(&dirs, json)?,
         Cmd::Up { port, scenario, controller, no_viewer } => {
@@ -579,6 +596,56 @@ async fn replay_cmd(
         }
     }
     Ok(if report.mismatches == 0 { std::process::ExitCode::SUCCESS } else { std::process::ExitCode::from(1) })
+}
+
+/// `brace router`: a Zenoh router until SIGINT or SIGTERM.
+async fn router_cmd(config: &BraceConfig) -> Result<()> {
+    let session = brace_core::node::open_router(&config.zenoh).await?;
+    eprintln!("brace router: listening on {} (SIGINT or SIGTERM stops it)", config.zenoh.endpoint);
+    launcher::StopSignals::new()?.recv().await;
+    let _ = session.close().await;
+    Ok(())
+}
+
+/// `brace alive NAME...`: exit status 0 when every NAME holds its liveliness token.
+async fn alive_cmd(
+    config: &BraceConfig,
+    names: &[String],
+    timeout_s: f64,
+    json: bool,
+) -> Result<std::process::ExitCode> {
+    let keys = Keys::new(&config.robot_id)?;
+    // A client: a probe that joined as a peer would have every peer connect to it and exchange
+    // declarations, a stall of the control loop at each healthcheck.
+    let mut zenoh = config.zenoh.clone();
+    zenoh.mode = "client".into();
+    let session = open_session(&zenoh, Role::Member).await?;
+    let replies = session
+        .liveliness()
+        .get(keys.alive_all())
+        .timeout(std::time::Duration::from_secs_f64(timeout_s.max(0.1)))
+        .await
+        .map_err(|e| anyhow::anyhow!("liveliness query: {e}"))?;
+    let mut alive = std::collections::BTreeSet::new();
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result()
+            && let Some(name) = keys.service_of_alive_key(sample.key_expr().as_str())
+        {
+            alive.insert(name.to_string());
+        }
+    }
+    let _ = session.close().await;
+    let missing: Vec<&String> = names.iter().filter(|n| !alive.contains(n.as_str())).collect();
+    if json {
+        println!("{}", json!({"endpoint": config.zenoh.endpoint, "alive": alive, "missing": missing}));
+    } else if !missing.is_empty() {
+        eprintln!(
+            "brace alive: not alive: {} (alive: {})",
+            missing.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
+            alive.iter().map(String::as_str).collect::<Vec<_>>().join(", ")
+        );
+    }
+    Ok(if missing.is_empty() { std::process::ExitCode::SUCCESS } else { std::process::ExitCode::from(1) })
 }
 
 /// `brace record`: a live stack's traffic to an MCAP file, until `duration_s`, SIGINT or SIGTERM.

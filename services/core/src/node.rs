@@ -76,6 +76,29 @@ pub async fn open_session(cfg: &ZenohConfig, role: Role) -> Result<Session> {
     zenoh::open(z).await.map_err(|e| anyhow::anyhow!("cannot open zenoh session ({role:?} on {}): {e}", cfg.endpoint))
 }
 
+/// A Zenoh router listening on `cfg.endpoint` (and `cfg.listen`), multicast scouting off: the hub
+/// of a deployment whose processes each connect to it in client mode (`brace router`, the
+/// containers' router). `cfg.config_file` is applied first, as for a session.
+pub async fn open_router(cfg: &ZenohConfig) -> Result<Session> {
+    let mut z = if cfg.config_file.is_empty() {
+        zenoh::Config::default()
+    } else {
+        zenoh::Config::from_file(&cfg.config_file)
+            .map_err(|e| anyhow::anyhow!("zenoh config file {}: {e}", cfg.config_file))?
+    };
+    let mut listen = cfg.listen.clone();
+    listen.push(cfg.endpoint.clone());
+    for (key, value) in [
+        ("mode", "\"router\"".to_string()),
+        ("listen/endpoints", serde_json::to_string(&listen)?),
+        ("connect/endpoints", serde_json::to_string(&cfg.connect)?),
+        ("scouting/multicast/enabled", "false".to_string()),
+    ] {
+        z.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))?;
+    }
+    zenoh::open(z).await.map_err(|e| anyhow::anyhow!("cannot start a zenoh router on {}: {e}", cfg.endpoint))
+}
+
 /// A publisher for per-tick data: reliable, blocking on congestion (lockstep must never lose a
 /// tick), express (no batching delay), declared once and reused.
 pub async fn tick_publisher(session: &Session, key: &str) -> Result<Publisher<'static>> {

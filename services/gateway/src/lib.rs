@@ -53,6 +53,16 @@ pub fn bind_address(cfg: &GatewayConfig, port: u16, token: Option<&str>) -> Resu
     Ok(SocketAddr::new(ip, port))
 }
 
+/// The port to serve on: the caller's (`brace up --port`), else BRACE_GATEWAY_PORT, else
+/// `gateway.port`.
+pub fn port_from(cfg: &GatewayConfig, asked: Option<u16>) -> Result<u16> {
+    match (asked, std::env::var("BRACE_GATEWAY_PORT")) {
+        (Some(port), _) => Ok(port),
+        (None, Ok(port)) => port.parse().with_context(|| format!("BRACE_GATEWAY_PORT = {port:?} is not a port")),
+        (None, Err(_)) => Ok(cfg.port),
+    }
+}
+
 pub struct Options {
     /// Repository root: scenarios/ and dashboard/ are read from it.
     pub root: PathBuf,
@@ -92,7 +102,7 @@ impl Gateway {
         let cfg = opts.config.gateway.clone();
         cfg.check_ranges("gateway").map_err(anyhow::Error::msg)?;
         let token = token_from(&cfg);
-        let addr = bind_address(&cfg, opts.port.unwrap_or(cfg.port), token.as_deref())?;
+        let addr = bind_address(&cfg, port_from(&cfg, opts.port)?, token.as_deref())?;
         let listener =
             std::net::TcpListener::bind(addr).with_context(|| format!("cannot bind the gateway to {addr}"))?;
         listener.set_nonblocking(true)?;

@@ -1,0 +1,138 @@
+"""Faults for the stack in containers (`./scripts/containers.sh faults`, and its test): while the robot
+walks, each container's process in turn is killed (SIGKILL from the host, as a crash would end it),
+and the figures are measured: how long until Docker has restarted it and the gateway reports every
+service alive again, how many restarts Docker counted, whether the robot stayed up, and, when it did
+not, whether a REST reset walks again. Exit status 1 when the stack does not come back to all alive
+by itself or a reset does not walk again. Standard library only: it runs on the host's python3.
+
+Usage: container_faults.py URL DOCKER PROJECT [--json]
+"""
+
+import json
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+
+# Graph order after the router; the gateway last (its own health endpoint goes with it).
+NODES = ["router", "sim", "estimator", "stepping", "mpc", "perception", "control", "viewer", "gateway"]
+BACK_WITHIN_S = 60.0
+# The Docker client and the compose project (from the command line).
+DOCKER, PROJECT = "docker", "brace"
+WALK = {"vx": 0.3, "vy": 0.0, "wz": 0.0}
+
+
+def api(url: str, method: str = "GET", body: dict | None = None, timeout: float = 5.0) -> dict | None:
+    data = None if body is None else json.dumps(body).encode()
+    req = urllib.request.Request(url, data=data, method=method, headers={"content-type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=timeout) as r:
+            return json.loads(r.read())
+    except (urllib.error.URLError, OSError, ValueError):
+        return None
+
+
+def docker(*args: str) -> str:
+    return subprocess.run([DOCKER, *args], capture_output=True, text=True, check=True).stdout.strip()
+
+
+def container(node: str) -> str:
+    return docker(
+        "ps",
+        "-q",
+        "--filter",
+        f"label=com.docker.compose.project={PROJECT}",
+        "--filter",
+        f"label=com.docker.compose.service={node}",
+    )
+
+
+def restarts(node: str) -> int:
+    return int(docker("inspect", "-f", "{{.RestartCount}}", container(node)) or 0)
+
+
+def all_alive(base: str) -> bool:
+    h = api(f"{base}/health", timeout=2.0)
+    return bool(h and h.get("all_alive"))
+
+
+def walk(base: str) -> None:
+    api(f"{base}/reset", "POST", {"scenario": "corridor", "controller": "srb-mpc-hlip"}, timeout=40.0)
+    api(f"{base}/command/velocity", "PUT", WALK)
+
+
+def walking(base: str, seconds: float) -> tuple[bool, float]:
+    """Whether the robot walks without falling for `seconds` from now, and the distance it covers, m."""
+    start = api(f"{base}/state")
+    time.sleep(seconds)
+    end = api(f"{base}/state")
+    if not (start and end and start.get("truth") and end.get("truth")):
+        return False, 0.0
+    dx = end["truth"]["com_world_m"][0] - start["truth"]["com_world_m"][0]
+    return end["mode"] == "walking" and not end["fallen"] and dx > 0.1, dx
+
+
+def fault(base: str, node: str) -> dict:
+    before = restarts(node)
+    pid = docker("inspect", "-f", "{{.State.Pid}}", container(node))
+    killed = time.monotonic()
+    subprocess.run(["kill", "-9", pid], check=True)
+    # Down first (the gateway needs a moment to see a token go), then back.
+    deadline = killed + BACK_WITHIN_S
+    seen_down = False
+    while time.monotonic() < deadline:
+        alive = all_alive(base)
+        seen_down |= not alive
+        if alive and (seen_down or time.monotonic() - killed > 3.0):
+            break
+        time.sleep(0.2)
+    back_s = time.monotonic() - killed
+    back = all_alive(base)
+    state = api(f"{base}/state") or {}
+    stayed_up = back and state.get("mode") == "walking" and not state.get("fallen")
+    row = {
+        "node": node,
+        "back_to_all_alive_s": round(back_s, 2) if back else None,
+        "docker_restarts": restarts(node) - before,
+        "robot_stayed_up": stayed_up,
+        "mode_after": state.get("mode"),
+    }
+    if back and not stayed_up:
+        walk(base)
+        ok, dx = walking(base, 3.0)
+        row["walks_after_reset"], row["walked_after_reset_m"] = ok, round(dx, 2)
+    return row
+
+
+def main() -> int:
+    global DOCKER, PROJECT
+    url, DOCKER, PROJECT = sys.argv[1:4]
+    as_json = "--json" in sys.argv
+    base = url.rstrip("/")
+    walk(base)
+    time.sleep(2.0)
+    rows, failed = [], []
+    for node in NODES:
+        if not all_alive(base):
+            failed.append(f"not all alive before killing {node}")
+            break
+        if (api(f"{base}/state") or {}).get("mode") != "walking":
+            walk(base)
+            time.sleep(2.0)
+        row = fault(base, node)
+        rows.append(row)
+        print(f"[faults] {json.dumps(row)}", file=sys.stderr)
+        if row["back_to_all_alive_s"] is None:
+            failed.append(f"{node}: not all alive {BACK_WITHIN_S:.0f} s after the kill")
+        elif row.get("walks_after_reset") is False:
+            failed.append(f"{node}: a reset after the kill did not walk again")
+    if as_json:
+        print(json.dumps({"faults": rows, "failed": failed}, indent=2))
+    for f in failed:
+        print(f"[faults] FAILED: {f}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
