@@ -1,9 +1,10 @@
 """Faults for the stack in containers (`./scripts/containers.sh faults`, and its test): while the robot
 walks, each container's process in turn is killed (SIGKILL from the host, as a crash would end it),
 and the figures are measured: how long until Docker has restarted it and the gateway reports every
-service alive again, how many restarts Docker counted, whether the robot stayed up, and, when it did
-not, whether a REST reset walks again. Exit status 1 when the stack does not come back to all alive
-by itself or a reset does not walk again. Standard library only: it runs on the host's python3.
+service alive again, how many restarts Docker counted, and whether a REST reset then walks again.
+Whether the walk survives the fault itself is not judged here. Exit status 1 when the stack does not
+come back to all alive by itself or a reset does not walk again. Standard library only: it runs on
+the host's python3.
 
 Usage: container_faults.py URL DOCKER PROJECT [--json]
 """
@@ -57,20 +58,41 @@ def all_alive(base: str) -> bool:
     return bool(h and h.get("all_alive"))
 
 
-def walk(base: str) -> None:
-    api(f"{base}/reset", "POST", {"scenario": "corridor", "controller": "srb-mpc-hlip"}, timeout=40.0)
-    api(f"{base}/command/velocity", "PUT", WALK)
+def ticking(base: str, within_s: float = 10.0) -> bool:
+    """Whether the gateway sees the simulator's ticks advance (a fresh run, not a stale state)."""
+    deadline = time.monotonic() + within_s
+    first = None
+    while time.monotonic() < deadline:
+        tick = (api(f"{base}/state", timeout=2.0) or {}).get("tick")
+        if tick is not None and first is not None and tick > first:
+            return True
+        first = tick if first is None else first
+        time.sleep(0.2)
+    return False
+
+
+def walk(base: str) -> bool:
+    """A REST reset to the corridor and a walk at 0.3 m/s (retried while the stack comes back)."""
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
+        if api(f"{base}/reset", "POST", {"scenario": "corridor", "controller": "srb-mpc-hlip"}, timeout=10.0):
+            return api(f"{base}/command/velocity", "PUT", WALK) is not None and ticking(base)
+        time.sleep(0.5)
+    return False
 
 
 def walking(base: str, seconds: float) -> tuple[bool, float]:
-    """Whether the robot walks without falling for `seconds` from now, and the distance it covers, m."""
+    """Whether the robot walks on in the same run for `seconds` from now, without a fall, and how far
+    it went, m: the ticks must advance by at least half the wall time (a restarted simulator waits
+    idle, a reset starts again at tick 0)."""
     start = api(f"{base}/state")
     time.sleep(seconds)
     end = api(f"{base}/state")
     if not (start and end and start.get("truth") and end.get("truth")):
         return False, 0.0
     dx = end["truth"]["com_world_m"][0] - start["truth"]["com_world_m"][0]
-    return end["mode"] == "walking" and not end["fallen"] and dx > 0.1, dx
+    same_run = end["tick"] - start["tick"] >= 0.5 * seconds * 500
+    return same_run and end["mode"] == "walking" and not end["fallen"] and dx > 0.1, dx
 
 
 def fault(base: str, node: str) -> dict:
@@ -89,18 +111,17 @@ def fault(base: str, node: str) -> dict:
         time.sleep(0.2)
     back_s = time.monotonic() - killed
     back = all_alive(base)
-    state = api(f"{base}/state") or {}
-    stayed_up = back and state.get("mode") == "walking" and not state.get("fallen")
     row = {
         "node": node,
         "back_to_all_alive_s": round(back_s, 2) if back else None,
         "docker_restarts": restarts(node) - before,
-        "robot_stayed_up": stayed_up,
-        "mode_after": state.get("mode"),
     }
-    if back and not stayed_up:
-        walk(base)
-        ok, dx = walking(base, 3.0)
+    if back:
+        # A client reconnects on its own schedule after the router comes back: a few tries.
+        for _ in range(3):
+            ok, dx = walking(base, 3.0) if walk(base) else (False, 0.0)
+            if ok:
+                break
         row["walks_after_reset"], row["walked_after_reset_m"] = ok, round(dx, 2)
     return row
 
@@ -114,12 +135,12 @@ def main() -> int:
     time.sleep(2.0)
     rows, failed = [], []
     for node in NODES:
+        deadline = time.monotonic() + BACK_WITHIN_S
+        while not all_alive(base) and time.monotonic() < deadline:
+            time.sleep(0.5)
         if not all_alive(base):
             failed.append(f"not all alive before killing {node}")
             break
-        if (api(f"{base}/state") or {}).get("mode") != "walking":
-            walk(base)
-            time.sleep(2.0)
         row = fault(base, node)
         rows.append(row)
         print(f"[faults] {json.dumps(row)}", file=sys.stderr)

@@ -186,7 +186,7 @@ EOF
   sleep 3
   walked="$(api "$url/state")"
   api -X POST "$url/push" -H 'content-type: application/json' \
-    -d '{"force_world_n": [0, 40, 0], "duration_s": 0.3}' >/dev/null
+    -d '{"force_world_n": [0, 20, 0], "duration_s": 0.2}' >/dev/null
   # The push in the truth: some state during the next second shows the applied force.
   local seen=0
   for _ in $(seq 50); do

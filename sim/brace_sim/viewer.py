@@ -74,7 +74,8 @@ class Viewer:
     def rebuild(self, scenario: "pb.Scenario") -> None:
         """A handle per geom of the scene, robot and walls (the floor is the grid)."""
         for h in self._handles:
-            h.remove()
+            if h is not None:  # the floor and unsupported geoms have no handle
+                h.remove()
         self.model = world.build_model(walls_of(scenario))
         self.data = mujoco.MjData(self.model)
         m = self.model
