@@ -12,6 +12,7 @@ mod recording;
 mod replay;
 mod replay_frames;
 mod runner;
+mod soak;
 mod stats;
 mod sweep;
 mod up;
@@ -100,6 +101,21 @@ enum Cmd {
         name: String,
         #[arg(long, default_value = "stand")]
         controller: String,
+    },
+    /// Drive a running stack over REST for a while, as a busy user would (pushes every 3-8 s drawn
+    /// from the seed, velocity changes, a reset after each fall, requests it must refuse), and
+    /// report falls, API errors, deadline misses, memory and restarts. Exit status 1 on any 5xx or
+    /// a bad request accepted.
+    Soak {
+        #[arg(long)]
+        minutes: f64,
+        /// The gateway (default http://127.0.0.1:PORT, PORT from BRACE_GATEWAY_PORT or gateway.port).
+        #[arg(long)]
+        url: Option<String>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
     },
     /// A Zenoh router on the configured endpoint (multicast scouting off), until SIGINT or SIGTERM:
     /// the hub of a deployment whose processes connect in client mode (the containers').
@@ -380,6 +396,7 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
         Cmd::Record { out, keys, duration, json } => record_cmd(&ctx.config, &out, &keys, duration, json).await?,
         Cmd::Service { name, controller } => service_cmd(ctx, name, controller).await?,
         Cmd::Router => router_cmd(&ctx.config).await?,
+        Cmd::Soak { minutes, url, seed, json } => return soak_cmd(&ctx.config, url, minutes, seed, json).await,
         Cmd::Alive { names, timeout, json } => return alive_cmd(&ctx.config, &names, timeout, json).await,
         Cmd::Sweep(args) => sweep_cmd(ctx, args).await?,
         Cmd::Compare { dirs, json } => compare_cmd(&dirs, json)?,
@@ -596,6 +613,38 @@ async fn replay_cmd(
         }
     }
     Ok(if report.mismatches == 0 { std::process::ExitCode::SUCCESS } else { std::process::ExitCode::from(1) })
+}
+
+/// `brace soak`: the stack driven over REST for `minutes`.
+async fn soak_cmd(
+    config: &BraceConfig,
+    url: Option<String>,
+    minutes: f64,
+    seed: u64,
+    json: bool,
+) -> Result<std::process::ExitCode> {
+    let url = match url {
+        Some(u) => u,
+        None => format!("http://127.0.0.1:{}", brace_gateway::port_from(&config.gateway, None)?),
+    };
+    let report = tokio::task::spawn_blocking(move || soak::soak(&url, minutes, seed)).await??;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        eprintln!(
+            "brace soak: {:.1} min, {} pushes, {} falls, {} walked through, API 4xx {} 5xx {}, {:.1} deadline misses/min, {} restarts",
+            report.wall_s / 60.0,
+            report.pushes,
+            report.falls,
+            report.recoveries,
+            report.api_4xx,
+            report.api_5xx,
+            report.deadline_misses_per_min,
+            report.restarts
+        );
+    }
+    let ok = report.api_5xx == 0 && report.bad_requests_accepted == 0;
+    Ok(if ok { std::process::ExitCode::SUCCESS } else { std::process::ExitCode::from(1) })
 }
 
 /// `brace router`: a Zenoh router until SIGINT or SIGTERM.
