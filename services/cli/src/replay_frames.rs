@@ -26,11 +26,14 @@ fn rest_key(name: &str) -> String {
 
 /// Where each source message lies in the recording: (key under brace/<robot_id>/, tick) → the
 /// indices of the messages with that header, in file order.
-fn index_sources(messages: &[Recorded], prefix: &str) -> HashMap<(String, u64), Vec<usize>> {
-    let source_keys: Vec<String> = SOURCES.iter().map(|s| rest_key(s)).collect();
+fn index_sources(
+    messages: &[Recorded],
+    prefix: &str,
+    source_keys: &BTreeMap<&str, String>,
+) -> HashMap<(String, u64), Vec<usize>> {
     let mut index: HashMap<(String, u64), Vec<usize>> = HashMap::new();
     for (i, m) in messages.iter().enumerate() {
-        let Some(key) = m.topic.strip_prefix(prefix).filter(|k| source_keys.iter().any(|s| s == k)) else {
+        let Some(key) = m.topic.strip_prefix(prefix).filter(|k| source_keys.values().any(|s| s == k)) else {
             continue;
         };
         let descriptor = m.message.as_deref().and_then(message_descriptor);
@@ -59,15 +62,16 @@ pub fn replay_gateway(
 ) -> Result<ReplayReport> {
     let messages = &file.messages;
     let prefix = format!("brace/{}/", robot_of(messages)?);
-    let frames_topic = format!("{prefix}{}", rest_key("gateway_telemetry"));
+    let frames_key = rest_key("gateway_telemetry");
+    let frames_topic = format!("{prefix}{frames_key}");
     let scene_topic = format!("{prefix}{}", rest_key("sim_scene"));
     anyhow::ensure!(
         messages.iter().any(|m| m.topic == frames_topic),
         "{}: no telemetry frames on {frames_topic} (record a stack with a gateway: `brace record`)",
         path.display()
     );
-    let index = index_sources(messages, &prefix);
     let source_keys: BTreeMap<&str, String> = SOURCES.iter().map(|s| (*s, rest_key(s))).collect();
+    let index = index_sources(messages, &prefix, &source_keys);
 
     let started = Instant::now();
     let (mut live, mut inbox) = (Live::default(), Inbox::default());
@@ -79,7 +83,7 @@ pub fn replay_gateway(
     let mut sim_span: Option<(f64, f64)> = None;
     for (at, m) in messages.iter().enumerate() {
         if m.topic == scene_topic {
-            scene = msg_scene(&m.data);
+            scene = brace_core::msg::Scenario::decode(m.data.as_slice()).ok();
             continue;
         }
         if m.topic != frames_topic {
@@ -129,7 +133,7 @@ pub fn replay_gateway(
         }
         compared += 1;
         if let Some((field, recorded, replayed)) = json_difference(&recorded, &replayed, "", tolerance) {
-            divergences.push(Divergence { tick, key: rest_key("gateway_telemetry"), field, recorded, replayed });
+            divergences.push(Divergence { tick, key: frames_key.clone(), field, recorded, replayed });
         }
     }
     let wall_s = started.elapsed().as_secs_f64();
@@ -156,10 +160,6 @@ pub fn replay_gateway(
         ticks_per_s: frames as f64 / wall_s.max(1e-9),
         realtime_factor: sim_span.map_or(0.0, |(a, b)| b - a) / wall_s.max(1e-9),
     })
-}
-
-fn msg_scene(bytes: &[u8]) -> Option<brace_core::msg::Scenario> {
-    brace_core::msg::Scenario::decode(bytes).ok()
 }
 
 /// The first place where `replayed` differs from `recorded` (JSON): its path (`estimate.rpy_rad[0]`)

@@ -37,14 +37,18 @@ pub fn apply_env(cfg: &mut ZenohConfig) {
     }
 }
 
+/// `cfg.config_file` read, or zenoh's defaults when it is "".
+fn config_file(cfg: &ZenohConfig) -> Result<zenoh::Config> {
+    if cfg.config_file.is_empty() {
+        return Ok(zenoh::Config::default());
+    }
+    zenoh::Config::from_file(&cfg.config_file)
+        .map_err(|e| anyhow::anyhow!("zenoh config file {}: {e}", cfg.config_file))
+}
+
 /// Builds the zenoh::Config for `role`. Returns an error (never exits) on a bad file or value.
 pub fn zenoh_config(cfg: &ZenohConfig, role: Role) -> Result<zenoh::Config> {
-    let mut z = if cfg.config_file.is_empty() {
-        zenoh::Config::default()
-    } else {
-        zenoh::Config::from_file(&cfg.config_file)
-            .map_err(|e| anyhow::anyhow!("zenoh config file {}: {e}", cfg.config_file))?
-    };
+    let mut z = config_file(cfg)?;
     let set = |z: &mut zenoh::Config, key: &str, value: String| {
         z.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))
     };
@@ -80,12 +84,7 @@ pub async fn open_session(cfg: &ZenohConfig, role: Role) -> Result<Session> {
 /// of a deployment whose processes each connect to it in client mode (`brace router`, the
 /// containers' router). `cfg.config_file` is applied first, as for a session.
 pub async fn open_router(cfg: &ZenohConfig) -> Result<Session> {
-    let mut z = if cfg.config_file.is_empty() {
-        zenoh::Config::default()
-    } else {
-        zenoh::Config::from_file(&cfg.config_file)
-            .map_err(|e| anyhow::anyhow!("zenoh config file {}: {e}", cfg.config_file))?
-    };
+    let mut z = config_file(cfg)?;
     let mut listen = cfg.listen.clone();
     listen.push(cfg.endpoint.clone());
     for (key, value) in [

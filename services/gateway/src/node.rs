@@ -34,7 +34,8 @@ pub async fn subscribe(
             .declare_subscriber(key.clone())
             .callback(move |sample| {
                 let bytes = sample.payload().to_bytes().into_owned();
-                let arrived_s = started.elapsed().as_secs_f64();
+                // Only the truth's arrival is kept (the health's tick age): no clock read for the rest.
+                let arrived_s = if source == "sim_truth" { started.elapsed().as_secs_f64() } else { 0.0 };
                 if let Ok(mut i) = inbox.lock() {
                     i.park(source, bytes, arrived_s);
                 }
