@@ -3,14 +3,16 @@
 # of docker/compose.yaml, every container on the host's network.
 #
 #   ./scripts/containers.sh build   the base image (debootstrap, once) and the images: brace-services,
-#                                   brace-sim, brace-router (a rebuild reuses the unchanged layers)
+#                                   brace-sim, brace-router, brace-sweep (deploy/k8s/; a rebuild reuses
+#                                   the unchanged layers)
 #   ./scripts/containers.sh up      starts the stack detached (dashboard http://127.0.0.1:8080/)
 #   ./scripts/containers.sh down    stops it and removes its containers
 #   ./scripts/containers.sh sizes   the images' sizes
 #   ./scripts/containers.sh faults  with the stack up: each container's process killed in turn while
 #                                   the robot walks (scripts/container_faults.py), with the figures
 #   ./scripts/containers.sh test    the container test: build, up, all alive, a REST push in the truth,
-#                                   a walk at a REST velocity, down with nothing left behind. As root
+#                                   a walk at a REST velocity, kills, down with nothing left behind,
+#                                   then deploy/k8s/'s sweep and merge Jobs run pod by pod. As root
 #                                   it installs Debian's docker.io and starts dockerd (--bridge=none);
 #                                   elsewhere, without an engine, it says so and skips.
 #
@@ -100,9 +102,12 @@ stage() {
   [ -f sim/brace_sim/proto/brace_pb2.py ] || ./scripts/setup.sh
   local ctx="$work/context"
   rm -rf "$ctx"
-  mkdir -p "$ctx/services/bin" "$ctx/services/brace/sim" "$ctx/router/bin" "$ctx/sim/brace/sim"
+  mkdir -p "$ctx/services/bin" "$ctx/services/brace/sim" "$ctx/router/bin" "$ctx/sim/brace/sim" "$ctx/sweep/bin" \
+    "$ctx/sweep/brace"
   strip -o "$ctx/services/bin/brace" target/release/brace
   cp "$ctx/services/bin/brace" "$ctx/router/bin/brace"
+  cp "$ctx/services/bin/brace" "$ctx/sweep/bin/brace"
+  cp -r scenarios "$ctx/sweep/brace/"
   cp -r proto config scenarios dashboard "$ctx/services/brace/"
   cp -r sim/models "$ctx/services/brace/sim/"
   cp -r proto config "$ctx/sim/brace/"
@@ -120,10 +125,13 @@ build() {
   base
   stage
   local started=$SECONDS
-  for image in services router sim; do
+  # brace-sweep builds on brace-sim, so after it.
+  local commit
+  commit="$(git rev-parse HEAD 2>/dev/null || echo unknown)"
+  for image in services router sim sweep; do
     log "building brace-$image"
-    "$DOCKER" build -q --network host -t "brace-$image:latest" -f "docker/Dockerfile.$image" \
-      "$work/context/$image" >/dev/null
+    "$DOCKER" build -q --network host --build-arg "BRACE_COMMIT=$commit" -t "brace-$image:latest" \
+      -f "docker/Dockerfile.$image" "$work/context/$image" >/dev/null
   done
   log "images built in $((SECONDS - started)) s"
   sizes
@@ -231,6 +239,17 @@ EOF
   local procs
   procs="$(stack_processes)"
   [ -z "$procs" ] || { log "processes left behind: $procs"; exit 1; }
+  log "deploy/k8s: the sweep Job's pods (smoke grid, 4 indices, 4 trials) and the merge Job in brace-sweep"
+  local results="$work/k8s-results"
+  rm -rf "$results"
+  .venv/bin/python scripts/k8s_jobs.py run --engine "$DOCKER" --results "$results" \
+    --set BRACE_GRID=smoke --set BRACE_SHARDS=4 --set BRACE_SWEEP_ARGS="--limit 4" >"$work/k8s-summary.json"
+  python3 - "$work/k8s-summary.json" <<'EOF'
+import json, sys
+s = json.load(open(sys.argv[1]))
+assert s["trials"] == 4 and s["missing_trials"] == [] and s["merged_shards"] == 4 and s["errors"] == 0, s
+assert s["commit"] != "unknown", "the image names its source"
+EOF
   log "nothing left behind; build $built s, whole test $((SECONDS - started)) s"
   sizes
 }

@@ -2,9 +2,9 @@
 # Runs every test of brace on a fresh machine: sets up what is missing (scripts/setup.sh), then
 # formatting and lint checks, the Rust unit tests, and the Python tests (simulator core, the
 # simulator's Zenoh node, kinematics against MuJoCo, closed-loop runs through the CLI, the gateway's
-# REST / WebSocket / fuzz tests and the dashboard in headless Chromium), then the container test
-# (images built here, the stack in containers; as root it installs and starts the engine, elsewhere
-# it says why it skips).
+# REST / WebSocket / fuzz tests and the dashboard in headless Chromium), then the Slurm test (a
+# one-node cluster on localhost) and the container test (images built here, the stack in
+# containers); as root these install and start what they need, elsewhere they say why they skip.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -40,6 +40,9 @@ cargo test --release --workspace --quiet
 
 step "pytest"
 .venv/bin/python -m pytest -q
+
+step "slurm (scripts/slurm.sh test: the smoke sweep as a 3-task array and its merge)"
+./scripts/slurm.sh test
 
 step "containers (scripts/containers.sh test)"
 ./scripts/containers.sh test

@@ -17,6 +17,8 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
+# The same trials draw the same files: a sweep and the merge of its shards compare byte for byte.
+matplotlib.rcParams["svg.hashsalt"] = "brace-sweep"
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.colors import LinearSegmentedColormap  # noqa: E402
 
@@ -97,7 +99,7 @@ def plot_in_place(rows: list[dict], summary: dict, out: Path) -> list[Path]:
 def save(fig, stem: Path) -> list[Path]:
     paths = [stem.with_suffix(".png"), stem.with_suffix(".svg")]
     for p in paths:
-        fig.savefig(p, dpi=130)
+        fig.savefig(p, dpi=130, metadata={"Date": None} if p.suffix == ".svg" else None)
     plt.close(fig)
     return paths
 

@@ -86,6 +86,15 @@ pub struct PairDifference {
     /// Up to 20 ids of each, to rerun with `--only` or `brace run --scenario DIR/trials/ID.toml`.
     pub examples_only_a: Vec<String>,
     pub examples_only_b: Vec<String>,
+    /// Shared trials that ended differently: survived in one and not the other, or fell on another
+    /// criterion (an error counts as its own ending); up to 20 ids.
+    pub outcome_differs: usize,
+    pub examples_outcome_differs: Vec<String>,
+    /// Shared trials both of which carry a trajectory hash, and those whose hashes differ (the two
+    /// runs computed different motions); up to 20 ids.
+    pub trajectories_compared: usize,
+    pub trajectory_differs: usize,
+    pub examples_trajectory_differs: Vec<String>,
 }
 
 #[derive(Debug, Serialize)]
@@ -186,6 +195,19 @@ pub fn compare(mut sweeps: Vec<SweepResult>) -> Result<Comparison> {
                     .collect()
             };
             let (only_a, only_b) = (only(&sweeps[i], &sweeps[j]), only(&sweeps[j], &sweeps[i]));
+            let (a, b) = (&sweeps[i].trials, &sweeps[j].trials);
+            let ending = |o: &Outcome| (o.survived, o.error, o.failure.clone());
+            let differs: Vec<String> =
+                shared.iter().filter(|id| ending(&a[**id]) != ending(&b[**id])).map(|id| (*id).clone()).collect();
+            let hashed: Vec<&&String> = shared
+                .iter()
+                .filter(|id| a[**id].trajectory_sha256.is_some() && b[**id].trajectory_sha256.is_some())
+                .collect();
+            let moved: Vec<String> = hashed
+                .iter()
+                .filter(|id| a[***id].trajectory_sha256 != b[***id].trajectory_sha256)
+                .map(|id| (**id).clone())
+                .collect();
             pairs.push(PairDifference {
                 a: sweeps[i].label.clone(),
                 b: sweeps[j].label.clone(),
@@ -193,6 +215,11 @@ pub fn compare(mut sweeps: Vec<SweepResult>) -> Result<Comparison> {
                 survived_only_by_b: only_b.len(),
                 examples_only_a: only_a.into_iter().take(20).collect(),
                 examples_only_b: only_b.into_iter().take(20).collect(),
+                outcome_differs: differs.len(),
+                examples_outcome_differs: differs.into_iter().take(20).collect(),
+                trajectories_compared: hashed.len(),
+                trajectory_differs: moved.len(),
+                examples_trajectory_differs: moved.into_iter().take(20).collect(),
             });
         }
     }
@@ -278,6 +305,11 @@ pub fn render(c: &Comparison) -> String {
             "{} survived {} trials that {} did not; {} the other way",
             p.a, p.survived_only_by_a, p.b, p.survived_only_by_b
         );
+        let _ = write!(out, "{} and {}: {} trials end differently", p.a, p.b, p.outcome_differs);
+        if p.trajectories_compared > 0 {
+            let _ = write!(out, "; {} of {} trajectories differ", p.trajectory_differs, p.trajectories_compared);
+        }
+        out.push('\n');
     }
     out
 }
@@ -286,16 +318,17 @@ pub fn render(c: &Comparison) -> String {
 mod tests {
     use super::*;
 
-    use crate::sweep::CSV_HEADER;
+    use crate::sweep::csv_header;
 
     fn write_sweep(dir: &Path, controller: &str, rows: &[(&str, f64, bool, &str)]) {
         std::fs::create_dir_all(dir).unwrap();
-        let mut csv = format!("{CSV_HEADER}\n");
+        let mut csv = format!("{}\n", csv_header());
         for (id, force, survived, failure) in rows {
             let error = if *failure == "error" { "stack died" } else { "" };
             let failure = if *failure == "error" { "" } else { failure };
-            csv +=
-                &format!("{id},{force},left,-90,0.1,0.2,2,0,true,{survived},{failure},,0,0,0,0,1,1,{error},x.toml,,\n");
+            csv += &format!(
+                "{id},{force},left,-90,0.1,0.2,2,0,true,{survived},{failure},,0,0,0,0,1,1,{error},x.toml,,,\n"
+            );
         }
         csv += "paper-cut-short,30,left"; // an interrupted row
         std::fs::write(dir.join("trials.csv"), csv).unwrap();
@@ -337,9 +370,34 @@ mod tests {
         assert_eq!(c.by_force_n[1].survived, [1, 0]);
         assert_eq!((c.pairs[0].survived_only_by_a, c.pairs[0].survived_only_by_b), (1, 1));
         assert_eq!(c.pairs[0].examples_only_a, ["t3"]);
+        assert_eq!((c.pairs[0].outcome_differs, c.pairs[0].trajectories_compared), (2, 0));
+        assert_eq!(c.pairs[0].examples_outcome_differs, ["t2", "t3"]);
         let table = render(&c);
         assert!(table.contains("3 shared trials"), "{table}");
         assert!(table.contains("a survived 1 trials that b did not; 1 the other way"), "{table}");
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn trials_that_fell_differently_or_moved_differently_are_counted() {
+        let root = scratch("endings");
+        let row = |id: &str, failure: &str, hash: &str| {
+            format!("{id},30,left,-90,0.1,0.2,2,0,true,false,{failure},2.5,0,0,0,0,1,1,,x.toml,,,{hash}\n")
+        };
+        for (dir, rows) in [
+            ("a", [row("t1", "roll", "aa"), row("t2", "pitch", "bb"), row("t3", "roll", "cc")]),
+            ("b", [row("t1", "roll", "aa"), row("t2", "roll", "bb"), row("t3", "roll", "dd")]),
+        ] {
+            std::fs::create_dir_all(root.join(dir)).unwrap();
+            std::fs::write(root.join(dir).join("trials.csv"), format!("{}\n{}", csv_header(), rows.concat())).unwrap();
+        }
+        let c = compare_dirs(&[root.join("a"), root.join("b")]).unwrap();
+        let p = &c.pairs[0];
+        assert_eq!((p.survived_only_by_a, p.survived_only_by_b), (0, 0), "all fell");
+        assert_eq!(p.examples_outcome_differs, ["t2"], "pitch against roll");
+        assert_eq!((p.trajectories_compared, p.trajectory_differs), (3, 1));
+        assert_eq!(p.examples_trajectory_differs, ["t3"], "the same ending, another motion");
+        assert!(render(&c).contains("a and b: 1 trials end differently; 1 of 3 trajectories differ"), "{}", render(&c));
         let _ = std::fs::remove_dir_all(&root);
     }
 

@@ -15,6 +15,7 @@ mod runner;
 mod soak;
 mod stats;
 mod sweep;
+mod sweep_merge;
 mod up;
 
 use std::path::PathBuf;
@@ -230,11 +231,14 @@ struct RunArgs {
 }
 
 #[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
 struct SweepArgs {
+    #[command(subcommand)]
+    action: Option<SweepCmd>,
     /// paper (1440 trials) | beyond (270, 120-200 N) | open (180, no walls) | in-place (384) | smoke (12) |
     /// corridor-push (18) | corridor-late (18, 8 s trials).
-    #[arg(long)]
-    grid: String,
+    #[arg(long, required = true)]
+    grid: Option<String>,
     /// A controller, or several separated by commas (hlip,srb-mpc-hlip): each then sweeps the
     /// same trials into OUT/CONTROLLER/, and OUT/comparison.json puts them side by side.
     #[arg(long, default_value = "hlip")]
@@ -242,8 +246,8 @@ struct SweepArgs {
     #[arg(long, default_value_t = 2)]
     jobs: usize,
     /// Output directory (a rerun with the same one resumes).
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required_unless_present = "list")]
+    out: Option<PathBuf>,
     /// Run only the trials whose id matches this regular expression (ids look like
     /// paper-f30-left-h0.1-v0.0-t2.0; e.g. --only 'v0\.[45]-' for the two fastest speeds), before --limit.
     #[arg(long)]
@@ -251,9 +255,37 @@ struct SweepArgs {
     /// Run only the first N trials of the grid.
     #[arg(long)]
     limit: Option<usize>,
+    /// Run one part of the sweep: K/N (the trials at positions K, K+N, K+2N, ... of the selection,
+    /// K from 0), slurm (K from SLURM_ARRAY_TASK_ID, N from --shards or SLURM_ARRAY_TASK_COUNT) or
+    /// k8s (K from JOB_COMPLETION_INDEX, N from --shards). `brace sweep merge` joins the parts.
+    #[arg(long)]
+    shard: Option<String>,
+    /// The number of shards, for --shard k8s (and to override Slurm's array size).
+    #[arg(long)]
+    shards: Option<usize>,
+    /// Print the ids of the trials this sweep (or shard) would run, one a line, and run none.
+    #[arg(long)]
+    list: bool,
     /// Skip the figures.
     #[arg(long)]
     no_plots: bool,
+}
+
+#[derive(Subcommand)]
+enum SweepCmd {
+    /// Join the shard directories of one sweep into the directory the sweep unsharded writes:
+    /// trials.csv, summary.json, figures. Exits 1 (after writing) when trials are missing.
+    Merge {
+        /// The merged sweep's directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// The shards' directories, in any order.
+        #[arg(required = true)]
+        shard_dirs: Vec<PathBuf>,
+        /// Skip the figures.
+        #[arg(long)]
+        no_plots: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -800,7 +832,23 @@ async fn service_cmd(ctx: CmdContext, name: String, controller: String) -> Resul
 /// `brace sweep`: a push grid under one or more controllers, summaries on stdout.
 async fn sweep_cmd(ctx: CmdContext, args: SweepArgs) -> Result<()> {
     let CmdContext { root, config, config_path, .. } = ctx;
-    let SweepArgs { grid, controller, jobs, out, only, limit, no_plots } = args;
+    let SweepArgs { action, grid, controller, jobs, out, only, limit, shard, shards, list, no_plots } = args;
+    if let Some(SweepCmd::Merge { out, shard_dirs, no_plots }) = action {
+        return sweep_merge_cmd(&root, &out, &shard_dirs, no_plots);
+    }
+    let grid = grid.context("--grid is required")?;
+    let shard = match (shard, shards) {
+        (Some(spec), shards) => Some(sweep::Shard::resolve(&spec, shards, |name| std::env::var(name).ok())?),
+        (None, Some(_)) => anyhow::bail!("--shards goes with --shard slurm or --shard k8s"),
+        (None, None) => None,
+    };
+    if list {
+        for trial in sweep::select_trials(&grid, only.as_deref(), limit, shard)? {
+            println!("{}", trial.id);
+        }
+        return Ok(());
+    }
+    let out = out.context("--out is required")?;
     let controllers: Vec<String> =
         controller.split(',').map(str::trim).filter(|c| !c.is_empty()).map(str::to_string).collect();
     anyhow::ensure!(!controllers.is_empty(), "--controller names no controller");
@@ -823,6 +871,7 @@ async fn sweep_cmd(ctx: CmdContext, args: SweepArgs) -> Result<()> {
             out: dir.clone(),
             only: only.clone(),
             limit,
+            shard,
         })
         .await?;
         if !no_plots {
@@ -839,6 +888,35 @@ async fn sweep_cmd(ctx: CmdContext, args: SweepArgs) -> Result<()> {
     } else {
         println!("{}", serde_json::to_string(&summaries[0])?);
     }
+    Ok(())
+}
+
+/// `brace sweep merge`: the summary on stdout; missing trials on stderr and as exit status 1.
+fn sweep_merge_cmd(
+    root: &std::path::Path,
+    out: &std::path::Path,
+    shard_dirs: &[PathBuf],
+    no_plots: bool,
+) -> Result<()> {
+    let merged = sweep_merge::merge(shard_dirs, out)?;
+    if !no_plots {
+        plot_sweep(root, &merged.out)?;
+    }
+    println!("{}", serde_json::to_string(&merged.summary)?);
+    let missing = merged.summary.missing_trials.as_deref().unwrap_or_default();
+    if !missing.is_empty() {
+        let shown = missing.iter().take(20).cloned().collect::<Vec<_>>().join(" ");
+        eprintln!(
+            "brace sweep merge: {} of {} trials merged; {} missing (all listed in {}): {shown}{}",
+            merged.summary.trials,
+            merged.summary.trials + missing.len(),
+            missing.len(),
+            out.join("summary.json").display(),
+            if missing.len() > 20 { " ..." } else { "" }
+        );
+        std::process::exit(1);
+    }
+    eprintln!("brace sweep merge: {} trials from {} shards", merged.summary.trials, shard_dirs.len());
     Ok(())
 }
 

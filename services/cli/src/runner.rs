@@ -379,6 +379,9 @@ async fn drive(
     Ok(tally.summary(&scenario, config, &ev, &status, wall_s, control_dt))
 }
 
+/// How many of the newest MPC answers the tally keeps for [`RunTally::mpc_counts_before`].
+const MPC_COUNTS_KEPT: usize = 16;
+
 /// What a run's messages add up to besides the truth's evaluation: the estimator's errors, the
 /// MPC's counts, solve times and predicted deviations, the recovery's counts and last mode, and the
 /// hands' largest force. No I/O: the run's loop feeds it.
@@ -386,7 +389,8 @@ async fn drive(
 struct RunTally {
     estimate_errors: EstimateErrors,
     mpc_last_tick: Option<u64>,
-    mpc_counts: Option<(u64, u64)>,
+    /// The newest answers' ticks and (solves, failed solves), oldest first.
+    mpc_counts: std::collections::VecDeque<(u64, (u64, u64))>,
     mpc_times_us: Vec<f64>,
     dev_v: Option<f64>,
     dev_w: Option<f64>,
@@ -423,7 +427,10 @@ impl RunTally {
             return;
         }
         self.mpc_last_tick = Some(tick);
-        self.mpc_counts = Some((m.solves, m.failed_solves));
+        if self.mpc_counts.len() == MPC_COUNTS_KEPT {
+            self.mpc_counts.pop_front();
+        }
+        self.mpc_counts.push_back((tick, (m.solves, m.failed_solves)));
         if m.ok {
             self.mpc_times_us.push(m.solve_us);
             if m.header.map(|h| h.sim_time_s).unwrap_or(0.0) >= 1.0 {
@@ -445,6 +452,14 @@ impl RunTally {
         self.steps_without_wall = self.steps_without_wall.max(r.steps_without_wall);
     }
 
+    /// The counts of the newest answer stamped before `last_tick`, the run's last evaluated tick:
+    /// those had reached the controller before the simulator stepped to it, so every run of a
+    /// trial counts the same, whichever later answers were still in flight when it stopped.
+    fn mpc_counts_before(&self, last_tick: Option<u64>) -> Option<(u64, u64)> {
+        let before = |&&(tick, _): &&(u64, (u64, u64))| last_tick.is_none_or(|last| tick < last);
+        self.mpc_counts.iter().rev().find(before).or(self.mpc_counts.front()).map(|(_, c)| *c)
+    }
+
     fn summary(
         mut self,
         scenario: &msg::Scenario,
@@ -457,6 +472,7 @@ impl RunTally {
         let rtt = status.command_round_trip.unwrap_or_default();
         let simulated_s = ev.last_tick.unwrap_or(0) as f64 * control_dt;
         let tracking = ev.tracking_rmse();
+        let mpc_counts = self.mpc_counts_before(ev.last_tick);
         RunSummary {
             scenario: scenario.name.clone(),
             controller: scenario.controller.clone(),
@@ -484,8 +500,8 @@ impl RunTally {
             estimator_com_velocity_rmse_m_s: self.estimate_errors.rmse().map(|e| e.0),
             estimator_roll_pitch_rmse_rad: self.estimate_errors.rmse().map(|e| e.1),
             rejected_commands: status.rejected_commands,
-            mpc_solves: self.mpc_counts.map(|c| c.0),
-            mpc_failed_solves: self.mpc_counts.map(|c| c.1),
+            mpc_solves: mpc_counts.map(|c| c.0),
+            mpc_failed_solves: mpc_counts.map(|c| c.1),
             mpc_solve_p50_us: percentile(&mut self.mpc_times_us, 0.5),
             mpc_solve_p99_us: percentile(&mut self.mpc_times_us, 0.99),
             mpc_max_velocity_deviation_m_s: self.dev_v,
@@ -655,7 +671,11 @@ mod tests {
         t.on_mpc(&answer(10, 0.5, 5, 9.0)); // before 1 s: no deviation
         t.on_mpc(&answer(600, 1.2, 300, 0.4));
         t.on_mpc(&answer(500, 1.0, 250, 7.0)); // older than the newest: ignored
-        assert_eq!((t.mpc_counts, t.dev_v_xy, t.mpc_times_us.len()), (Some((300, 0)), Some(0.4), 2));
+        assert_eq!((t.mpc_counts_before(None), t.dev_v_xy, t.mpc_times_us.len()), (Some((300, 0)), Some(0.4), 2));
+        // An answer for the last tick (or later) may not have arrived: it is not counted.
+        t.on_mpc(&answer(602, 1.204, 301, 0.0));
+        assert_eq!(t.mpc_counts_before(Some(602)), Some((300, 0)));
+        assert_eq!(t.mpc_counts_before(Some(603)), Some((301, 0)));
     }
 
     #[test]

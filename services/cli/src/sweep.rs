@@ -310,14 +310,48 @@ pub fn grid(name: &str) -> Result<Vec<Trial>> {
     }
 }
 
-/// `trials.csv`'s header: one row per finished trial. The MPC's solves and failed solves of the
-/// trial come last (empty under a controller without the MPC, or for an error).
-pub const CSV_HEADER: &str = "id,force_n,side,direction_deg,height_m,vx_m_s,push_t_s,phase,walls,survived,failure,t_fail_s,\
-max_abs_roll_rad,max_abs_pitch_rad,max_com_drop_m,hand_contact_s,wall_s,rtf,error,scenario_file,mpc_solves,mpc_failed_solves";
+/// `trials.csv`'s columns: one row per finished trial. The MPC's solves and failed solves of the
+/// trial (empty under a controller without the MPC, or for an error) and the hash of its simulated
+/// trajectory come last.
+pub const CSV_COLUMNS: &[&str] = &[
+    "id",
+    "force_n",
+    "side",
+    "direction_deg",
+    "height_m",
+    "vx_m_s",
+    "push_t_s",
+    "phase",
+    "walls",
+    "survived",
+    "failure",
+    "t_fail_s",
+    "max_abs_roll_rad",
+    "max_abs_pitch_rad",
+    "max_com_drop_m",
+    "hand_contact_s",
+    "wall_s",
+    "rtf",
+    "error",
+    "scenario_file",
+    "mpc_solves",
+    "mpc_failed_solves",
+    "trajectory_sha256",
+];
 
-/// The solve columns at the end of [`CSV_HEADER`]. A header without them (sweeps written by older
-/// versions) is still read, resumed (in that format) and compared; its rows carry no solve counts.
-const SOLVE_COLUMNS: &str = ",mpc_solves,mpc_failed_solves";
+/// Columns every `trials.csv` has: files written by older versions stop after `scenario_file` or
+/// after the solve counts. They are still read, resumed (in their own format) and compared; their
+/// rows carry no solve counts or trajectory hash.
+const REQUIRED_COLUMNS: usize = 20;
+
+/// The current header of `trials.csv`.
+pub fn csv_header() -> String {
+    CSV_COLUMNS.join(",")
+}
+
+/// Columns whose values depend on the machine and its load, not on what the trial computed: two runs
+/// of one trial agree on every other column.
+pub const TIMING_COLUMNS: &[&str] = &["wall_s", "rtf", "scenario_file"];
 
 /// One finished trial, as `trials.csv` has it.
 #[derive(Debug, Clone)]
@@ -334,12 +368,15 @@ pub struct Outcome {
     pub error: bool,
     /// The trial's MPC solves and failed solves (None: no MPC, an error, or a row without them).
     pub mpc_counts: Option<(u64, u64)>,
+    /// The hash of the trial's simulated trajectory (None: an error, or a row without it): two
+    /// runs of a trial that computed the same thing have the same.
+    pub trajectory_sha256: Option<String>,
 }
 
-/// A sweep's `trials.csv` as read: its rows, and whether its header has the solve columns.
+/// A sweep's `trials.csv` as read: its rows, and how many of [`CSV_COLUMNS`] its header has.
 pub struct DoneTrials {
     pub outcomes: Vec<Outcome>,
-    pub with_solves: bool,
+    pub columns: usize,
 }
 
 /// Reads the finished trials of a sweep (an interrupted one, to resume; or any, to compare); no
@@ -348,38 +385,55 @@ pub fn read_done(path: &Path) -> Result<Vec<Outcome>> {
     Ok(read_done_trials(path)?.outcomes)
 }
 
-/// [`read_done`] with the file's format: a missing or empty file is the current one.
-pub fn read_done_trials(path: &Path) -> Result<DoneTrials> {
-    let Ok(text) = std::fs::read_to_string(path) else { return Ok(DoneTrials { outcomes: vec![], with_solves: true }) };
+/// The rows of a `trials.csv`, each as its fields, and how many of [`CSV_COLUMNS`] the header has:
+/// a missing or empty file has none and the current format. A row cut short by an interruption is
+/// left out (its trial runs again).
+pub fn read_rows(path: &Path) -> Result<(usize, Vec<Vec<String>>)> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok((CSV_COLUMNS.len(), vec![])) };
     let mut lines = text.lines();
-    let header = lines.next().unwrap_or(CSV_HEADER);
-    let with_solves = match header {
-        CSV_HEADER => true,
-        h if CSV_HEADER.strip_suffix(SOLVE_COLUMNS) == Some(h) => false,
-        _ => anyhow::bail!("{} has another header: remove it or use another --out", path.display()),
-    };
-    let columns = header.split(',').count();
-    let mut outcomes = Vec::new();
-    for line in lines.filter(|l| !l.trim().is_empty()) {
-        let cols: Vec<&str> = line.split(',').collect();
-        if cols.len() < columns {
-            continue; // a row cut short by an interruption is run again
-        }
-        let num = |i: usize| cols[i].parse().unwrap_or(f64::NAN);
-        let count = |i: usize| cols[i].parse::<u64>().ok();
-        outcomes.push(Outcome {
-            id: cols[0].to_string(),
-            force_n: num(1),
-            side: cols[2].to_string(),
-            height_m: num(4),
-            vx_m_s: num(5),
-            survived: cols[9] == "true",
-            failure: cols[10].to_string(),
-            error: !cols[18].is_empty(),
-            mpc_counts: if with_solves { count(20).zip(count(21)) } else { None },
-        });
-    }
-    Ok(DoneTrials { outcomes, with_solves })
+    let Some(header) = lines.next() else { return Ok((CSV_COLUMNS.len(), vec![])) };
+    let names: Vec<&str> = header.split(',').collect();
+    anyhow::ensure!(
+        names.len() >= REQUIRED_COLUMNS && names.len() <= CSV_COLUMNS.len() && CSV_COLUMNS[..names.len()] == names[..],
+        "{} has another header: remove it or use another --out",
+        path.display()
+    );
+    let rows = lines
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| l.split(',').map(str::to_string).collect::<Vec<_>>())
+        .filter(|cols| cols.len() >= names.len())
+        .collect();
+    Ok((names.len(), rows))
+}
+
+/// The value of the named column in a row of `trials.csv` (empty where the file has no such column).
+pub fn column<'a>(row: &'a [String], name: &str) -> &'a str {
+    CSV_COLUMNS.iter().position(|c| *c == name).and_then(|i| row.get(i)).map_or("", String::as_str)
+}
+
+/// [`read_done`] with the file's format.
+pub fn read_done_trials(path: &Path) -> Result<DoneTrials> {
+    let (columns, rows) = read_rows(path)?;
+    let outcomes = rows
+        .iter()
+        .map(|cols| {
+            let num = |name: &str| column(cols, name).parse().unwrap_or(f64::NAN);
+            let count = |name: &str| column(cols, name).parse::<u64>().ok();
+            Outcome {
+                id: column(cols, "id").to_string(),
+                force_n: num("force_n"),
+                side: column(cols, "side").to_string(),
+                height_m: num("height_m"),
+                vx_m_s: num("vx_m_s"),
+                survived: column(cols, "survived") == "true",
+                failure: column(cols, "failure").to_string(),
+                error: !column(cols, "error").is_empty(),
+                mpc_counts: count("mpc_solves").zip(count("mpc_failed_solves")),
+                trajectory_sha256: Some(column(cols, "trajectory_sha256").to_string()).filter(|h| !h.is_empty()),
+            }
+        })
+        .collect();
+    Ok(DoneTrials { outcomes, columns })
 }
 
 /// The solves and failed solves summed over `outcomes`, and how many trials had counts (None: none).
@@ -396,15 +450,21 @@ pub struct SweepSummary {
     /// The `--only` pattern the trials were chosen by, if any.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub only: Option<String>,
+    /// The `--shard` this directory ran (absent for the whole selection).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
     pub controller: String,
     /// The configuration file the sweep read: `--config`, else BRACE_CONFIG, else config/brace.toml
     /// (null: none, the built-in defaults).
     pub config_file: Option<String>,
+    /// The source the sweep ran (see [`SweepManifest::commit`]).
+    pub commit: String,
     pub trials: usize,
     pub survived: usize,
     pub safe_set_pct: f64,
     /// Trials that ended in an error of the stack rather than a verdict (counted as not survived).
     pub errors: usize,
+    /// Wall time of the sweep (of a merge: of its longest shard), s.
     pub wall_s: f64,
     pub jobs: usize,
     /// In-place grid: the largest F such that every trial with force <= F survived, N.
@@ -420,6 +480,12 @@ pub struct SweepSummary {
     pub by_side: Vec<SliceSurvival>,
     pub by_height_m: Vec<SliceSurvival>,
     pub by_vx_m_s: Vec<SliceSurvival>,
+    /// A merge of shards: how many directories it read, and the trials of the selection none of
+    /// them had (the summary then covers only the others).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub merged_shards: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub missing_trials: Option<Vec<String>>,
 }
 
 /// The trials of one value of a grid dimension (a force, a side, ...) and how many survived.
@@ -471,6 +537,202 @@ pub fn worst_case_all_direction(outcomes: &[Outcome]) -> f64 {
     best
 }
 
+/// The summary of a sweep's finished trials, whatever order they finished in (the slices are
+/// sorted, the counts order-free): a sweep and the merge of its shards summarise alike.
+pub fn summarize(manifest: &SweepManifest, outcomes: &[Outcome], wall_s: f64, jobs: usize) -> SweepSummary {
+    let survived = outcomes.iter().filter(|o| o.survived).count();
+    let mpc_totals = mpc_totals(outcomes);
+    SweepSummary {
+        grid: manifest.grid.clone(),
+        only: manifest.only.clone(),
+        shard: manifest.shard,
+        controller: manifest.controller.clone(),
+        config_file: manifest.config_file.clone(),
+        commit: manifest.commit.clone(),
+        trials: outcomes.len(),
+        survived,
+        safe_set_pct: if outcomes.is_empty() { 0.0 } else { 100.0 * survived as f64 / outcomes.len() as f64 },
+        errors: outcomes.iter().filter(|o| o.error).count(),
+        wall_s,
+        jobs,
+        worst_case_all_direction_n: (manifest.grid == "in-place").then(|| worst_case_all_direction(outcomes)),
+        mpc_solves: mpc_totals.map(|t| t.0),
+        mpc_failed_solves: mpc_totals.map(|t| t.1),
+        mpc_counted_trials: mpc_totals.map_or(0, |t| t.2),
+        by_force_n: survival_by(outcomes, |o| (o.force_n, format!("{}", o.force_n))),
+        by_side: survival_by(outcomes, |o| (0.0, o.side.clone())),
+        by_height_m: survival_by(outcomes, |o| (o.height_m, format!("{}", o.height_m))),
+        by_vx_m_s: survival_by(outcomes, |o| (o.vx_m_s, format!("{}", o.vx_m_s))),
+        merged_shards: None,
+        missing_trials: None,
+    }
+}
+
+/// One part of a sweep split N ways: the trials whose position in the selection (the grid's
+/// stable order after `--only` and `--limit`) is `index` mod `count`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+impl Shard {
+    /// `--shard SPEC` with `--shards N`: `K/N`; `slurm` (K from `SLURM_ARRAY_TASK_ID`, N from
+    /// `--shards` or else `SLURM_ARRAY_TASK_COUNT`); `k8s` (K from `JOB_COMPLETION_INDEX`, N from
+    /// `--shards`). `env` looks a variable up.
+    pub fn resolve(spec: &str, shards: Option<usize>, env: impl Fn(&str) -> Option<String>) -> Result<Shard> {
+        let var = |name: &str| -> Result<usize> {
+            let value = env(name).with_context(|| format!("--shard {spec} reads {name}, which is not set"))?;
+            value.trim().parse().with_context(|| format!("{name}={value:?} is not a shard index"))
+        };
+        let (index, count) = match spec {
+            "slurm" => {
+                let count = match shards {
+                    Some(n) => n,
+                    None => var("SLURM_ARRAY_TASK_COUNT")?,
+                };
+                (var("SLURM_ARRAY_TASK_ID")?, count)
+            }
+            "k8s" => {
+                (var("JOB_COMPLETION_INDEX")?, shards.context("--shard k8s needs --shards N (the Job's completions)")?)
+            }
+            k_of_n => {
+                let (k, n) = k_of_n
+                    .split_once('/')
+                    .with_context(|| format!("--shard {k_of_n:?}: expected K/N, slurm or k8s"))?;
+                let parse = |x: &str| {
+                    x.trim().parse::<usize>().with_context(|| format!("--shard {k_of_n:?}: {x:?} is not a number"))
+                };
+                let (k, n) = (parse(k)?, parse(n)?);
+                if let Some(s) = shards {
+                    anyhow::ensure!(s == n, "--shard {k_of_n} and --shards {s} disagree");
+                }
+                (k, n)
+            }
+        };
+        anyhow::ensure!(
+            count > 0 && index < count,
+            "shard {index} of {count} does not exist: K runs from 0 to N-1 (a Slurm array is --array=0-{})",
+            count.saturating_sub(1)
+        );
+        Ok(Shard { index, count })
+    }
+
+    pub fn keeps(&self, position: usize) -> bool {
+        position % self.count == self.index
+    }
+}
+
+/// The trials a sweep runs: the grid in its stable order, those matching `only`, the first `limit`
+/// of them, and of those the shard's.
+pub fn select_trials(
+    grid_name: &str,
+    only: Option<&str>,
+    limit: Option<usize>,
+    shard: Option<Shard>,
+) -> Result<Vec<Trial>> {
+    let mut trials = grid(grid_name)?;
+    if let Some(pattern) = only {
+        let re = regex::Regex::new(pattern).with_context(|| format!("--only {pattern:?}"))?;
+        trials.retain(|t| re.is_match(&t.id));
+        anyhow::ensure!(!trials.is_empty(), "--only {pattern:?} matches no trial of the {grid_name} grid");
+    }
+    if let Some(n) = limit {
+        trials.truncate(n);
+    }
+    if let Some(shard) = shard {
+        trials = trials.into_iter().enumerate().filter(|(i, _)| shard.keeps(*i)).map(|(_, t)| t).collect();
+    }
+    Ok(trials)
+}
+
+/// What a sweep directory holds, written as `sweep.json` before its first trial: a directory
+/// resumes only the sweep it was started with, and shards merge only with shards of the same
+/// sweep.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct SweepManifest {
+    pub grid: String,
+    pub controller: String,
+    pub only: Option<String>,
+    pub limit: Option<usize>,
+    /// None: the whole selection (an unsharded sweep, or a merge).
+    pub shard: Option<Shard>,
+    /// The configuration file as given (paths differ between machines: `config_sha256` decides).
+    pub config_file: Option<String>,
+    /// SHA-256 of the effective configuration (the file with its overlays and defaults), as JSON.
+    pub config_sha256: String,
+    /// The checkout's `git rev-parse HEAD` (with `+dirty` for uncommitted changes to tracked
+    /// files), else `BRACE_COMMIT` (set in the container images), else `unknown`.
+    pub commit: String,
+}
+
+impl SweepManifest {
+    /// The first field two manifests disagree on (the shard aside), with both values.
+    pub fn differs_from(&self, other: &SweepManifest) -> Option<(&'static str, String, String)> {
+        let pairs: [(&'static str, String, String); 6] = [
+            ("grid", self.grid.clone(), other.grid.clone()),
+            ("controller", self.controller.clone(), other.controller.clone()),
+            ("only", format!("{:?}", self.only), format!("{:?}", other.only)),
+            ("limit", format!("{:?}", self.limit), format!("{:?}", other.limit)),
+            ("config", self.config_sha256.clone(), other.config_sha256.clone()),
+            ("commit", self.commit.clone(), other.commit.clone()),
+        ];
+        pairs.into_iter().find(|(_, a, b)| a != b)
+    }
+
+    pub fn read(dir: &Path) -> Result<Option<SweepManifest>> {
+        let path = dir.join(MANIFEST_FILE);
+        match std::fs::read_to_string(&path) {
+            Ok(text) => Ok(Some(serde_json::from_str(&text).with_context(|| format!("read {}", path.display()))?)),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e).with_context(|| format!("read {}", path.display())),
+        }
+    }
+
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        let path = dir.join(MANIFEST_FILE);
+        std::fs::write(&path, serde_json::to_string_pretty(self)? + "\n")
+            .with_context(|| format!("write {}", path.display()))
+    }
+}
+
+pub const MANIFEST_FILE: &str = "sweep.json";
+
+/// SHA-256 of the effective configuration (see [`SweepManifest::config_sha256`]).
+pub fn config_sha256(config: &BraceConfig) -> String {
+    use sha2::{Digest, Sha256};
+    let json = serde_json::to_vec(config).expect("the configuration serialises");
+    hex::encode(Sha256::digest(json))
+}
+
+/// The source a sweep runs (see [`SweepManifest::commit`]).
+pub fn source_commit(root: &Path) -> String {
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .arg("-C")
+            .arg(root)
+            .args(args)
+            .stderr(std::process::Stdio::null())
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    match git(&["rev-parse", "HEAD"]) {
+        Some(head) if !head.is_empty() => {
+            let dirty = git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+            if dirty { format!("{head}+dirty") } else { head }
+        }
+        _ => std::env::var("BRACE_COMMIT").ok().filter(|c| !c.is_empty()).unwrap_or_else(|| "unknown".into()),
+    }
+}
+
 pub struct SweepOptions {
     pub root: PathBuf,
     pub config: BraceConfig,
@@ -482,6 +744,22 @@ pub struct SweepOptions {
     /// A regular expression: only the trials whose id it matches.
     pub only: Option<String>,
     pub limit: Option<usize>,
+    pub shard: Option<Shard>,
+}
+
+impl SweepOptions {
+    pub fn manifest(&self) -> SweepManifest {
+        SweepManifest {
+            grid: self.grid.clone(),
+            controller: self.controller.clone(),
+            only: self.only.clone(),
+            limit: self.limit,
+            shard: self.shard,
+            config_file: self.config_path.as_ref().map(|p| p.display().to_string()),
+            config_sha256: config_sha256(&self.config),
+            commit: source_commit(&self.root),
+        }
+    }
 }
 
 fn fmt_duration(s: f64) -> String {
@@ -489,34 +767,52 @@ fn fmt_duration(s: f64) -> String {
     if s >= 3600 { format!("{}h{:02}m", s / 3600, (s % 3600) / 60) } else { format!("{}m{:02}s", s / 60, s % 60) }
 }
 
+/// Writes the manifest of a new sweep directory, or checks that an existing one holds this sweep.
+fn claim_directory(out: &Path, manifest: &SweepManifest) -> Result<()> {
+    match SweepManifest::read(out)? {
+        None => manifest.write(out),
+        Some(earlier) => {
+            if let Some((field, was, now)) = earlier.differs_from(manifest) {
+                anyhow::bail!(
+                    "{} holds another sweep ({field} {was} there, {now} now): use another --out, or remove it",
+                    out.display()
+                );
+            }
+            anyhow::ensure!(
+                earlier.shard == manifest.shard,
+                "{} holds shard {} of this sweep, not {}: use another --out",
+                out.display(),
+                earlier.shard.map_or("all".into(), |s| s.to_string()),
+                manifest.shard.map_or("all".into(), |s| s.to_string())
+            );
+            Ok(())
+        }
+    }
+}
+
 pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
-    let mut trials = grid(&opts.grid)?;
-    if let Some(pattern) = &opts.only {
-        let re = regex::Regex::new(pattern).with_context(|| format!("--only {pattern:?}"))?;
-        trials.retain(|t| re.is_match(&t.id));
-        anyhow::ensure!(!trials.is_empty(), "--only {pattern:?} matches no trial of the {} grid", opts.grid);
-    }
-    if let Some(n) = opts.limit {
-        trials.truncate(n);
-    }
+    let trials = select_trials(&opts.grid, opts.only.as_deref(), opts.limit, opts.shard)?;
     let jobs = opts.jobs.max(1);
     std::fs::create_dir_all(opts.out.join("trials")).with_context(|| format!("create {}", opts.out.display()))?;
+    let manifest = opts.manifest();
+    claim_directory(&opts.out, &manifest)?;
     let csv_path = opts.out.join("trials.csv");
-    let DoneTrials { outcomes: earlier, with_solves } = read_done_trials(&csv_path)?;
+    let DoneTrials { outcomes: earlier, columns } = read_done_trials(&csv_path)?;
     let done_ids: HashSet<String> = earlier.iter().map(|o| o.id.clone()).collect();
     let mut csv = std::fs::OpenOptions::new().create(true).append(true).open(&csv_path)?;
     if earlier.is_empty() && std::fs::metadata(&csv_path)?.len() == 0 {
-        writeln!(csv, "{CSV_HEADER}")?;
+        writeln!(csv, "{}", csv_header())?;
     }
     // Rows go on in the file's own format, so an older sweep resumes as one table.
-    let csv = &mut CsvFile { file: csv, with_solves };
+    let csv = &mut CsvFile { file: csv, columns };
     let todo: Vec<Trial> = trials.iter().filter(|t| !done_ids.contains(&t.id)).cloned().collect();
     let wanted: HashSet<&str> = trials.iter().map(|t| t.id.as_str()).collect();
     let mut outcomes: Vec<Outcome> = earlier.into_iter().filter(|o| wanted.contains(o.id.as_str())).collect();
     eprintln!(
-        "brace sweep: grid {} controller {}: {} trials, {} already done, {} to run with {} jobs",
+        "brace sweep: grid {} controller {}{}: {} trials, {} already done, {} to run with {} jobs",
         opts.grid,
         opts.controller,
+        opts.shard.map(|s| format!(" shard {s}")).unwrap_or_default(),
         trials.len(),
         trials.len() - todo.len(),
         todo.len(),
@@ -557,38 +853,80 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
         record(done?, csv, &mut outcomes, trials.len(), started)?;
     }
     eprintln!();
-    let survived = outcomes.iter().filter(|o| o.survived).count();
-    let mpc_totals = mpc_totals(&outcomes);
-    let summary = SweepSummary {
-        grid: opts.grid.clone(),
-        only: opts.only.clone(),
-        controller: opts.controller.clone(),
-        config_file: opts.config_path.as_ref().map(|p| p.display().to_string()),
-        trials: outcomes.len(),
-        survived,
-        safe_set_pct: if outcomes.is_empty() { 0.0 } else { 100.0 * survived as f64 / outcomes.len() as f64 },
-        errors: outcomes.iter().filter(|o| o.error).count(),
-        wall_s: started.elapsed().as_secs_f64(),
-        jobs,
-        worst_case_all_direction_n: (opts.grid == "in-place").then(|| worst_case_all_direction(&outcomes)),
-        mpc_solves: mpc_totals.map(|t| t.0),
-        mpc_failed_solves: mpc_totals.map(|t| t.1),
-        mpc_counted_trials: mpc_totals.map_or(0, |t| t.2),
-        by_force_n: survival_by(&outcomes, |o| (o.force_n, format!("{}", o.force_n))),
-        by_side: survival_by(&outcomes, |o| (0.0, o.side.clone())),
-        by_height_m: survival_by(&outcomes, |o| (o.height_m, format!("{}", o.height_m))),
-        by_vx_m_s: survival_by(&outcomes, |o| (o.vx_m_s, format!("{}", o.vx_m_s))),
-    };
+    let summary = summarize(&manifest, &outcomes, started.elapsed().as_secs_f64(), jobs);
     std::fs::write(opts.out.join("summary.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
     Ok(summary)
 }
 
 type Finished = (Trial, PathBuf, Result<runner::RunSummary>, f64);
 
-/// `trials.csv` open for appending, in the format its header has.
+/// `trials.csv` open for appending, with the first `columns` of [`CSV_COLUMNS`] its header has.
 struct CsvFile {
     file: std::fs::File,
-    with_solves: bool,
+    columns: usize,
+}
+
+/// A finished trial's fields, one per [`CSV_COLUMNS`] entry.
+fn csv_fields(t: &Trial, file: &Path, result: &Result<runner::RunSummary>, wall: f64) -> Vec<String> {
+    let opt = |x: Option<f64>| x.map(|x| x.to_string()).unwrap_or_default();
+    let count = |x: Option<u64>| x.map(|x| x.to_string()).unwrap_or_default();
+    let trial = [
+        t.id.clone(),
+        t.force_n.to_string(),
+        t.side.clone(),
+        t.direction_deg.to_string(),
+        t.height_m.to_string(),
+        t.vx_m_s.to_string(),
+        t.push_t_s.to_string(),
+        t.phase.to_string(),
+        t.walls.to_string(),
+    ];
+    let verdict: [String; 14] = match result {
+        Ok(s) => {
+            let failure = s
+                .failure
+                .map(|f| serde_json::to_value(f).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default());
+            let (solves, failed) = s.mpc_solves.zip(s.mpc_failed_solves).unzip();
+            [
+                (!s.fell).to_string(),
+                failure.unwrap_or_default(),
+                opt(s.t_fail_s),
+                s.max_abs_roll_rad.to_string(),
+                s.max_abs_pitch_rad.to_string(),
+                s.max_com_drop_m.to_string(),
+                s.hand_contact_s.to_string(),
+                format!("{wall:.3}"),
+                s.rtf.to_string(),
+                String::new(),
+                file.display().to_string(),
+                count(solves),
+                count(failed),
+                s.trajectory_sha256.clone(),
+            ]
+        }
+        Err(e) => {
+            let nan = f64::NAN.to_string();
+            let error = format!("{e:#}").replace([',', '\n', '"'], ";");
+            let e = String::new();
+            [
+                "false".into(),
+                e.clone(),
+                e.clone(),
+                nan.clone(),
+                nan.clone(),
+                nan.clone(),
+                nan.clone(),
+                format!("{wall:.3}"),
+                nan,
+                error,
+                file.display().to_string(),
+                e.clone(),
+                e.clone(),
+                e,
+            ]
+        }
+    };
+    trial.into_iter().chain(verdict).collect()
 }
 
 fn record(
@@ -599,68 +937,26 @@ fn record(
     started: Instant,
 ) -> Result<()> {
     let (t, file, result, wall) = done;
-    let mpc_counts = result.as_ref().ok().and_then(|s| s.mpc_solves.zip(s.mpc_failed_solves));
-    let (survived, failure, t_fail, roll, pitch, drop, hand, rtf, error) = match &result {
-        Ok(s) => (
-            !s.fell,
-            s.failure
-                .map(|f| serde_json::to_value(f).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default()),
-            s.t_fail_s,
-            s.max_abs_roll_rad,
-            s.max_abs_pitch_rad,
-            s.max_com_drop_m,
-            s.hand_contact_s,
-            s.rtf,
-            String::new(),
-        ),
-        Err(e) => (false, None, None, f64::NAN, f64::NAN, f64::NAN, f64::NAN, f64::NAN, format!("{e:#}")),
-    };
-    let failure = failure.unwrap_or_default();
-    let clean = |s: &str| s.replace([',', '\n', '"'], ";");
-    let counts = match (csv.with_solves, mpc_counts) {
-        (false, _) => String::new(),
-        (true, Some((solves, failed))) => format!(",{solves},{failed}"),
-        (true, None) => ",,".to_string(),
-    };
-    writeln!(
-        csv.file,
-        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{},{},{}{}",
-        t.id,
-        t.force_n,
-        t.side,
-        t.direction_deg,
-        t.height_m,
-        t.vx_m_s,
-        t.push_t_s,
-        t.phase,
-        t.walls,
-        survived,
-        failure,
-        t_fail.map(|x| x.to_string()).unwrap_or_default(),
-        roll,
-        pitch,
-        drop,
-        hand,
-        wall,
-        rtf,
-        clean(&error),
-        file.display(),
-        counts
-    )?;
+    let fields = csv_fields(&t, &file, &result, wall);
+    debug_assert_eq!(fields.len(), CSV_COLUMNS.len());
+    writeln!(csv.file, "{}", fields[..csv.columns].join(","))?;
     csv.file.flush()?;
+    let error = column(&fields, "error");
     if !error.is_empty() {
         eprintln!("\rbrace sweep: trial {} failed to run: {error}", t.id);
     }
+    let count = |name: &str| column(&fields, name).parse::<u64>().ok();
     outcomes.push(Outcome {
         id: t.id,
         force_n: t.force_n,
         side: t.side,
         height_m: t.height_m,
         vx_m_s: t.vx_m_s,
-        survived,
-        failure,
+        survived: column(&fields, "survived") == "true",
+        failure: column(&fields, "failure").to_string(),
         error: !error.is_empty(),
-        mpc_counts,
+        mpc_counts: count("mpc_solves").zip(count("mpc_failed_solves")),
+        trajectory_sha256: Some(column(&fields, "trajectory_sha256").to_string()).filter(|h| !h.is_empty()),
     });
     let n = outcomes.len();
     let elapsed = started.elapsed().as_secs_f64();
@@ -749,6 +1045,7 @@ mod tests {
             failure: String::new(),
             error: false,
             mpc_counts: None,
+            trajectory_sha256: None,
         };
         assert_eq!(worst_case_all_direction(&[o(5.0, true), o(10.0, true), o(15.0, false), o(20.0, true)]), 10.0);
         assert_eq!(worst_case_all_direction(&[o(5.0, false), o(10.0, true)]), 0.0);
@@ -767,20 +1064,113 @@ mod tests {
         let row =
             |id: &str, tail: &str| format!("{id},30,left,-90,0.1,0.2,2,0,true,true,,,0,0,0,0,1,1,,x.toml{tail}\n");
         // Two MPC trials and one without the MPC (hlip: empty counts), then a row cut short.
-        let text =
-            format!("{CSV_HEADER}\n{}{}{}paper-cut,30", row("a", ",1500,0"), row("b", ",1490,2"), row("c", ",,"));
+        let text = format!(
+            "{}\n{}{}{}paper-cut,30",
+            csv_header(),
+            row("a", ",1500,0,ab12"),
+            row("b", ",1490,2,cd34"),
+            row("c", ",,,ef56")
+        );
         std::fs::write(&path, text).unwrap();
         let done = read_done_trials(&path).unwrap();
-        assert!(done.with_solves);
+        assert_eq!(done.columns, CSV_COLUMNS.len());
         let counts: Vec<_> = done.outcomes.iter().map(|o| o.mpc_counts).collect();
         assert_eq!(counts, [Some((1500, 0)), Some((1490, 2)), None]);
         assert_eq!(mpc_totals(&done.outcomes), Some((2990, 2, 2)));
-        // A file from before the count columns still reads (and resumes in its own format).
-        let old = format!("{}\n{}", CSV_HEADER.strip_suffix(SOLVE_COLUMNS).unwrap(), row("a", ""));
-        std::fs::write(&path, old).unwrap();
+        let (_, rows) = read_rows(&path).unwrap();
+        assert_eq!(column(&rows[1], "trajectory_sha256"), "cd34");
+        // Files from before the count columns, and from before the hash, still read (and resume in
+        // their own format).
+        let before_counts = CSV_COLUMNS[..REQUIRED_COLUMNS].join(",");
+        std::fs::write(&path, format!("{before_counts}\n{}", row("a", ""))).unwrap();
         let done = read_done_trials(&path).unwrap();
-        assert!(!done.with_solves && done.outcomes.len() == 1 && done.outcomes[0].mpc_counts.is_none());
+        assert!(done.columns == REQUIRED_COLUMNS && done.outcomes.len() == 1 && done.outcomes[0].mpc_counts.is_none());
         assert_eq!(mpc_totals(&done.outcomes), None);
+        let before_hash = CSV_COLUMNS[..REQUIRED_COLUMNS + 2].join(",");
+        std::fs::write(&path, format!("{before_hash}\n{}", row("a", ",7,0"))).unwrap();
+        let done = read_done_trials(&path).unwrap();
+        assert_eq!((done.columns, done.outcomes[0].mpc_counts), (REQUIRED_COLUMNS + 2, Some((7, 0))));
+        std::fs::write(&path, "id,force,something\n").unwrap();
+        assert!(read_done_trials(&path).is_err(), "a foreign header is refused");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn shards_split_the_selection_into_disjoint_parts_that_cover_it() {
+        let whole = select_trials("paper", Some("v0\\.[45]-"), None, None).unwrap();
+        for n in [1, 2, 3, 7] {
+            let mut seen = Vec::new();
+            for k in 0..n {
+                let part =
+                    select_trials("paper", Some("v0\\.[45]-"), None, Some(Shard { index: k, count: n })).unwrap();
+                assert!(part.len().abs_diff(whole.len() / n) <= 1, "shards are balanced");
+                seen.extend(part.into_iter().map(|t| t.id));
+            }
+            let mut ids: Vec<_> = whole.iter().map(|t| t.id.clone()).collect();
+            assert_eq!(seen.len(), ids.len(), "no trial in two shards");
+            seen.sort();
+            ids.sort();
+            assert_eq!(seen, ids, "every trial in one shard");
+        }
+        // Shard K of N holds positions K, K+N, ... of the selection.
+        let second = select_trials("smoke", None, None, Some(Shard { index: 1, count: 3 })).unwrap();
+        let smoke = smoke_grid();
+        assert_eq!(
+            second.iter().map(|t| &t.id).collect::<Vec<_>>(),
+            [&smoke[1].id, &smoke[4].id, &smoke[7].id, &smoke[10].id]
+        );
+    }
+
+    #[test]
+    fn a_shard_is_read_from_its_flag_or_the_cluster_s_environment() {
+        let none = |_: &str| None;
+        assert_eq!(Shard::resolve("2/5", None, none).unwrap(), Shard { index: 2, count: 5 });
+        assert!(Shard::resolve("5/5", None, none).is_err());
+        assert!(Shard::resolve("0/0", None, none).is_err());
+        assert!(Shard::resolve("1/3", Some(4), none).is_err(), "--shards must agree with N");
+        assert!(Shard::resolve("two", None, none).is_err());
+        let slurm = |name: &str| match name {
+            "SLURM_ARRAY_TASK_ID" => Some("2".to_string()),
+            "SLURM_ARRAY_TASK_COUNT" => Some("3".to_string()),
+            _ => None,
+        };
+        assert_eq!(Shard::resolve("slurm", None, slurm).unwrap(), Shard { index: 2, count: 3 });
+        assert_eq!(Shard::resolve("slurm", Some(8), slurm).unwrap(), Shard { index: 2, count: 8 });
+        let err = Shard::resolve("slurm", None, none).unwrap_err().to_string();
+        assert!(err.contains("SLURM_ARRAY_TASK_COUNT") || err.contains("SLURM_ARRAY_TASK_ID"), "{err}");
+        let k8s = |name: &str| (name == "JOB_COMPLETION_INDEX").then(|| "3".to_string());
+        assert_eq!(Shard::resolve("k8s", Some(4), k8s).unwrap(), Shard { index: 3, count: 4 });
+        assert!(Shard::resolve("k8s", None, k8s).is_err(), "k8s needs --shards");
+        assert!(Shard::resolve("k8s", Some(3), k8s).is_err(), "index 3 of 3");
+    }
+
+    #[test]
+    fn a_directory_resumes_only_the_sweep_it_was_started_with() {
+        let dir = std::env::temp_dir().join(format!("brace-sweep-manifest-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let manifest = SweepManifest {
+            grid: "smoke".into(),
+            controller: "hlip".into(),
+            only: None,
+            limit: None,
+            shard: Some(Shard { index: 0, count: 2 }),
+            config_file: Some("config/brace.toml".into()),
+            config_sha256: config_sha256(&BraceConfig::default()),
+            commit: "abc".into(),
+        };
+        claim_directory(&dir, &manifest).unwrap();
+        claim_directory(&dir, &manifest).unwrap();
+        let moved = SweepManifest { config_file: Some("/elsewhere/brace.toml".into()), ..manifest.clone() };
+        claim_directory(&dir, &moved).expect("the same configuration from another path");
+        let other = SweepManifest { commit: "def".into(), ..manifest.clone() };
+        let err = claim_directory(&dir, &other).unwrap_err().to_string();
+        assert!(err.contains("commit abc there, def now"), "{err}");
+        let other = SweepManifest { shard: Some(Shard { index: 1, count: 2 }), ..manifest.clone() };
+        assert!(claim_directory(&dir, &other).unwrap_err().to_string().contains("shard 0/2"));
+        let mut config = BraceConfig::default();
+        config.run.tracking_settle_s += 1.0;
+        let other = SweepManifest { config_sha256: config_sha256(&config), ..manifest };
+        assert!(claim_directory(&dir, &other).unwrap_err().to_string().contains("config"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
