@@ -94,31 +94,36 @@ def test_each_index_of_the_k8s_job_runs_its_own_shard_and_together_they_make_the
 
 
 def test_the_k8s_pods_and_merge_job_write_the_unsharded_sweep(tmp_path):
-    # Three pods of one trial each (hlip, the first 3 smoke trials), the merge Job's command, and the
-    # same sweep unsharded: brace compare finds them equal, outcomes and trajectories.
+    # Two pods of two trials each (hlip, the first 4 smoke trials: each pod's second trial runs on its
+    # warm stack), the merge Job's command, and the same sweep unsharded on a fresh stack per trial:
+    # brace compare finds them equal, outcomes and trajectories.
     c, m = container_of(the_job(K8S / "sweep-job.yaml")), container_of(the_job(K8S / "merge-job.yaml"))
     results = tmp_path / "results"
-    small = {"BRACE_GRID": "smoke", "BRACE_CONTROLLER": "hlip", "BRACE_SHARDS": "3", "BRACE_SWEEP_ARGS": "--limit 3"}
-    for index in range(3):
+    small = {"BRACE_GRID": "smoke", "BRACE_CONTROLLER": "hlip", "BRACE_SHARDS": "2", "BRACE_SWEEP_ARGS": "--limit 4"}
+    for index in range(2):
         pod = run_pod(c, tmp_path, index, results, **small)
         assert pod.returncode == 0, pod.stderr
     shard = json.loads((results / "smoke" / "shard-1" / "sweep.json").read_text())
-    assert shard["shard"] == {"index": 1, "count": 3} and shard["grid"] == "smoke" and shard["limit"] == 3
+    assert shard["shard"] == {"index": 1, "count": 2} and shard["grid"] == "smoke" and shard["limit"] == 4
     merged = run_pod(m, tmp_path, None, results, BRACE_GRID="smoke")
     assert merged.returncode == 0, merged.stderr
     summary = json.loads(merged.stdout)
-    assert (summary["trials"], summary["merged_shards"], summary["missing_trials"]) == (3, 3, []), summary
+    assert (summary["trials"], summary["merged_shards"], summary["missing_trials"]) == (4, 2, []), summary
     assert (results / "smoke" / "merged" / "safe_set.svg").is_file()
     whole = tmp_path / "whole"
-    brace("sweep", "--grid", "smoke", "--limit", "3", "--controller", "hlip", "--out", str(whole), "--no-plots")
+    brace(
+        *("sweep", "--grid", "smoke", "--limit", "4", "--controller", "hlip", "--out", str(whole)),
+        *("--no-plots", "--fresh-stacks"),
+    )
     pair = json.loads(brace("compare", "--json", str(whole), str(results / "smoke" / "merged")).stdout)["pairs"][0]
-    assert pair["outcome_differs"] == 0 and (pair["trajectories_compared"], pair["trajectory_differs"]) == (3, 0), pair
-    # A pod that never ran: the merge names its trial, still writes the rest, and fails.
-    os.rename(results / "smoke" / "shard-2", tmp_path / "shard-2")
+    assert pair["outcome_differs"] == 0 and (pair["trajectories_compared"], pair["trajectory_differs"]) == (4, 0), pair
+    # A pod that never ran: the merge names its trials, still writes the rest, and fails.
+    os.rename(results / "smoke" / "shard-1", tmp_path / "shard-1")
     partial = run_pod(m, tmp_path, None, results, BRACE_GRID="smoke")
-    third = brace("sweep", "--grid", "smoke", "--limit", "3", "--list").stdout.split()[2]
-    assert partial.returncode == 1 and "1 missing" in partial.stderr and third in partial.stderr, partial.stderr
-    assert json.loads((results / "smoke" / "merged" / "summary.json").read_text())["missing_trials"] == [third]
+    listed = brace("sweep", "--grid", "smoke", "--limit", "4", "--list").stdout.split()
+    absent = [listed[1], listed[3]]
+    assert partial.returncode == 1 and "2 missing" in partial.stderr and absent[0] in partial.stderr, partial.stderr
+    assert json.loads((results / "smoke" / "merged" / "summary.json").read_text())["missing_trials"] == absent
 
 
 def test_the_slurm_array_task_runs_its_shard_and_the_merge_waits_for_every_task(tmp_path):

@@ -269,6 +269,10 @@ struct SweepArgs {
     /// Skip the figures.
     #[arg(long)]
     no_plots: bool,
+    /// Start a new stack (simulator process, session) for every trial instead of keeping one warm
+    /// per job and resetting it between trials; the trials compute the same either way.
+    #[arg(long)]
+    fresh_stacks: bool,
 }
 
 #[derive(Subcommand)]
@@ -832,7 +836,8 @@ async fn service_cmd(ctx: CmdContext, name: String, controller: String) -> Resul
 /// `brace sweep`: a push grid under one or more controllers, summaries on stdout.
 async fn sweep_cmd(ctx: CmdContext, args: SweepArgs) -> Result<()> {
     let CmdContext { root, config, config_path, .. } = ctx;
-    let SweepArgs { action, grid, controller, jobs, out, only, limit, shard, shards, list, no_plots } = args;
+    let SweepArgs { action, grid, controller, jobs, out, only, limit, shard, shards, list, no_plots, fresh_stacks } =
+        args;
     if let Some(SweepCmd::Merge { out, shard_dirs, no_plots }) = action {
         return sweep_merge_cmd(&root, &out, &shard_dirs, no_plots);
     }
@@ -872,6 +877,7 @@ async fn sweep_cmd(ctx: CmdContext, args: SweepArgs) -> Result<()> {
             only: only.clone(),
             limit,
             shard,
+            fresh_stacks,
         })
         .await?;
         if !no_plots {

@@ -28,7 +28,12 @@ pub struct RunSummary {
     pub failure: Option<Failure>,
     pub t_fail_s: Option<f64>,
     pub rtf: f64,
+    /// Wall time of the run itself, from the reset to the last tick, s.
     pub wall_s: f64,
+    /// Wall time before it (the model read, the services and the simulator started, every member
+    /// alive) and after it (the simulator and services stopped, the session closed), s.
+    pub startup_s: f64,
+    pub teardown_s: f64,
     pub max_abs_roll_rad: f64,
     pub max_abs_pitch_rad: f64,
     pub max_com_drop_m: f64,
@@ -145,6 +150,7 @@ impl Recorder {
 pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     let RunOptions { root, mut config, config_path, scenario, quiet_sim, truth_csv, record, sim_lockstep_spin_us } =
         opts;
+    let entered = Instant::now();
     let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
     let (session, port) = launcher::open_private_hub(&mut config.zenoh).await?;
     // A private robot id as well: two runs side by side share no key even if their networks met.
@@ -205,6 +211,7 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     };
     let outputs = Outputs { csv: csv.as_mut(), recorder: recorder.as_mut() };
     let result = drive(&session, &keys, &config, scenario, feeds, &mut services, outputs).await;
+    let finished = Instant::now();
     if let (Some(r), Some(path)) = (recorder, &record) {
         r.write(path)?;
     }
@@ -221,7 +228,113 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     let mut summary = result?;
     stopped?;
     summary.recording = recording;
+    summary.startup_s = (finished.duration_since(entered).as_secs_f64() - summary.wall_s).max(0.0);
+    summary.teardown_s = finished.elapsed().as_secs_f64();
     Ok(summary)
+}
+
+/// A private lockstep stack kept from one run to the next (a sweep job's): the hub session, the
+/// simulator's process and the runner's subscriptions stay, while each run starts its services
+/// afresh (new cores: no state carried over) and resets the simulator to its scenario, which
+/// rebuilds the scene, the physics and the sensor noise's generator from the scenario's seed. A
+/// run on a warm stack computes what a run on a new one does (the same trajectory hash); it only
+/// skips the simulator's start-up (Python, MuJoCo, its session) and shutdown.
+pub struct WarmStack {
+    config: BraceConfig,
+    model: Arc<RobotModel>,
+    session: zenoh::Session,
+    keys: Keys,
+    sim: SimProcess,
+    subs: RunSubscriptions,
+}
+
+/// What the runner listens to on a warm stack (no recording, no truth CSV).
+struct RunSubscriptions {
+    truth: SampleSubscriber,
+    estimate: SampleSubscriber,
+    status: SampleSubscriber,
+    mpc: Option<SampleSubscriber>,
+    recovery: Option<SampleSubscriber>,
+}
+
+impl RunSubscriptions {
+    /// Drops whatever is queued: a finished run's last messages are not the next one's.
+    fn drain(&self) {
+        let queues =
+            [Some(&self.truth), Some(&self.estimate), Some(&self.status), self.mpc.as_ref(), self.recovery.as_ref()];
+        for sub in queues.into_iter().flatten() {
+            while let Ok(Some(_)) = sub.try_recv() {}
+        }
+    }
+}
+
+impl WarmStack {
+    /// Opens the session, subscribes and starts the simulator; `uses_mpc` for the controller every
+    /// run of this stack will use (an MPC controller's answers and recovery states are tallied).
+    pub async fn start(
+        root: &std::path::Path,
+        mut config: BraceConfig,
+        config_path: Option<&std::path::Path>,
+        uses_mpc: bool,
+        quiet_sim: bool,
+        sim_lockstep_spin_us: Option<f64>,
+    ) -> Result<WarmStack> {
+        let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
+        let (session, port) = launcher::open_private_hub(&mut config.zenoh).await?;
+        let robot_id = format!("{}-run{}-{port}", config.robot_id, std::process::id());
+        let keys = Keys::new(&robot_id)?;
+        let sub = |key: String, capacity: usize| {
+            let session = session.clone();
+            async move { launcher::fifo_subscriber(&session, &key, capacity).await }
+        };
+        let subs = RunSubscriptions {
+            truth: sub(keys.sim_truth.clone(), 1 << 16).await?,
+            estimate: sub(keys.estimator_state.clone(), 1 << 16).await?,
+            status: sub(keys.sim_status.clone(), 1024).await?,
+            mpc: if uses_mpc { Some(sub(keys.mpc_solution.clone(), 1 << 16).await?) } else { None },
+            recovery: if uses_mpc { Some(sub(keys.control_recovery.clone(), 1 << 16).await?) } else { None },
+        };
+        let endpoint = config.zenoh.endpoint.clone();
+        let sim = SimProcess::spawn(root, config_path, &robot_id, &endpoint, quiet_sim, sim_lockstep_spin_us)?;
+        Ok(WarmStack { config, model, session, keys, sim, subs })
+    }
+
+    /// One lockstep run of `scenario` (its controller must be the one the stack was started for).
+    pub async fn run(&mut self, scenario: msg::Scenario) -> Result<RunSummary> {
+        let entered = Instant::now();
+        anyhow::ensure!(
+            brace_core::scenario::controller(&scenario)?.uses_mpc() == self.subs.mpc.is_some(),
+            "a warm stack runs one kind of controller"
+        );
+        self.subs.drain();
+        let mut services =
+            Services::start(&self.session, &self.keys, self.model.clone(), &self.config, &scenario, false)?;
+        let feeds = Feeds {
+            sim: &mut self.sim.child,
+            truth: &self.subs.truth,
+            status: &self.subs.status,
+            estimate: &self.subs.estimate,
+            plan: None,
+            command: None,
+            mpc: self.subs.mpc.as_ref(),
+            recovery: self.subs.recovery.as_ref(),
+        };
+        let outputs = Outputs { csv: None, recorder: None };
+        let result = drive(&self.session, &self.keys, &self.config, scenario, feeds, &mut services, outputs).await;
+        let finished = Instant::now();
+        let stopped = services.stop().await;
+        let mut summary = result?;
+        stopped?;
+        summary.startup_s = (finished.duration_since(entered).as_secs_f64() - summary.wall_s).max(0.0);
+        summary.teardown_s = finished.elapsed().as_secs_f64();
+        Ok(summary)
+    }
+
+    /// Stops the simulator and closes the session.
+    pub async fn close(self) {
+        self.sim.shutdown(&self.session, &self.keys, Duration::from_secs(5)).await;
+        let _ = self.session.close().await;
+    }
 }
 
 /// `slot` becomes the larger of itself and `v` (None counts as 0).
@@ -485,6 +598,8 @@ impl RunTally {
             t_fail_s: ev.failure.map(|f| f.1),
             rtf: simulated_s / status.wall_s.max(1e-9),
             wall_s,
+            startup_s: 0.0,
+            teardown_s: 0.0,
             max_abs_roll_rad: ev.max_abs_roll_rad,
             max_abs_pitch_rad: ev.max_abs_pitch_rad,
             max_com_drop_m: ev.max_com_drop_m,

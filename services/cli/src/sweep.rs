@@ -29,13 +29,11 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
+use crate::runner;
 use anyhow::{Context, Result};
 use brace_core::config::BraceConfig;
 use brace_core::msg;
 use serde::Serialize;
-use tokio::sync::Semaphore;
-
-use crate::runner::{self, RunOptions};
 
 pub const TRIAL_DURATION_S: f64 = 6.0;
 /// Trial length of the `corridor-late` grid, s.
@@ -745,6 +743,8 @@ pub struct SweepOptions {
     pub only: Option<String>,
     pub limit: Option<usize>,
     pub shard: Option<Shard>,
+    /// Start and stop a stack for every trial instead of keeping one per job.
+    pub fresh_stacks: bool,
 }
 
 impl SweepOptions {
@@ -821,36 +821,35 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
     let started = Instant::now();
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let spin_us = lockstep_spin_us(jobs, cores);
-    let semaphore = Arc::new(Semaphore::new(jobs));
-    let mut set = tokio::task::JoinSet::new();
-    for trial in todo.iter().cloned() {
-        let permit = semaphore.clone().acquire_owned().await?;
+    let mut queue = std::collections::VecDeque::new();
+    for trial in todo {
         let scenario = trial.scenario(&opts.controller);
         let file = opts.out.join("trials").join(format!("{}.toml", trial.id));
         std::fs::write(&file, brace_core::scenario::to_toml(&scenario))?;
-        let run_opts = RunOptions {
+        queue.push_back((trial, file, scenario));
+    }
+    let queue = Arc::new(std::sync::Mutex::new(queue));
+    let uses_mpc = opts.controller.parse::<brace_core::Controller>()?.uses_mpc();
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<Finished>();
+    let mut workers = tokio::task::JoinSet::new();
+    for _ in 0..jobs {
+        let (queue, tx) = (queue.clone(), tx.clone());
+        let job = Job {
             root: opts.root.clone(),
             config: opts.config.clone(),
             config_path: opts.config_path.clone(),
-            scenario,
-            quiet_sim: true,
-            truth_csv: None,
-            record: None,
-            sim_lockstep_spin_us: spin_us,
+            uses_mpc,
+            spin_us,
+            fresh_stacks: opts.fresh_stacks,
         };
-        set.spawn(async move {
-            let t0 = Instant::now();
-            let result = runner::run(run_opts).await;
-            drop(permit);
-            (trial, file, result, t0.elapsed().as_secs_f64())
-        });
-        // Collect whatever finished while we were starting this one.
-        while let Some(done) = set.try_join_next() {
-            record(done?, csv, &mut outcomes, trials.len(), started)?;
-        }
+        workers.spawn(async move { job.work(&queue, &tx).await });
     }
-    while let Some(done) = set.join_next().await {
-        record(done?, csv, &mut outcomes, trials.len(), started)?;
+    drop(tx);
+    while let Some(done) = rx.recv().await {
+        record(done, csv, &mut outcomes, trials.len(), started)?;
+    }
+    while let Some(ended) = workers.join_next().await {
+        ended?;
     }
     eprintln!();
     let summary = summarize(&manifest, &outcomes, started.elapsed().as_secs_f64(), jobs);
@@ -859,6 +858,60 @@ pub async fn sweep(opts: SweepOptions) -> Result<SweepSummary> {
 }
 
 type Finished = (Trial, PathBuf, Result<runner::RunSummary>, f64);
+
+/// One of a sweep's `jobs`: takes trials off the shared queue one at a time and runs each on its
+/// warm stack (see [`runner::WarmStack`]), which it starts on its first trial and starts anew after
+/// a trial that ended in an error (the simulator may be gone); `fresh_stacks` starts and stops a
+/// stack for every trial instead.
+struct Job {
+    root: PathBuf,
+    config: BraceConfig,
+    config_path: Option<PathBuf>,
+    uses_mpc: bool,
+    spin_us: Option<f64>,
+    fresh_stacks: bool,
+}
+
+type TrialQueue = std::sync::Mutex<std::collections::VecDeque<(Trial, PathBuf, msg::Scenario)>>;
+
+impl Job {
+    async fn work(self, queue: &TrialQueue, done: &tokio::sync::mpsc::UnboundedSender<Finished>) {
+        let mut stack: Option<runner::WarmStack> = None;
+        loop {
+            let Some((trial, file, scenario)) = queue.lock().expect("the queue's lock").pop_front() else { break };
+            let t0 = Instant::now();
+            let result = self.run(&mut stack, scenario).await;
+            // After an error the simulator may be gone: the next trial starts a stack of its own.
+            if (result.is_err() || self.fresh_stacks)
+                && let Some(s) = stack.take()
+            {
+                s.close().await;
+            }
+            if done.send((trial, file, result, t0.elapsed().as_secs_f64())).is_err() {
+                break; // the sweep stopped listening
+            }
+        }
+        if let Some(s) = stack {
+            s.close().await;
+        }
+    }
+
+    async fn run(&self, stack: &mut Option<runner::WarmStack>, scenario: msg::Scenario) -> Result<runner::RunSummary> {
+        if stack.is_none() {
+            let started = runner::WarmStack::start(
+                &self.root,
+                self.config.clone(),
+                self.config_path.as_deref(),
+                self.uses_mpc,
+                true,
+                self.spin_us,
+            )
+            .await?;
+            *stack = Some(started);
+        }
+        stack.as_mut().expect("started above").run(scenario).await
+    }
+}
 
 /// `trials.csv` open for appending, with the first `columns` of [`CSV_COLUMNS`] its header has.
 struct CsvFile {
