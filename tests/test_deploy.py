@@ -6,6 +6,7 @@ sweep. scripts/slurm.sh test submits the same scripts to a real one-node Slurm; 
 test runs the k8s Jobs' pods in the brace-sweep image.
 """
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -18,19 +19,15 @@ from .test_closed_loop import BRACE, REPO, brace, env
 K8S = REPO / "deploy" / "k8s"
 SLURM = REPO / "deploy" / "slurm"
 
-
-def the_job(path: Path) -> dict:
-    (job,) = [d for d in yaml.safe_load_all(path.read_text()) if d and d["kind"] == "Job"]
-    return job
-
-
-def container_of(job: dict) -> dict:
-    (c,) = job["spec"]["template"]["spec"]["containers"]
-    return c
+# The Job readers the container test uses too (scripts/k8s_jobs.py), so both read the files alike.
+_spec = importlib.util.spec_from_file_location("k8s_jobs", REPO / "scripts" / "k8s_jobs.py")
+k8s_jobs = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(k8s_jobs)
+the_job, container_of = k8s_jobs.job, k8s_jobs.container
 
 
 def env_of(c: dict) -> dict:
-    return {e["name"]: str(e["value"]) for e in c["env"]}
+    return k8s_jobs.env_of(c, {})
 
 
 def run_pod(c: dict, tmp_path: Path, index: int | None = None, results: Path | None = None, **overrides: str):
@@ -44,8 +41,8 @@ def run_pod(c: dict, tmp_path: Path, index: int | None = None, results: Path | N
     pod_env = env() | env_of(c) | overrides | {"PATH": f"{bin_dir}:{os.environ['PATH']}"}
     if index is not None:
         pod_env["JOB_COMPLETION_INDEX"] = str(index)
-    (mount,) = c["volumeMounts"]
-    args = [a.replace(mount["mountPath"], str(results)) if results else a for a in c["args"]]
+    mount = k8s_jobs.mount_path(c)
+    args = [a.replace(mount, str(results)) if results else a for a in c["args"]]
     return subprocess.run([*c["command"], *args], env=pod_env, capture_output=True, text=True, timeout=600)
 
 
