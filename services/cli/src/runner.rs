@@ -10,7 +10,7 @@ use brace_core::RobotModel;
 use brace_core::config::BraceConfig;
 use brace_core::keys::Keys;
 use brace_core::msg::{self, BaseState, GroundTruth, SimState, SimStatus};
-use brace_core::node::{decode, tick_of, wait_alive};
+use brace_core::node::{declare_message_keys, decode, tick_of, wait_alive};
 use serde::Serialize;
 
 use crate::evaluate::{EstimateErrors, Evaluator, Failure};
@@ -156,6 +156,7 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     // A private robot id as well: two runs side by side share no key even if their networks met.
     let robot_id = format!("{}-run{}-{port}", config.robot_id, std::process::id());
     let keys = Keys::new(&robot_id)?;
+    let _declared_keys = declare_message_keys(&session, &keys).await?;
     let (mcap, record) = match record {
         Some(path) if crate::recording::is_mcap(&path) => {
             let everything = [format!("brace/{robot_id}/**")];
@@ -246,6 +247,8 @@ pub struct WarmStack {
     keys: Keys,
     sim: SimProcess,
     subs: RunSubscriptions,
+    /// Held for the session's life, so the runs' publishers never declare or undeclare a key's id.
+    _declared_keys: Vec<zenoh::key_expr::KeyExpr<'static>>,
 }
 
 /// What the runner listens to on a warm stack (no recording, no truth CSV).
@@ -283,6 +286,7 @@ impl WarmStack {
         let (session, port) = launcher::open_private_hub(&mut config.zenoh).await?;
         let robot_id = format!("{}-run{}-{port}", config.robot_id, std::process::id());
         let keys = Keys::new(&robot_id)?;
+        let declared_keys = declare_message_keys(&session, &keys).await?;
         let sub = |key: String, capacity: usize| {
             let session = session.clone();
             async move { launcher::fifo_subscriber(&session, &key, capacity).await }
@@ -296,7 +300,7 @@ impl WarmStack {
         };
         let endpoint = config.zenoh.endpoint.clone();
         let sim = SimProcess::spawn(root, config_path, &robot_id, &endpoint, quiet_sim, sim_lockstep_spin_us)?;
-        Ok(WarmStack { config, model, session, keys, sim, subs })
+        Ok(WarmStack { config, model, session, keys, sim, subs, _declared_keys: declared_keys })
     }
 
     /// One lockstep run of `scenario` (its controller must be the one the stack was started for).

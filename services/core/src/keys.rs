@@ -102,6 +102,33 @@ impl Keys {
         })
     }
 
+    /// Every key of this robot but the liveliness tokens', in catalogue order.
+    pub fn message_keys(&self) -> [&str; 21] {
+        [
+            &self.sim_sensors,
+            &self.sim_lidar,
+            &self.sim_truth,
+            &self.sim_status,
+            &self.sim_reset,
+            &self.sim_push,
+            &self.sim_scene,
+            &self.viewer_info,
+            &self.sim_control,
+            &self.estimator_state,
+            &self.step_plan,
+            &self.mpc_solution,
+            &self.perception_walls,
+            &self.joint_cmd,
+            &self.control_recovery,
+            &self.control_gait,
+            &self.cmd_push,
+            &self.cmd_velocity,
+            &self.cmd_gait,
+            &self.cmd_controller,
+            &self.gateway_telemetry,
+        ]
+    }
+
     /// Liveliness token of one service: `brace/<robot-id>/alive/<service>`.
     pub fn alive(&self, service: &str) -> String {
         format!("{}/{service}", self.alive_prefix)
@@ -171,5 +198,15 @@ mod tests {
         assert_eq!(k.message_of("brace/r2/sim/sensors"), None, "another robot's");
         assert!(Keys::new("a/b").is_err());
         assert!(Keys::new("").is_err());
+    }
+
+    #[test]
+    fn message_keys_name_every_catalogue_key_but_the_liveliness_tokens_once() {
+        let k = Keys::new("r1").unwrap();
+        let entries: toml::Table = toml::from_str(CATALOGUE).unwrap();
+        let listed: std::collections::BTreeSet<&str> = k.message_keys().into_iter().collect();
+        assert_eq!(listed.len(), k.message_keys().len(), "a key listed twice");
+        assert_eq!(listed.len(), entries.len() - 1, "every entry but `alive`");
+        assert!(listed.iter().all(|key| key.starts_with("brace/r1/") && !key.contains("/alive")));
     }
 }

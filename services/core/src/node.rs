@@ -10,6 +10,7 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use prost::Message;
 use zenoh::Session;
+use zenoh::key_expr::KeyExpr;
 use zenoh::pubsub::Publisher;
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::Sample;
@@ -96,6 +97,23 @@ pub async fn open_router(cfg: &ZenohConfig) -> Result<Session> {
         z.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config {key} = {value}: {e}"))?;
     }
     zenoh::open(z).await.map_err(|e| anyhow::anyhow!("cannot start a zenoh router on {}: {e}", cfg.endpoint))
+}
+
+/// Declares every message key of `keys` on `session` once, one after the other, and returns the
+/// declarations for the caller to hold as long as the session. Publishers declare their key's wire
+/// id on first use and undeclare it when the last one goes; services started together, or stopped
+/// while the next run's start (a warm stack), race on that, and zenoh then drops a publisher's
+/// interest with an "unknown scope" error. With the ids held, no publisher declares or undeclares one.
+pub async fn declare_message_keys(session: &Session, keys: &crate::keys::Keys) -> Result<Vec<KeyExpr<'static>>> {
+    let mut declared = Vec::with_capacity(keys.message_keys().len());
+    for key in keys.message_keys() {
+        let key_expr = session
+            .declare_keyexpr(key.to_string())
+            .await
+            .map_err(|e| anyhow::anyhow!("declare key expression {key}: {e}"))?;
+        declared.push(key_expr);
+    }
+    Ok(declared)
 }
 
 /// A publisher for per-tick data: reliable, blocking on congestion (lockstep must never lose a
