@@ -65,6 +65,8 @@ pub struct Keys {
     /// The gateway's telemetry frames (JSON text, not a brace.proto message).
     pub gateway_telemetry: String,
     alive_prefix: String,
+    /// Every entry's full key but the liveliness tokens' prefix, derived from the catalogue.
+    message_keys: Vec<String>,
 }
 
 impl Keys {
@@ -73,8 +75,11 @@ impl Keys {
         if robot_id.is_empty() || robot_id.contains(['/', '*', '$', '?', '#']) {
             anyhow::bail!("robot id {robot_id:?} must be a non-empty key chunk without / * $ ? #");
         }
-        let c: Catalogue = toml::from_str(CATALOGUE)?;
+        let catalogue: toml::Value = toml::from_str(CATALOGUE)?;
+        let entries: std::collections::BTreeMap<String, Entry> = catalogue.clone().try_into()?;
+        let c: Catalogue = catalogue.try_into()?;
         let full = |e: Entry| format!("brace/{robot_id}/{}", e.key);
+        let message_keys = entries.into_iter().filter(|(name, _)| name != "alive").map(|(_, e)| full(e)).collect();
         Ok(Keys {
             robot_id: robot_id.to_string(),
             sim_sensors: full(c.sim_sensors),
@@ -99,34 +104,13 @@ impl Keys {
             cmd_controller: full(c.cmd_controller),
             gateway_telemetry: full(c.gateway_telemetry),
             alive_prefix: full(c.alive),
+            message_keys,
         })
     }
 
-    /// Every key of this robot but the liveliness tokens', in catalogue order.
-    pub fn message_keys(&self) -> [&str; 21] {
-        [
-            &self.sim_sensors,
-            &self.sim_lidar,
-            &self.sim_truth,
-            &self.sim_status,
-            &self.sim_reset,
-            &self.sim_push,
-            &self.sim_scene,
-            &self.viewer_info,
-            &self.sim_control,
-            &self.estimator_state,
-            &self.step_plan,
-            &self.mpc_solution,
-            &self.perception_walls,
-            &self.joint_cmd,
-            &self.control_recovery,
-            &self.control_gait,
-            &self.cmd_push,
-            &self.cmd_velocity,
-            &self.cmd_gait,
-            &self.cmd_controller,
-            &self.gateway_telemetry,
-        ]
+    /// Every key of this robot but the liveliness tokens', sorted by catalogue entry name.
+    pub fn message_keys(&self) -> &[String] {
+        &self.message_keys
     }
 
     /// Liveliness token of one service: `brace/<robot-id>/alive/<service>`.
@@ -204,7 +188,7 @@ mod tests {
     fn message_keys_name_every_catalogue_key_but_the_liveliness_tokens_once() {
         let k = Keys::new("r1").unwrap();
         let entries: toml::Table = toml::from_str(CATALOGUE).unwrap();
-        let listed: std::collections::BTreeSet<&str> = k.message_keys().into_iter().collect();
+        let listed: std::collections::BTreeSet<&str> = k.message_keys().iter().map(String::as_str).collect();
         assert_eq!(listed.len(), k.message_keys().len(), "a key listed twice");
         assert_eq!(listed.len(), entries.len() - 1, "every entry but `alive`");
         assert!(listed.iter().all(|key| key.starts_with("brace/r1/") && !key.contains("/alive")));

@@ -108,7 +108,7 @@ pub async fn declare_message_keys(session: &Session, keys: &crate::keys::Keys) -
     let mut declared = Vec::with_capacity(keys.message_keys().len());
     for key in keys.message_keys() {
         let key_expr = session
-            .declare_keyexpr(key.to_string())
+            .declare_keyexpr(key.clone())
             .await
             .map_err(|e| anyhow::anyhow!("declare key expression {key}: {e}"))?;
         declared.push(key_expr);
