@@ -192,13 +192,13 @@ def test_brace_config_prints_the_configuration_in_force_with_its_extends_chain(t
     shows only as set."""
     overlay = tmp_path / "overlay.toml"
     overlay.write_text(
-        f'extends = "{REPO / "experiments" / "strong-push-steps.toml"}"\n[gateway]\ntoken = "secret"\n'
+        f'extends = "{REPO / "experiments" / "foothold-margin.toml"}"\n[gateway]\ntoken = "secret"\n'
         "[stepping]\nstep_period_s = 0.35\n"
     )
     shown = json.loads(brace("--config", str(overlay), "config", "--json").stdout)
-    assert shown["control"]["recovery"]["reach_max_lateral_accel_m_s2"] == 8.4, "from the extended file"
+    assert shown["control"]["recovery"]["foothold_wall_margin_m"] == 0.05, "from the extended file"
     assert shown["stepping"]["step_period_s"] == 0.35 and shown["stepping"]["fast_step_period_s"] == 0.2
     assert shown["gateway"]["token"] == "(set)"
     defaults = json.loads(brace("config", "--json").stdout)
-    assert defaults["control"]["recovery"]["reach_max_lateral_accel_m_s2"] == 100.0
+    assert defaults["control"]["recovery"]["foothold_wall_margin_m"] == 0.0
     assert defaults["gateway"]["token"] == ""

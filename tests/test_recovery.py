@@ -230,21 +230,14 @@ def walls_toml(distance_m: float = 0.5, tilt_deg: float = 0.0, yaw_deg: tuple[fl
     )
 
 
-# Walls leaning in by 8-10 degrees still raise a hand without a push (issue 26's "no false reach",
-# not yet met: the shoulder meets the wall in the first steps' sway, before a hand touches it, and
-# the scan, at one height, does not see the lean): strict, so fixing them turns these into failures
-# to remove the mark.
-FALSE_REACH = pytest.mark.xfail(strict=True, reason="a hand is still raised without a push (issue 26)")
-
-
 @pytest.mark.parametrize(
     "name,walls,vx",
     [
-        pytest.param("tilted-in-10", walls_toml(tilt_deg=10.0), 0.5, marks=FALSE_REACH),
-        pytest.param("tilted-in-8", walls_toml(tilt_deg=8.0), 0.0, marks=FALSE_REACH),
-        # Walking at 0.25 m/s the false reach ends in a fall (com_drop at 2.0 s); without the reach
-        # (experiments/steps-only.toml) the same walk survives.
-        pytest.param("tilted-in-8-walking", walls_toml(tilt_deg=8.0), 0.25, marks=FALSE_REACH),
+        # Walls leaning in meet a shoulder in the gait's sway (the first step's above all) before
+        # any hand: a touch, not a push ([control.recovery] shoulder_touch_clearance_m).
+        ("tilted-in-10", walls_toml(tilt_deg=10.0), 0.5),
+        ("tilted-in-8", walls_toml(tilt_deg=8.0), 0.0),
+        ("tilted-in-8-walking", walls_toml(tilt_deg=8.0), 0.25),
         ("tilted-away-10", walls_toml(tilt_deg=-10.0), 0.25),
         ("narrow-0.40", walls_toml(distance_m=0.40), 0.5),
         ("yawed-5", walls_toml(yaw_deg=(5.0, -5.0)), 0.3),
@@ -269,12 +262,10 @@ def test_a_body_rebounding_off_one_wall_is_caught_by_the_other_hand(tmp_path):
     (CoM drop at 3.40 s, 2026-12-18)."""
     config = tmp_path / "rebound-config.toml"
     paper = REPO / "config" / "paper-detection.toml"
-    # The fast steps' lateral limit under which this trial rebounds (0.4 m): with the shipped 0.6
-    # the robot survives it with the first hand alone, and no second reach comes.
-    config.write_text(
-        f'extends = "{paper}"\n[stepping]\nfast_step_max_lateral_m = 0.4\n'
-        "[control.recovery]\ncontact_lost_s = 0.3\ncontact_felt_within_s = 0.2\n"
-    )
+    # While a hand reaches or braces, the fast steps keep to max_step_lateral_m (0.4 m), under which
+    # this trial rebounds; stepping as wide as fast_step_max_lateral_m (0.6 m) the robot survives it
+    # with the first hand alone, and no second reach comes.
+    config.write_text(f'extends = "{paper}"\n[control.recovery]\ncontact_lost_s = 0.3\ncontact_felt_within_s = 0.2\n')
     push = "[[pushes]]\nt = 2.0\nforce = [0.0, 30.0, 0.0]\nheight = 0.1\nduration = 0.2\n"
     r, rows = run(tmp_path, config, "rebound", CORRIDOR, push, vx=0.3)
     assert not r["fell"], r

@@ -51,8 +51,15 @@ fn detection_paused(plan_starting: bool, mpc_tick: Option<u64>, last_starting_ti
 impl Bracing {
     pub(crate) fn new(model: Arc<RobotModel>, config: &BraceConfig) -> anyhow::Result<Self> {
         let arms = [Arm::new(&model, "left_hand", "left_shoulder")?, Arm::new(&model, "right_hand", "right_shoulder")?];
+        let shoulder_radius_m = ["left_shoulder_geom", "right_shoulder_geom"]
+            .iter()
+            .map(|g| model.contact_sphere_index(g).map(|i| model.contact_spheres[i].radius_m))
+            .collect::<Result<Vec<_>, _>>()?
+            .into_iter()
+            .fold(0.0, f64::max);
+        let params = RecoveryParams { shoulder_radius_m, ..RecoveryParams::from_config(&config.control.recovery) };
         Ok(Bracing {
-            recovery: Recovery::new(RecoveryParams::from_config(&config.control.recovery)),
+            recovery: Recovery::new(params),
             brace_arm_gain_scale: config.control.recovery.brace_arm_gain_scale,
             enabled: config.control.recovery.enabled,
             arms,
@@ -231,6 +238,7 @@ impl Bracing {
             .collect();
         let wanted = msg::GaitCommand {
             fast_steps: o.fast_steps,
+            wide_steps: o.wide_steps,
             hold_still: o.hold_still,
             clearances,
             hand_force_world_n: o.hand_force_world_n.as_ref().map(v3),

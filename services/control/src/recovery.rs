@@ -75,6 +75,13 @@ pub struct RecoveryParams {
     /// A push detected while the CoM accelerates sideways faster than this is met by steps alone
     /// until walking again, m/s².
     pub reach_max_lateral_accel_m_s2: f64,
+    /// A shoulder within this of a wall's face, the CoM accelerating away from it faster than
+    /// `shoulder_touch_accel_m_s2`, touches it (as a hand that feels it), m (0: off).
+    pub shoulder_touch_clearance_m: f64,
+    pub shoulder_touch_accel_m_s2: f64,
+    /// The shoulders' collision spheres' radius, m: the node sets the model's (0 from the config
+    /// alone: clearances from the spheres' centres).
+    pub shoulder_radius_m: f64,
 }
 
 impl Default for RecoveryParams {
@@ -112,6 +119,9 @@ impl RecoveryParams {
             reach_max_approach_m_s: c.reach_max_approach_m_s,
             wall_touch_window_s: c.wall_touch_window_s,
             reach_max_lateral_accel_m_s2: c.reach_max_lateral_accel_m_s2,
+            shoulder_touch_clearance_m: c.shoulder_touch_clearance_m,
+            shoulder_touch_accel_m_s2: c.shoulder_touch_accel_m_s2,
+            shoulder_radius_m: 0.0,
         }
     }
 }
@@ -188,6 +198,8 @@ pub struct Output {
     /// and the arm braces; bracing without it, the arm reaches for the wall again.
     pub in_contact: bool,
     pub fast_steps: bool,
+    /// The fast steps may land wide (`[stepping] fast_step_max_lateral_m`): stepping with no hand.
+    pub wide_steps: bool,
     /// The gait should stand still (reaching or bracing).
     pub hold_still: bool,
     /// Wall faces the footholds keep clear of (world: a point, the unit normal toward the robot,
@@ -210,8 +222,9 @@ pub struct Recovery {
     pub reaches: u64,
     /// Pushes detected with no wall in reach, met by stepping alone, this run.
     pub steps_without_wall: u64,
-    /// When a hand last felt a wall while walking (either hand), s.
-    walking_touch_s: Option<f64>,
+    /// When a hand or a shoulder last touched a wall while no hand was planned for one (walking or
+    /// stepping), s.
+    passive_touch_s: Option<f64>,
     /// The CoM's heading-frame lateral velocity over the last LATERAL_ACCEL_WINDOW_S: (t s, m/s).
     lateral_velocity_history: std::collections::VecDeque<(f64, f64)>,
     /// This recovery began with a push too strong for the hand: steps alone until walking again.
@@ -251,7 +264,7 @@ impl Recovery {
             recoveries: 0,
             reaches: 0,
             steps_without_wall: 0,
-            walking_touch_s: None,
+            passive_touch_s: None,
             lateral_velocity_history: std::collections::VecDeque::new(),
             too_strong_for_the_hand: false,
         }
@@ -264,7 +277,7 @@ impl Recovery {
         self.recoveries = 0;
         self.reaches = 0;
         self.steps_without_wall = 0;
-        self.walking_touch_s = None;
+        self.passive_touch_s = None;
         self.lateral_velocity_history.clear();
         self.too_strong_for_the_hand = false;
     }
@@ -295,7 +308,7 @@ impl Recovery {
     /// A hand may reach for a wall now: the body moves sideways slowly enough, no hand touched a
     /// wall while walking within the window, and this recovery did not begin too strong for it.
     fn hand_may_reach(&self, inp: &Inputs) -> bool {
-        self.slow_enough(inp) && !self.touched_a_wall_walking(inp.t_s) && !self.too_strong_for_the_hand
+        self.slow_enough(inp) && !self.touched_a_wall_passively(inp.t_s) && !self.too_strong_for_the_hand
     }
 
     /// The CoM's lateral acceleration over the last LATERAL_ACCEL_WINDOW_S (0 until it is filled).
@@ -359,21 +372,50 @@ impl Recovery {
             })
     }
 
-    /// A hand felt a wall while walking within `wall_touch_window_s`.
-    fn touched_a_wall_walking(&self, t: f64) -> bool {
+    /// A shoulder's sphere lies within `shoulder_touch_clearance_m` of the face of a wall on its
+    /// side, and the CoM accelerates away from that wall faster than `shoulder_touch_accel_m_s2`:
+    /// the wall stops the body (a push toward the wall accelerates it the other way).
+    fn a_shoulder_touches_a_wall(&self, inp: &Inputs) -> bool {
+        let p = &self.params;
+        if p.shoulder_touch_clearance_m <= 0.0 {
+            return false;
+        }
+        let accel_y = self.lateral_accel_m_s2();
+        let (sh, ch) = inp.heading_rad.sin_cos();
+        inp.walls.iter().any(|w| {
+            let side = match WallSide::try_from(w.side) {
+                Ok(WallSide::Left) => 0,
+                Ok(WallSide::Right) => 1,
+                _ => return false,
+            };
+            // The world normal: the shoulder may be metres along the wall from its start point.
+            let (Some(n), Some(a)) = (wall_normal_world(w, inp.heading_rad), w.start_world_m) else {
+                return false;
+            };
+            let clearance = (inp.shoulders_world_m[side] - a.to_vector()).dot(&n) - p.shoulder_radius_m;
+            let away_y = -sh * n.x + ch * n.y; // the normal's heading-frame y
+            clearance <= p.shoulder_touch_clearance_m && accel_y * away_y >= p.shoulder_touch_accel_m_s2
+        })
+    }
+
+    /// A hand or a shoulder touched a wall while walking or stepping within `wall_touch_window_s`.
+    fn touched_a_wall_passively(&self, t: f64) -> bool {
         let window = self.params.wall_touch_window_s;
-        window > 0.0 && self.walking_touch_s.is_some_and(|s0| t - s0 <= window)
+        window > 0.0 && self.passive_touch_s.is_some_and(|s0| t - s0 <= window)
     }
 
     pub fn step(&mut self, inp: &Inputs) -> Output {
         let t = inp.t_s;
-        if self.mode == Mode::Walking && inp.hand_forces_n.iter().any(|&f| f > self.params.contact_force_n) {
-            self.walking_touch_s = Some(t);
-        }
         let history = &mut self.lateral_velocity_history;
         history.push_back((t, inp.com_velocity_heading_m_s.y));
         while history.front().is_some_and(|&(t0, _)| t - t0 > LATERAL_ACCEL_WINDOW_S) {
             history.pop_front();
+        }
+        if matches!(self.mode, Mode::Walking | Mode::Stepping { .. })
+            && (inp.hand_forces_n.iter().any(|&f| f > self.params.contact_force_n)
+                || self.a_shoulder_touches_a_wall(inp))
+        {
+            self.passive_touch_s = Some(t);
         }
         if self.mode == Mode::Walking {
             self.too_strong_for_the_hand = false;
@@ -493,6 +535,7 @@ impl Recovery {
             brace: self.brace.filter(|_| matches!(self.mode, Mode::Reaching { .. } | Mode::Bracing { .. })),
             in_contact,
             fast_steps: self.params.fast_steps && !matches!(self.mode, Mode::Walking),
+            wide_steps: matches!(self.mode, Mode::Stepping { .. }),
             hold_still: self.params.hold_still
                 && match self.mode {
                     Mode::Reaching { .. } => self.params.hold_still_while_reaching,
@@ -544,13 +587,13 @@ mod tests {
         let mut r = Recovery::new(RecoveryParams::default());
         assert_eq!(r.step(&inputs(0.0, 0.1, 0.2, &walls, 0.0)).mode, Mode::Walking, "no push");
         let o = r.step(&inputs(1.0, 0.9, 0.5, &walls, 0.0));
-        assert!(matches!(o.mode, Mode::Reaching { .. }) && o.fast_steps && !o.in_contact);
+        assert!(matches!(o.mode, Mode::Reaching { .. }) && o.fast_steps && !o.in_contact && !o.wide_steps);
         let b = o.brace.unwrap();
         assert_eq!(b.side, 0);
         assert!((b.wall_point_world_m.y - 0.5).abs() < 1e-9 && (b.target_world_m.y - 0.53).abs() < 1e-9, "{b:?}");
         assert!((b.normal_world - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-9);
         let o = r.step(&inputs(1.2, 0.9, 0.3, &walls, 12.0));
-        assert!(matches!(o.mode, Mode::Bracing { .. }) && o.in_contact && r.recoveries == 1);
+        assert!(matches!(o.mode, Mode::Bracing { .. }) && o.in_contact && r.recoveries == 1 && !o.wide_steps);
         // Calm at once, but held at least min_hold_s.
         assert!(matches!(r.step(&inputs(1.3, 0.05, 0.0, &walls, 12.0)).mode, Mode::Bracing { .. }));
         assert!(matches!(r.step(&inputs(1.65, 0.05, 0.0, &walls, 12.0)).mode, Mode::Bracing { .. }));
@@ -580,6 +623,7 @@ mod tests {
         let mut r = Recovery::new(RecoveryParams::default());
         let o = r.step(&inputs(1.0, 0.9, 0.5, &[], 0.0));
         assert!(matches!(o.mode, Mode::Stepping { .. }) && o.fast_steps && !o.hold_still && o.brace.is_none(), "{o:?}");
+        assert!(o.wide_steps, "no hand to lean on: the steps may land wide");
         assert_eq!((r.reaches, r.steps_without_wall), (0, 1));
         // Calm at once, but stepping at least min_hold_s, then settle_s calm.
         assert!(matches!(r.step(&inputs(1.1, 0.05, 0.0, &[], 0.0)).mode, Mode::Stepping { .. }));
@@ -643,6 +687,38 @@ mod tests {
         let mut off = Recovery::new(RecoveryParams { wall_touch_window_s: 0.0, ..RecoveryParams::default() });
         off.step(&inputs(1.0, 0.1, 0.2, &walls, 20.0));
         assert!(matches!(off.step(&inputs(1.0, 0.9, 0.5, &walls, 20.0)).mode, Mode::Reaching { .. }), "off");
+    }
+
+    #[test]
+    fn a_shoulder_stopped_by_a_wall_while_walking_opens_the_window_and_a_push_toward_a_wall_does_not() {
+        // The left shoulder (y 0.12, a 0.05 m sphere) 0.02 m from a wall at y 0.19.
+        let walls = [left_wall(0.19)];
+        let params = RecoveryParams { shoulder_radius_m: 0.05, ..RecoveryParams::default() };
+        // Walking toward the wall at 0.3 m/s, then the lateral velocity changes by `dv` over 20 ms;
+        // 0.3 s later a push is detected toward the wall.
+        let after = |dv: f64, walls: &[WallEstimate]| {
+            let mut r = Recovery::new(params.clone());
+            for i in 0..=10 {
+                let t = 1.0 + 0.002 * i as f64;
+                assert_eq!(r.step(&inputs(t, 0.1, 0.3 + dv * (t - 1.0) / 0.02, walls, 0.0)).mode, Mode::Walking);
+            }
+            r.step(&inputs(1.3, 0.9, 0.5, walls, 0.0)).mode
+        };
+        // Stopped by the wall (15 m/s² away from it): the wall's touch, steps and no hand.
+        assert!(matches!(after(-0.3, &walls), Mode::Stepping { .. }));
+        // Accelerated toward it (a push) or stopped 0.1 m short of it: the hand reaches.
+        assert!(matches!(after(0.3, &walls), Mode::Reaching { .. }));
+        assert!(matches!(after(-0.3, &[left_wall(0.29)]), Mode::Reaching { .. }));
+        // The gait's own turn back from a wall (1.5 m/s²) is no touch.
+        assert!(matches!(after(-0.03, &walls), Mode::Reaching { .. }));
+        // Off.
+        let off = RecoveryParams { shoulder_touch_clearance_m: 0.0, ..params.clone() };
+        let mut r = Recovery::new(off);
+        for i in 0..=10 {
+            let t = 1.0 + 0.002 * i as f64;
+            r.step(&inputs(t, 0.1, 0.3 - 0.3 * (t - 1.0) / 0.02, &walls, 0.0));
+        }
+        assert!(matches!(r.step(&inputs(1.3, 0.9, 0.5, &walls, 0.0)).mode, Mode::Reaching { .. }));
     }
 
     #[test]

@@ -30,6 +30,7 @@ use crate::planner::{StepParams, StepPlanner};
 #[derive(Debug, Clone)]
 struct PendingGait {
     fast_steps: bool,
+    wide_steps: bool,
     hold_still: bool,
     /// A point on a wall's face, its unit normal toward the robot (world) and the margin, m.
     clearances: Vec<(Vector3<f64>, Vector3<f64>, f64)>,
@@ -47,11 +48,18 @@ impl PendingGait {
             .collect();
         let hand_force_world_n =
             g.hand_force_world_n.map(|f| f.to_vector()).filter(|f| f.iter().all(|v| v.is_finite())).unwrap_or_default();
-        PendingGait { fast_steps: g.fast_steps, hold_still: g.hold_still, clearances, hand_force_world_n }
+        PendingGait {
+            fast_steps: g.fast_steps,
+            wide_steps: g.wide_steps,
+            hold_still: g.hold_still,
+            clearances,
+            hand_force_world_n,
+        }
     }
 
     fn apply_to(self, planner: &mut StepPlanner) {
         planner.fast_steps = self.fast_steps;
+        planner.wide_steps = self.wide_steps;
         planner.hold_still = self.hold_still;
         planner.clearances = self.clearances;
         planner.hand_force_world_n = self.hand_force_world_n;

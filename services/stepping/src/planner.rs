@@ -117,6 +117,8 @@ pub struct StepPlanner {
     last_time_s: Option<f64>,
     /// Step fast (1/5 s) from the next step on.
     pub fast_steps: bool,
+    /// Fast steps may land up to `fast_step_max_lateral_m` to the side (the recovery without a hand).
+    pub wide_steps: bool,
     /// Follow a zero command (at `hold_still_decel`) instead of the given one.
     pub hold_still: bool,
     /// Wall faces the footholds keep clear of: a point, the unit normal toward the robot (world,
@@ -222,6 +224,7 @@ impl StepPlanner {
             heading_rad: 0.0,
             last_time_s: None,
             fast_steps: false,
+            wide_steps: false,
             hold_still: false,
             clearances: Vec::new(),
             hand_force_world_n: Vector3::zeros(),
@@ -402,7 +405,8 @@ impl StepPlanner {
         let lateral = hlip.lateral_orbit(command[1] + self.path_correction_m_s, limits.step_width_m, swing == 0);
         let mut u_y = hlip.step_length(y_pre, &lateral, &gain);
         u_x = u_x.clamp(-limits.max_step_forward_m, limits.max_step_forward_m);
-        let max_lateral = if self.fast_steps { limits.fast_step_max_lateral_m } else { limits.max_step_lateral_m };
+        let max_lateral =
+            if self.fast_steps && self.wide_steps { limits.fast_step_max_lateral_m } else { limits.max_step_lateral_m };
         u_y = if swing == 0 {
             u_y.clamp(limits.min_step_lateral_m, max_lateral)
         } else {
@@ -700,6 +704,31 @@ mod tests {
         assert!((switches[0] - 0.334).abs() < 0.003, "{switches:?}");
         assert!(switches.windows(2).all(|w| (w[1] - w[0] - 0.2).abs() < 0.003), "{switches:?}");
         assert!(plan.schedule.iter().skip(1).all(|w| (w.t_end_s - w.t_start_s - 0.2).abs() < 1e-9));
+    }
+
+    #[test]
+    fn fast_steps_land_wide_only_when_asked_to() {
+        let (model, _) = planner();
+        let limits = SteppingConfig::default();
+        // Thrown sideways toward the swing foot's side (the left foot swings first, to +y): HLIP
+        // wants a step far past either limit.
+        let thrown = |t: f64| {
+            let mut s = nominal_state(&model, t);
+            s.com_velocity_world_m_s = Some(Vec3 { x: 0.0, y: 2.0, z: 0.0 });
+            s.base_velocity_world_m_s = Some(Vec3 { x: 0.0, y: 2.0, z: 0.0 });
+            s
+        };
+        let step_y = |wide: bool| {
+            let (_, mut p) = planner();
+            (p.fast_steps, p.wide_steps) = (true, wide);
+            let mut plan = StepPlan::default();
+            for k in 0..5 {
+                p.step(&on_stance_foot(thrown(k as f64 * 0.002), &plan), [0.0; 3], &mut plan).unwrap();
+            }
+            p.last_step_m[1]
+        };
+        assert_eq!(step_y(false), limits.max_step_lateral_m);
+        assert_eq!(step_y(true), limits.fast_step_max_lateral_m);
     }
 
     #[test]

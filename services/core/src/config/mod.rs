@@ -275,11 +275,23 @@ config_section! {
         /// (in a narrow corridor the hand brushes the wall and the body rolls over the thresholds):
         /// it is met by stepping, and no hand reaches until the window has passed, s (0: off).
         pub wall_touch_window_s: f64 = 1.0, range(0.0, 10.0);
+        /// A shoulder touches a wall while walking (and opens wall_touch_window_s as a hand's touch
+        /// does) when its sphere comes within this of the face perception sees and the CoM
+        /// accelerates away from that wall faster than shoulder_touch_accel_m_s2: a wall leaning in
+        /// meets the shoulder in the gait's sway before any hand, and the bump is no push, m
+        /// (perception sees a face at the LiDAR's height, 0.1 m under the shoulders: a wall leaning
+        /// in 10 degrees is 0.018 m nearer there; 0: off).
+        pub shoulder_touch_clearance_m: f64 = 0.03, range(0.0, 0.2);
+        /// The CoM's lateral acceleration away from the wall (over the last 20 ms) that makes a
+        /// shoulder near it a touch, m/s²: the gait's own sway turns back from a wall at about
+        /// 1.5 m/s², a push toward it accelerates the body the other way.
+        pub shoulder_touch_accel_m_s2: f64 = 4.0, range(0.0, 100.0);
         /// A push detected while the CoM accelerates sideways faster than this (over the last
         /// 20 ms) is too strong for the hand: it is met by the recovery's steps alone until walking
-        /// again, m/s² (a 100 N push 0.1 m above the CoM gives about 8 m/s² on this robot; 100: no
-        /// limit).
-        pub reach_max_lateral_accel_m_s2: f64 = 100.0, range(0.0, 100.0);
+        /// again, m/s² (a 100 N push 0.1 m above the CoM gives about 8 m/s² on this robot, 120 N
+        /// about 9.2: an arm held out into a wall the body meets at over 1 m/s is struck back and
+        /// yaws the body, where a step catches it; 100: no limit).
+        pub reach_max_lateral_accel_m_s2: f64 = 8.4, range(0.0, 100.0);
     }
 }
 
@@ -360,8 +372,10 @@ config_section! {
         pub min_step_lateral_m: f64 = 0.10, range(0.0, 0.5);
         /// A step's lateral distance from the stance foot at most, m.
         pub max_step_lateral_m: f64 = 0.4, range(0.05, 0.8);
-        /// The same maximum while the gait steps fast (the recovery mode, from a detected push until
-        /// it walks again), m: a sideways push on open ground needs wider steps than walking does.
+        /// The same maximum while the recovery steps fast with no hand (its `stepping` mode, until it
+        /// walks again), m: a sideways push on open ground needs wider steps than walking does. While
+        /// a hand reaches or braces the steps keep to max_step_lateral_m: a wider step toward the
+        /// wall, then the rebound across that wide stance, dropped paper-grid pushes of 40-100 N.
         pub fast_step_max_lateral_m: f64 = 0.6, range(0.05, 0.8);
         /// A step's forward (or backward) distance from the stance foot at most, m.
         pub max_step_forward_m: f64 = 0.5, range(0.05, 1.0);
