@@ -10,7 +10,10 @@
 //! bracing --no hand force for contact_felt_within_s, a push toward the other wall--> reaching (that hand)
 //! releasing --release_s--> walking
 //! walking --push detected, no wall in reach on the fall side--> stepping (with `step_without_wall`)
-//! walking --push detected within wall_touch_window_s of a hand touching a wall while walking--> stepping
+//! walking --push detected within wall_touch_window_s of a hand or a shoulder touching a wall while
+//!     walking or stepping--> stepping
+//! walking --push detected while the CoM accelerates sideways past reach_max_lateral_accel_m_s2-->
+//!     stepping (no reach until walking again)
 //! stepping --still pushed toward a wall in reach, sideways under reach_max_approach_m_s, out of
 //!     wall_touch_window_s--> reaching
 //! stepping --calm for settle_s after min_hold_s, or max_hold_s--> walking
@@ -305,8 +308,9 @@ impl Recovery {
             .filter(|_| self.hand_may_reach(inp))
     }
 
-    /// A hand may reach for a wall now: the body moves sideways slowly enough, no hand touched a
-    /// wall while walking within the window, and this recovery did not begin too strong for it.
+    /// A hand may reach for a wall now: the body moves sideways slowly enough, no hand or shoulder
+    /// touched a wall while walking or stepping within the window, and this recovery did not begin
+    /// too strong for it.
     fn hand_may_reach(&self, inp: &Inputs) -> bool {
         self.slow_enough(inp) && !self.touched_a_wall_passively(inp.t_s) && !self.too_strong_for_the_hand
     }
