@@ -375,7 +375,7 @@ config_section! {
         /// The same maximum while the recovery steps fast with no hand (its `stepping` mode, until it
         /// walks again), m: a sideways push on open ground needs wider steps than walking does. While
         /// a hand reaches or braces the steps keep to max_step_lateral_m: a wider step toward the
-        /// wall, then the rebound across that wide stance, dropped paper-grid pushes of 40-100 N.
+        /// wall, then the rebound across that wide stance, dropped paper-grid pushes of 30-100 N.
         pub fast_step_max_lateral_m: f64 = 0.6, range(0.05, 0.8);
         /// A step's forward (or backward) distance from the stance foot at most, m.
         pub max_step_forward_m: f64 = 0.5, range(0.05, 1.0);
