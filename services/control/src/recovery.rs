@@ -165,6 +165,11 @@ impl Mode {
 /// 0 left, 1 right (the hand slots of the MPC and the arms of the model).
 pub type Side = usize;
 
+/// The perception side (`WallSide`, as on the wire) of the walls a side's hand and shoulder meet.
+fn wall_side(side: Side) -> i32 {
+    (if side == 0 { WallSide::Left } else { WallSide::Right }) as i32
+}
+
 /// What the robot knows this tick.
 pub struct Inputs<'a> {
     pub t_s: f64,
@@ -349,11 +354,10 @@ impl Recovery {
 
     /// The hand's target on the nearest wall of `side` in reach, if any.
     fn plan_brace(&self, side: Side, inp: &Inputs) -> Option<Brace> {
-        let want = if side == 0 { WallSide::Left } else { WallSide::Right } as i32;
         let shoulder = inp.shoulders_world_m[side];
         inp.walls
             .iter()
-            .filter(|w| w.side == want)
+            .filter(|w| w.side == wall_side(side))
             .filter_map(|w| {
                 let n = wall_normal_turned_by_gait_heading(w, inp.heading_rad)?;
                 // The wall's face through its start point; the shoulder's distance to it.
@@ -386,19 +390,16 @@ impl Recovery {
         }
         let accel_y = self.lateral_accel_m_s2();
         let (sh, ch) = inp.heading_rad.sin_cos();
-        inp.walls.iter().any(|w| {
-            let side = match WallSide::try_from(w.side) {
-                Ok(WallSide::Left) => 0,
-                Ok(WallSide::Right) => 1,
-                _ => return false,
-            };
-            // The world normal: the shoulder may be metres along the wall from its start point.
-            let (Some(n), Some(a)) = (wall_normal_world(w, inp.heading_rad), w.start_world_m) else {
-                return false;
-            };
-            let clearance = (inp.shoulders_world_m[side] - a.to_vector()).dot(&n) - p.shoulder_radius_m;
-            let away_y = -sh * n.x + ch * n.y; // the normal's heading-frame y
-            clearance <= p.shoulder_touch_clearance_m && accel_y * away_y >= p.shoulder_touch_accel_m_s2
+        (0..2).any(|side| {
+            inp.walls.iter().filter(|w| w.side == wall_side(side)).any(|w| {
+                // The world normal: the shoulder may be metres along the wall from its start point.
+                let (Some(n), Some(a)) = (wall_normal_world(w, inp.heading_rad), w.start_world_m) else {
+                    return false;
+                };
+                let clearance = (inp.shoulders_world_m[side] - a.to_vector()).dot(&n) - p.shoulder_radius_m;
+                let away_y = -sh * n.x + ch * n.y; // the normal's heading-frame y
+                clearance <= p.shoulder_touch_clearance_m && accel_y * away_y >= p.shoulder_touch_accel_m_s2
+            })
         })
     }
 
