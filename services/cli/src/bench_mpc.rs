@@ -78,6 +78,7 @@ pub async fn run(opts: BenchOptions) -> Result<Value> {
                 quiet_sim: true,
                 truth_csv: None,
                 record: Some(path.clone()),
+                record_keys: Vec::new(),
                 sim_lockstep_spin_us: None,
             })
             .await

@@ -224,6 +224,11 @@ struct RunArgs {
     /// recovery state and joint command (length-delimited RecordedTick messages).
     #[arg(long)]
     record: Option<PathBuf>,
+    /// With --record F.mcap: record only these key expressions (default: every key, brace/<run's
+    /// robot id>/**); one not starting with "brace/" is taken under the run's robot id
+    /// (estimator/state, sim/*).
+    #[arg(long, num_args = 1.., requires = "record")]
+    record_keys: Vec<String>,
     /// Run the scenario's mirror image about the x-z plane (walls swap sides; the y components of
     /// pushes and commands and the yaw rate flip) with the gait starting on the other foot.
     #[arg(long)]
@@ -506,6 +511,7 @@ async fn run_cmd(ctx: CmdContext, args: RunArgs) -> Result<()> {
         quiet_sim: !args.verbose,
         truth_csv: args.truth_csv,
         record: args.record,
+        record_keys: args.record_keys,
         sim_lockstep_spin_us: None,
     })
     .await?;
@@ -599,6 +605,7 @@ async fn bench_loop(ctx: CmdContext, duration: f64) -> Result<serde_json::Value>
         quiet_sim: true,
         truth_csv: None,
         record: None,
+        record_keys: Vec::new(),
         sim_lockstep_spin_us: None,
     })
     .await?;
@@ -742,12 +749,7 @@ async fn record_cmd(
     json: bool,
 ) -> Result<()> {
     let keys = Keys::new(&config.robot_id)?;
-    let prefix = format!("brace/{}/", config.robot_id);
-    let mut exprs: Vec<String> =
-        exprs.iter().map(|e| if e.starts_with("brace/") { e.clone() } else { format!("{prefix}{e}") }).collect();
-    if exprs.is_empty() {
-        exprs.push(format!("{prefix}**"));
-    }
+    let exprs = recording::record_exprs(&config.robot_id, exprs);
     let session = open_session(&config.zenoh, Role::Member).await?;
     let recorder = recording::Recorder::start(&session, &keys, &exprs, out, "brace record (live)", config).await?;
     // A live stack puts sim/scene only when a run starts: the recording begins with the scene in

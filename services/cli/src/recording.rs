@@ -1,11 +1,11 @@
 //! Recordings of the pub/sub traffic as MCAP: one channel per key expression (the topic is the key
-//! as published), schema encoding `protobuf` with the message's full name and proto/brace.proto's
-//! FileDescriptorSet, message encoding `protobuf`; `log_time` is when the recorder received the
+//! as published), schema encoding `protobuf` with the message's full name and a FileDescriptorSet of
+//! proto/brace.proto's types it reaches ([`schema_data`]), message encoding `protobuf`; `log_time` is when the recorder received the
 //! message, `publish_time` the simulated time of the tick it carries (a message without a header
 //! gets the latest tick's time). Chunks are zstd-compressed and closed at least every second, so a
 //! recorder that is killed leaves a file whose complete chunks still read.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
@@ -43,6 +43,54 @@ pub fn descriptor_pool() -> &'static DescriptorPool {
 /// The descriptor of the message `name` (brace.proto's name, `SensorFrame`).
 pub fn message_descriptor(name: &str) -> Option<MessageDescriptor> {
     descriptor_pool().get_message_by_name(&format!("{}.{name}", msg::PACKAGE))
+}
+
+/// The schema data of `descriptor`'s channel: a FileDescriptorSet holding brace.proto with only the
+/// top-level messages and enums the message reaches, and no source info (comments). A decoder needs
+/// nothing more, and a summary section repeats each schema uncompressed: the whole file with its
+/// comments is 35 kB a channel, more than a second of a channel's messages.
+pub fn schema_data(descriptor: &MessageDescriptor) -> Vec<u8> {
+    use prost::Message;
+    use prost_reflect::{Kind, prost_types};
+    fn top_level(m: &MessageDescriptor) -> MessageDescriptor {
+        m.parent_message().map_or_else(|| m.clone(), |p| top_level(&p))
+    }
+    fn with_nested(m: MessageDescriptor, out: &mut Vec<MessageDescriptor>) {
+        for n in m.child_messages() {
+            with_nested(n, out);
+        }
+        out.push(m);
+    }
+    let (mut messages, mut enums) = (BTreeSet::new(), BTreeSet::new());
+    let mut todo = vec![descriptor.clone()];
+    while let Some(m) = todo.pop() {
+        let top = top_level(&m);
+        if !messages.insert(top.full_name().to_string()) {
+            continue;
+        }
+        let mut within = Vec::new();
+        with_nested(top, &mut within);
+        for field in within.iter().flat_map(|m| m.fields()) {
+            match field.kind() {
+                Kind::Message(r) => todo.push(r),
+                Kind::Enum(e) => match e.parent_message() {
+                    Some(p) => todo.push(p),
+                    None => {
+                        enums.insert(e.full_name().to_string());
+                    }
+                },
+                _ => {}
+            }
+        }
+    }
+    let file = descriptor.parent_file();
+    let package = file.package_name().to_string();
+    let full = |name: &Option<String>| format!("{package}.{}", name.as_deref().unwrap_or_default());
+    let mut proto = file.file_descriptor_proto().clone();
+    proto.message_type.retain(|m| messages.contains(&full(&m.name)));
+    proto.enum_type.retain(|e| enums.contains(&full(&e.name)));
+    proto.source_code_info = None;
+    prost_types::FileDescriptorSet { file: vec![proto] }.encode_to_vec()
 }
 
 /// The header (tick and simulated time) of a message of type `descriptor`, read off the wire without
@@ -205,9 +253,7 @@ impl McapWriter {
             None => Payload::Unknown,
         };
         let (schema_id, encoding) = match &payload {
-            Payload::Protobuf(d) => {
-                (self.writer.add_schema(d.full_name(), "protobuf", msg::FILE_DESCRIPTOR_SET)?, "protobuf")
-            }
+            Payload::Protobuf(d) => (self.writer.add_schema(d.full_name(), "protobuf", &schema_data(d))?, "protobuf"),
             Payload::TelemetryFrame => (0, JSON_ENCODING),
             Payload::Unknown => (0, "application/octet-stream"),
         };
@@ -307,6 +353,16 @@ impl Recorder {
         tokio::task::spawn_blocking(move || writer.join().map_err(|_| anyhow::anyhow!("the recorder panicked"))?)
             .await?
     }
+}
+
+/// The key expressions a recording of robot `robot_id` subscribes to: each of `given` that starts
+/// with "brace/" as it is, any other under brace/<robot_id>/; none given: every key of the robot.
+pub fn record_exprs(robot_id: &str, given: &[String]) -> Vec<String> {
+    let prefix = format!("brace/{robot_id}/");
+    if given.is_empty() {
+        return vec![format!("{prefix}**")];
+    }
+    given.iter().map(|e| if e.starts_with("brace/") { e.clone() } else { format!("{prefix}{e}") }).collect()
 }
 
 /// Whether any of `exprs` (key expressions) matches `key`.
@@ -418,6 +474,23 @@ mod tests {
         let scene = message_descriptor("Scenario").unwrap();
         assert_eq!(read_header(&scene, &msg::Scenario::default().encode_to_vec()).unwrap(), None, "no header field");
         assert!(read_header(&d, &[0x0a, 0x50, 0x01]).is_err(), "a length past the end");
+    }
+
+    #[test]
+    fn each_messages_schema_holds_every_type_it_reaches_and_no_comments() {
+        let full = descriptor_pool();
+        for m in full.all_messages() {
+            let data = schema_data(&m);
+            // The pool refuses a set that names a type it does not hold.
+            let pool = DescriptorPool::decode(data.as_slice()).unwrap_or_else(|e| panic!("{}: {e}", m.full_name()));
+            let pruned = pool.get_message_by_name(m.full_name()).unwrap();
+            assert_eq!(pruned.descriptor_proto(), m.descriptor_proto(), "{}", m.full_name());
+            assert!(pool.files().all(|f| f.file_descriptor_proto().source_code_info.is_none()));
+            assert!(data.len() < msg::FILE_DESCRIPTOR_SET.len() / 2, "{}: {} bytes", m.full_name(), data.len());
+        }
+        // A message reaching an enum keeps it: the step plan's stance foot.
+        let pool = DescriptorPool::decode(schema_data(&message_descriptor("StepPlan").unwrap()).as_slice());
+        assert!(pool.unwrap().all_enums().count() > 0);
     }
 
     #[test]

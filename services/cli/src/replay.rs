@@ -230,6 +230,14 @@ pub async fn replay_node(opts: ReplayOptions) -> Result<ReplayReport> {
         .context("the recording holds no sim/scene (the scenario a run starts with)")??;
     let (inputs, outputs) = (rest_keys(&graph_node.reads), rest_keys(&graph_node.writes));
     let schedule = Schedule::new(&ticked, inputs, outputs, until_tick.unwrap_or(u64::MAX));
+    // Nothing to compare with: the node did not run where it was recorded (hlip runs no MPC), or
+    // the recording left its keys out.
+    anyhow::ensure!(
+        !schedule.expected.is_empty(),
+        "{} holds no output of {node} ({}): nothing to compare its answers with",
+        recording.display(),
+        schedule.outputs.join(", ")
+    );
 
     let answers = run_alone(&root, &node, &recorded_robot, config, &scenario, &schedule).await?;
     let wall_s = answers.ticks_s;

@@ -98,6 +98,9 @@ pub struct RunOptions {
     /// file, see [`crate::recording`]); any other, each tick's estimate, step plan, MPC answer,
     /// recovery state and joint command (length-delimited `RecordedTick` messages).
     pub record: Option<PathBuf>,
+    /// The key expressions an MCAP recording holds (see [`crate::recording::record_exprs`]; empty:
+    /// every key).
+    pub record_keys: Vec<String>,
     /// Overrides the simulator's `[sim] lockstep_spin_us` (see [`crate::sweep::lockstep_spin_us`]).
     pub sim_lockstep_spin_us: Option<f64>,
 }
@@ -148,8 +151,17 @@ impl Recorder {
 
 /// Runs one scenario in lockstep and evaluates it.
 pub async fn run(opts: RunOptions) -> Result<RunSummary> {
-    let RunOptions { root, mut config, config_path, scenario, quiet_sim, truth_csv, record, sim_lockstep_spin_us } =
-        opts;
+    let RunOptions {
+        root,
+        mut config,
+        config_path,
+        scenario,
+        quiet_sim,
+        truth_csv,
+        record,
+        record_keys,
+        sim_lockstep_spin_us,
+    } = opts;
     let entered = Instant::now();
     let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
     let (session, port) = launcher::open_private_hub(&mut config.zenoh).await?;
@@ -159,10 +171,9 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
     let _declared_keys = declare_message_keys(&session, &keys).await?;
     let (mcap, record) = match record {
         Some(path) if crate::recording::is_mcap(&path) => {
-            let everything = [format!("brace/{robot_id}/**")];
+            let exprs = crate::recording::record_exprs(&robot_id, &record_keys);
             let source = "brace run (lockstep)";
-            let recorder =
-                crate::recording::Recorder::start(&session, &keys, &everything, &path, source, &config).await?;
+            let recorder = crate::recording::Recorder::start(&session, &keys, &exprs, &path, source, &config).await?;
             (Some(recorder), None)
         }
         other => (None, other),

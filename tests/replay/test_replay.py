@@ -9,12 +9,10 @@ import signal
 import socket
 import subprocess
 import time
-from collections import defaultdict
 from pathlib import Path
 
 import pytest
 import zenoh
-from google.protobuf.json_format import MessageToDict
 from mcap.reader import make_reader
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
@@ -22,12 +20,11 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from brace_sim.proto import brace_pb2 as pb
 
-from .test_closed_loop import BRACE, brace, env
-from .test_recovery import CORRIDOR, PUSH_FROM_LEFT, WALK
+from ..test_closed_loop import BRACE, brace, env
+from ..test_recovery import CORRIDOR, PUSH_FROM_LEFT, WALK
+from .recordings import decoded, messages_by_key
 
 NODES = ["estimator", "stepping", "mpc", "perception", "control"]
-# Fields that measure wall time on the machine that ran them (brace replay ignores them too).
-WALL_CLOCK = {"MpcSolution": {"solveUs"}, "WallList": {"computeUs"}, "GroundTruth": {"publishUnixTimeS"}}
 
 
 def record_run(tmp_path: Path, name: str, extra_env: dict | None = None) -> tuple[Path, dict]:
@@ -50,16 +47,6 @@ def record_run(tmp_path: Path, name: str, extra_env: dict | None = None) -> tupl
 @pytest.fixture(scope="module")
 def braced(tmp_path_factory):
     return record_run(tmp_path_factory.mktemp("replay"), "braced")
-
-
-def decoded(path: Path) -> dict[str, list]:
-    """Every message of a finished recording, decoded with the schemas it embeds, per key."""
-    per_key = defaultdict(list)
-    with path.open("rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for schema, channel, message, proto in reader.iter_decoded_messages():
-            per_key[channel.topic.split("/", 2)[2]].append((schema, channel, message, proto))
-    return per_key
 
 
 def test_a_recorded_run_decodes_on_every_channel_with_its_embedded_schemas(braced):
@@ -120,23 +107,6 @@ def test_a_replay_with_one_parameter_changed_fails_and_names_the_first_diverging
     same.write_text(f'extends = "{Path(env()["BRACE_ROOT"]) / "config" / "brace.toml"}"\n')
     again = brace("--config", str(same), "replay", str(path), "--node", node, "--json", check=False, timeout=120)
     assert again.returncode == 0, again.stdout
-
-
-def messages_by_key(path: Path) -> dict[str, list[dict]]:
-    """Decoded messages per key in order, without the fields that measure wall time and without
-    sim/status (the simulator's latency figures)."""
-    out = {}
-    for key, messages in decoded(path).items():
-        if key == "sim/status":
-            continue
-        rows = []
-        for _, _, message, proto in messages:
-            d = MessageToDict(proto)
-            for field in WALL_CLOCK.get(type(proto).__name__, ()):
-                d.pop(field, None)
-            rows.append((message.publish_time, d))
-        out[key] = rows
-    return out
 
 
 def test_two_recordings_of_one_lockstep_run_carry_the_same_messages_even_under_load(braced, tmp_path):
