@@ -2,7 +2,9 @@
 walks, each container's process in turn is killed (SIGKILL from the host, as a crash would end it),
 and the figures are measured: how long until Docker has restarted it and the gateway reports every
 service alive again, how many restarts Docker counted, and whether a REST reset then walks again.
-Whether the walk survives the fault itself is not judged here. Exit status 1 when the stack does not
+The robot must walk on while the MPC or perception is down (control falls back), and walk again by
+itself after the simulator's restart (the gateway restores the scene and the velocity); losing the
+estimator, stepping or control may end the walk. Exit status 1 when the stack does not
 come back to all alive by itself or a reset does not walk again. Standard library only: it runs on
 the host's python3.
 
@@ -19,6 +21,8 @@ import urllib.request
 # Graph order after the router; the gateway last (its own health endpoint goes with it).
 NODES = ["router", "sim", "estimator", "stepping", "mpc", "perception", "control", "viewer", "gateway"]
 BACK_WITHIN_S = 60.0
+# Losing these must not drop the robot: control falls back (the HLIP law; no walls, no hand).
+STAY_UP = {"mpc", "perception"}
 # The Docker client and the compose project (from the command line).
 DOCKER, PROJECT = "docker", "brace"
 WALK = {"vx": 0.3, "vy": 0.0, "wz": 0.0}
@@ -95,9 +99,19 @@ def walking(base: str, seconds: float) -> tuple[bool, float]:
     return same_run and end["mode"] == "walking" and not end["fallen"] and dx > 0.1, dx
 
 
+def stayed_up(start: dict | None, end: dict | None, seconds: float) -> bool:
+    """Whether the robot walked on without a fall from `start` to `end` (`seconds` apart), in the
+    same run."""
+    if not (start and end and start.get("tick") is not None and end.get("tick") is not None):
+        return False
+    same_run = end["tick"] - start["tick"] >= 0.5 * seconds * 500
+    return same_run and not end["fallen"] and end["mode"] == "walking"
+
+
 def fault(base: str, node: str) -> dict:
     before = restarts(node)
     pid = docker("inspect", "-f", "{{.State.Pid}}", container(node))
+    start = api(f"{base}/state")
     killed = time.monotonic()
     subprocess.run(["kill", "-9", pid], check=True)
     # Down first (the gateway needs a moment to see a token go), then back.
@@ -116,6 +130,19 @@ def fault(base: str, node: str) -> dict:
         "back_to_all_alive_s": round(back_s, 2) if back else None,
         "docker_restarts": restarts(node) - before,
     }
+    if node in STAY_UP:
+        end = api(f"{base}/state")
+        row["stayed_up"] = stayed_up(start, end, time.monotonic() - killed)
+        recovery = (end or {}).get("recovery") or {}
+        row["fallbacks"] = {k: v for k, v in recovery.items() if "fallback" in k}
+    if node == "sim" and back:
+        # The gateway resets a simulator that comes back idle to the scene in force and sends the
+        # velocity again: the robot walks again with no request.
+        deadline = time.monotonic() + 10.0
+        ok = False
+        while not ok and time.monotonic() < deadline:
+            ok, _ = walking(base, 2.0)
+        row["walks_again_by_itself"] = ok
     if back:
         # A client reconnects on its own schedule after the router comes back: a few tries.
         for _ in range(3):
@@ -146,6 +173,10 @@ def main() -> int:
         print(f"[faults] {json.dumps(row)}", file=sys.stderr)
         if row["back_to_all_alive_s"] is None:
             failed.append(f"{node}: not all alive {BACK_WITHIN_S:.0f} s after the kill")
+        elif row.get("stayed_up") is False:
+            failed.append(f"{node}: the robot did not walk on while {node} was down")
+        elif row.get("walks_again_by_itself") is False:
+            failed.append(f"{node}: the robot did not walk again by itself after the restart")
         elif row.get("walks_after_reset") is False:
             failed.append(f"{node}: a reset after the kill did not walk again")
     if as_json:

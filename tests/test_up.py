@@ -40,10 +40,11 @@ class Up:
 
 
 @contextlib.contextmanager
-def running_stack(tmp_path, *args: str, viewer: bool = False) -> Iterator[Up]:
-    """`brace up ARGS` on private ports (Zenoh and the gateway) until the block ends, then SIGINT,
-    which must stop every process with exit code 0. Without `viewer` the 3D view is not started."""
-    port, http_port = free_port(), free_port()
+def running_stack(tmp_path, *args: str, viewer: bool = False, zenoh_port: int | None = None) -> Iterator[Up]:
+    """`brace up ARGS` on private ports (Zenoh, `zenoh_port` if given, and the gateway) until the
+    block ends, then SIGINT, which must stop every process with exit code 0. Without `viewer` the 3D
+    view is not started."""
+    port, http_port = zenoh_port or free_port(), free_port()
     e = env()
     e["BRACE_ZENOH_ENDPOINT"] = f"tcp/127.0.0.1:{port}"
     log_path = tmp_path / "up.log"

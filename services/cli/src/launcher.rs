@@ -299,13 +299,30 @@ impl Services {
         scenario: &msg::Scenario,
         realtime: bool,
     ) -> Result<Self> {
+        Self::start_except(session, keys, model, config, scenario, realtime, &[])
+    }
+
+    /// [`Services::start`] but for the services named in `external`, which run elsewhere (`brace
+    /// service NAME` in a process of its own, to debug, restart or kill it alone).
+    pub fn start_except(
+        session: &Session,
+        keys: &Keys,
+        model: Arc<RobotModel>,
+        config: &BraceConfig,
+        scenario: &msg::Scenario,
+        realtime: bool,
+        external: &[String],
+    ) -> Result<Self> {
         let controller = brace_core::scenario::controller(scenario)?;
         let (tx, rx) = watch::channel(false);
         let mut tasks = Vec::new();
         // A real-time stack runs every service: the controller can be switched at run time.
         let braces = config.control.recovery.enabled;
         let names = if realtime { control_loop_services() } else { services_for(controller, braces) };
-        for name in names {
+        if let Some(unknown) = external.iter().find(|e| !names.contains(&e.as_str())) {
+            anyhow::bail!("{unknown:?} is not one of the stack's services ({})", names.join(", "));
+        }
+        for name in names.into_iter().filter(|n| !external.iter().any(|e| e == n)) {
             let handle = spawn_service(
                 name,
                 session.clone(),

@@ -54,6 +54,10 @@ enum Cmd {
         /// Do not start the 3D view (viser).
         #[arg(long)]
         no_viewer: bool,
+        /// Leave these services (estimator, stepping, mpc, perception, control) to `brace service
+        /// NAME` processes of their own, started apart (to debug, restart or kill one alone).
+        #[arg(long, num_args = 1.., value_delimiter = ',')]
+        external: Vec<String>,
     },
     /// One lockstep run of a scenario, evaluated from ground truth.
     Run(RunArgs),
@@ -441,9 +445,10 @@ async fn dispatch(cli: Cli) -> Result<std::process::ExitCode> {
         Cmd::Alive { names, timeout, json } => return alive_cmd(&ctx.config, &names, timeout, json).await,
         Cmd::Sweep(args) => sweep_cmd(ctx, args).await?,
         Cmd::Compare { dirs, json } => compare_cmd(&dirs, json)?,
-        Cmd::Up { port, scenario, controller, no_viewer } => {
+        Cmd::Up { port, scenario, controller, no_viewer, external } => {
             let CmdContext { root, config, config_path, .. } = ctx;
-            up::up(root, config, config_path, up::UpOptions { port, scenario, controller, no_viewer }).await?;
+            let opts = up::UpOptions { port, scenario, controller, no_viewer, external };
+            up::up(root, config, config_path, opts).await?;
         }
         Cmd::Kinematics { input } => kinematics_cmd::run(&ctx.model_path, &input)?,
     }

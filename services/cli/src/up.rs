@@ -21,6 +21,8 @@ pub struct UpOptions {
     pub controller: Option<String>,
     /// Start without the 3D view (viser).
     pub no_viewer: bool,
+    /// Services this stack does not start: each runs elsewhere (`brace service NAME`).
+    pub external: Vec<String>,
 }
 
 pub async fn up(root: PathBuf, config: BraceConfig, config_path: Option<PathBuf>, opts: UpOptions) -> Result<()> {
@@ -35,7 +37,10 @@ pub async fn up(root: PathBuf, config: BraceConfig, config_path: Option<PathBuf>
     let session = open_session(&config.zenoh, Role::Hub)
         .await
         .with_context(|| format!("is another `brace up` already listening on {}?", config.zenoh.endpoint))?;
-    let mut services = Services::start(&session, &keys, model, &config, &scenario, true)?;
+    let mut services = Services::start_except(&session, &keys, model, &config, &scenario, true, &opts.external)?;
+    if !opts.external.is_empty() {
+        eprintln!("brace up: waiting for {} from `brace service` (not started here)", opts.external.join(", "));
+    }
     let expected = launcher::health_watch_list(!opts.no_viewer);
     let (gw_stop, gw_stop_rx) = tokio::sync::watch::channel(false);
     let gateway = brace_gateway::Gateway::start(

@@ -13,6 +13,7 @@ use brace_core::{Kinematics, RobotModel};
 use nalgebra::{Vector2, Vector3};
 use prost::Message;
 
+use crate::fallback::Fallback;
 use crate::ik::{Arm, solve_arm};
 use crate::recovery::{Inputs, Mode, Recovery, RecoveryParams};
 
@@ -37,6 +38,12 @@ pub(crate) struct Bracing {
     brace_arm_gain_scale: f64,
     /// The last tick of this run whose plan was on the gait's first step from standing.
     last_starting_tick: Option<u64>,
+    /// Real time: the MPC's answers and perception's walls, each lost once too old (the node
+    /// tracks them; the recovery state reports them).
+    pub(crate) mpc_fallback: Fallback,
+    pub(crate) walls_fallback: Fallback,
+    /// Walls older than this many ticks are lost (control.recovery.walls_max_age_s).
+    pub(crate) walls_max_age_ticks: u64,
 }
 
 /// Whether push detection skips this tick: the gait is on its first step from standing (a transient
@@ -67,6 +74,9 @@ impl Bracing {
             scan_period_ticks: scan_period_ticks(config, &model),
             gait_sent: msg::GaitCommand::default(),
             last_starting_tick: None,
+            mpc_fallback: Fallback::default(),
+            walls_fallback: Fallback::default(),
+            walls_max_age_ticks: ticks_of(config, &model, config.control.recovery.walls_max_age_s),
             model,
         })
     }
@@ -76,7 +86,7 @@ impl Bracing {
             return Some(None);
         }
         if !lockstep {
-            return Some(self.walls.back());
+            return Some(self.walls.back().filter(|_| !self.walls_fallback.lost));
         }
         if tick < WALLS_LAG_TICKS {
             return Some(None);
@@ -84,6 +94,11 @@ impl Bracing {
         let want = (tick - WALLS_LAG_TICKS) / self.scan_period_ticks * self.scan_period_ticks;
         // None: wait for that scan's walls.
         self.walls.iter().find(|w| tick_of(w.header) == want).map(Some)
+    }
+
+    /// The tick of the newest walls held (None: none this run).
+    pub(crate) fn newest_walls_tick(&self) -> Option<u64> {
+        self.walls.back().map(|w| tick_of(w.header))
     }
 
     pub(crate) fn offer_walls(&mut self, list: msg::WallList) {
@@ -122,6 +137,12 @@ impl Bracing {
             recoveries: self.recovery.recoveries,
             reaches: self.recovery.reaches,
             steps_without_wall: self.recovery.steps_without_wall,
+            mpc_lost: self.mpc_fallback.lost,
+            mpc_fallbacks: self.mpc_fallback.episodes,
+            mpc_fallback_ticks: self.mpc_fallback.ticks,
+            walls_lost: self.walls_fallback.lost,
+            walls_fallbacks: self.walls_fallback.episodes,
+            walls_fallback_ticks: self.walls_fallback.ticks,
             ..Default::default()
         }
     }
@@ -249,6 +270,12 @@ impl Bracing {
 }
 
 /// Control ticks between LiDAR scans: the simulator scans every round(1 / (rate dt)) physics steps.
+/// Control ticks in `seconds` (at least 1).
+fn ticks_of(config: &BraceConfig, model: &RobotModel, seconds: f64) -> u64 {
+    let tick_s = model.timestep_s * f64::from(config.sim.control_decimation.max(1));
+    ((seconds / tick_s).round() as u64).max(1)
+}
+
 fn scan_period_ticks(config: &BraceConfig, model: &RobotModel) -> u64 {
     let rate_hz = config.sim.lidar_rate_hz;
     let decimation = f64::from(config.sim.control_decimation);

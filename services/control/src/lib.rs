@@ -9,6 +9,7 @@
 //! state); [`node::run`] is the Zenoh wiring.
 
 pub(crate) mod bracing;
+pub(crate) mod fallback;
 pub mod hlip;
 pub mod ik;
 pub mod node;

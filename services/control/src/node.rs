@@ -8,7 +8,8 @@
 //! out when the plan of that tick arrives. Under `srb-mpc-hlip` a lockstep MPC tick (every
 //! `mpc.every_ticks`) also waits for mpc/solution of that tick, and the ticks between use the newest;
 //! in real time control never waits for the MPC: it applies the newest answer if it is recent enough
-//! and the HLIP stance law otherwise.
+//! and the HLIP stance law otherwise, and stale walls count as none; a lost MPC or perception is
+//! counted and reported on control/recovery ([`crate::fallback`]).
 //!
 //! cmd/controller switches the controller at run time (the gateway drives it); an unknown name is
 //! refused and logged. The switch needs the services the new controller reads (`brace up` runs them
@@ -31,6 +32,7 @@ use zenoh::{Session, Wait};
 
 use crate::StandController;
 use crate::bracing::Bracing;
+use crate::fallback::Change;
 use crate::hlip::{HlipController, HlipParams};
 use crate::recovery::Mode;
 
@@ -145,10 +147,6 @@ impl TickState {
             }
             _ => None,
         };
-        let walls = match active {
-            Controller::SrbMpcHlip => self.bracing.walls_for(tick, self.controller.lockstep)?.cloned(),
-            _ => None,
-        };
         match self.replay.check(tick) {
             TickAction::Replay(bytes) => {
                 return resend.then_some(Answer { tick, joint: bytes, recovery: None, gait: None });
@@ -156,6 +154,13 @@ impl TickState {
             TickAction::Ignore => return None,
             TickAction::Compute => {}
         }
+        if !self.controller.lockstep {
+            track_fallbacks(&mut self.bracing, &self.mpc, self.controller.every_ticks, tick, active);
+        }
+        let walls = match active {
+            Controller::SrbMpcHlip => self.bracing.walls_for(tick, self.controller.lockstep)?.cloned(),
+            _ => None,
+        };
         let mut extra = (None, None);
         if active != Controller::SrbMpcHlip {
             extra = self.bracing.stand_down(state.header);
@@ -187,6 +192,32 @@ impl TickState {
         let bytes = self.out.encode_to_vec();
         self.replay.store(tick, &bytes);
         Some(Answer { tick, joint: bytes, recovery: extra.0, gait: extra.1 })
+    }
+}
+
+/// Real time, once per computed tick: whether the MPC's answers and perception's walls are lost
+/// (see [`crate::fallback`]), logged as they go and come back.
+fn track_fallbacks(b: &mut Bracing, mpc: &TickSlot<msg::MpcSolution>, every_ticks: u64, tick: u64, active: Controller) {
+    if active != Controller::SrbMpcHlip {
+        b.mpc_fallback.not_read();
+        b.walls_fallback.not_read();
+        return;
+    }
+    let newest_mpc = mpc.latest_up_to(tick).map(|(t, _)| t);
+    let change = b.mpc_fallback.observe(tick, newest_mpc, every_ticks + REALTIME_MPC_MAX_AGE_TICKS);
+    log_fallback("MPC", "the HLIP stance law", tick, change);
+    if b.enabled {
+        let newest_walls = b.newest_walls_tick().filter(|&t| t <= tick);
+        let change = b.walls_fallback.observe(tick, newest_walls, b.walls_max_age_ticks);
+        log_fallback("perception", "no wall in reach, no hand", tick, change);
+    }
+}
+
+fn log_fallback(input: &str, instead: &str, tick: u64, change: Change) {
+    match change {
+        Change::Lost => tracing::warn!(tick, "{input} lost: {instead} until it answers again"),
+        Change::Back(ticks) => tracing::info!(tick, "{input} back after {ticks} ticks without it"),
+        Change::None => {}
     }
 }
 
@@ -238,6 +269,7 @@ impl Outputs {
                 }
             }
         }
+        brace_core::node::hold_answer();
         if let Err(e) = self.joint.put(a.joint).wait() {
             tracing::error!("publish joint command: {e}");
         }

@@ -186,6 +186,25 @@ pub fn tick_of(header: Option<crate::msg::Header>) -> u64 {
     header.map(|h| h.tick).unwrap_or(0)
 }
 
+/// Fault injection for tests of a slow node: `BRACE_FAULT_ANSWER_DELAY_US` (read once per process;
+/// `brace service NAME` runs one node a process) holds each of the node's answers this long before it
+/// is published. None: unset or 0. Never set in a deployment.
+pub fn answer_delay() -> Option<Duration> {
+    static DELAY: std::sync::OnceLock<Option<Duration>> = std::sync::OnceLock::new();
+    *DELAY.get_or_init(|| {
+        let us: u64 = std::env::var("BRACE_FAULT_ANSWER_DELAY_US").ok()?.parse().ok()?;
+        (us > 0).then(|| Duration::from_micros(us))
+    })
+}
+
+/// Blocks the calling thread for [`answer_delay`], if set: a node computing in its subscriber's
+/// callback calls it just before publishing an answer.
+pub fn hold_answer() {
+    if let Some(d) = answer_delay() {
+        std::thread::sleep(d);
+    }
+}
+
 /// The newest message of one input of a per-tick join: a node that answers tick k from several
 /// inputs keeps one slot per input and answers once every slot holds tick k. Older ticks are dropped;
 /// tick 0 (a new run) always replaces.

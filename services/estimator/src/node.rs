@@ -67,6 +67,7 @@ pub async fn run(
                 }
             };
             drop(s);
+            brace_core::node::hold_answer();
             if let Err(e) = cb_publisher.put(bytes).wait() {
                 tracing::error!("publish estimator state: {e}");
             }

@@ -218,6 +218,9 @@ pub enum ResetTarget {
     /// A scenario name from scenarios/ (never a path: the API reads no files it is told to).
     Scenario(String),
     Walls(Vec<msg::Wall>),
+    /// The scene that was in force, as it was: the gateway's own restore after a simulator restart
+    /// (never from a request).
+    Scene(msg::Scenario),
 }
 
 impl ResetRequest {

@@ -111,7 +111,8 @@ impl Gateway {
         let started = Instant::now();
         let live = Arc::new(Mutex::new(Live::default()));
         let inbox = Arc::new(Mutex::new(Inbox::default()));
-        let guards = node::subscribe(session, keys, live.clone(), inbox.clone(), started).await?;
+        let (arrivals_tx, arrivals_rx) = mpsc::unbounded_channel();
+        let guards = node::subscribe(session, keys, live.clone(), inbox.clone(), started, arrivals_tx).await?;
         let token_guard = session
             .liveliness()
             .declare_token(keys.alive("gateway"))
@@ -147,7 +148,7 @@ impl Gateway {
                     inbox: inbox.clone(),
                     run: opts.config.run.clone(),
                     state_cache: Mutex::new(None),
-                    bus: bus_tx,
+                    bus: bus_tx.clone(),
                     started,
                     scenarios,
                     telemetry: frames_rx,
@@ -166,6 +167,13 @@ impl Gateway {
                     shutdown.clone(),
                 ));
                 tokio::spawn(node::refresh_loop(session.clone(), keys.clone(), live.clone(), shutdown.clone()));
+                tokio::spawn(node::restore_arrivals(
+                    session.clone(),
+                    keys.clone(),
+                    live.clone(),
+                    bus_tx.clone(),
+                    arrivals_rx,
+                ));
                 tokio::spawn(node::bus_loop(session, keys, opts.root.clone(), live, bus_rx));
                 let mut stop = shutdown.clone();
                 let stopped = async move {

@@ -96,6 +96,8 @@ pub struct Live {
     /// name it: a reset right after a switch keeps the switched one, not the one still in force.
     commanded_controller: Option<String>,
     pub scene: Option<Scenario>,
+    /// The velocity command sent over REST since the last reset (a live command lasts until then).
+    pub velocity_commanded: Option<msg::VelocityCommand>,
     /// The scene may have changed (a new run started): the node asks the simulator for it.
     pub scene_stale: bool,
     pub fallen: Option<Fall>,
@@ -430,6 +432,12 @@ impl Live {
             "reaches": r.reaches,
             "recoveries": r.recoveries,
             "steps_without_wall": r.steps_without_wall,
+            "mpc_lost": r.mpc_lost,
+            "mpc_fallbacks": r.mpc_fallbacks,
+            "mpc_fallback_ticks": r.mpc_fallback_ticks,
+            "walls_lost": r.walls_lost,
+            "walls_fallbacks": r.walls_fallbacks,
+            "walls_fallback_ticks": r.walls_fallback_ticks,
         })
     }
 

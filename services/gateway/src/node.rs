@@ -25,6 +25,7 @@ pub async fn subscribe(
     live: Arc<Mutex<Live>>,
     inbox: Arc<Mutex<Inbox>>,
     started: Instant,
+    arrivals: mpsc::UnboundedSender<String>,
 ) -> Result<Vec<Box<dyn std::any::Any + Send>>> {
     let mut guards: Vec<Box<dyn std::any::Any + Send>> = Vec::new();
     for source in SOURCES {
@@ -55,6 +56,7 @@ pub async fn subscribe(
                 match sample.kind() {
                     SampleKind::Put => {
                         l.alive.insert(name.to_string());
+                        let _ = arrivals.send(name.to_string());
                     }
                     SampleKind::Delete => {
                         l.alive.remove(name);
@@ -157,6 +159,73 @@ pub async fn refresh_loop(session: Session, keys: Keys, live: Arc<Mutex<Live>>, 
     }
 }
 
+/// A service that comes up (a restart, say) starts afresh, so the gateway tells it what is in force:
+/// each arriving service that reads cmd/controller gets the controller in force (none before the
+/// first reset or switch); a simulator that comes up idle while a scene was in force (a restart: a
+/// router coming back leaves a running simulator running) is reset to that scene with that
+/// controller, and a velocity command sent since the last reset is sent again, so the nodes start a
+/// new run with it and the robot walks again. Until the channel closes.
+pub async fn restore_arrivals(
+    session: Session,
+    keys: Keys,
+    live: Arc<Mutex<Live>>,
+    bus: mpsc::Sender<BusRequest>,
+    mut arrivals: mpsc::UnboundedReceiver<String>,
+) {
+    while let Some(name) = arrivals.recv().await {
+        if name == "sim" {
+            let bus = bus.clone();
+            let live = live.clone();
+            tokio::spawn(async move { restore_simulator(&live, &bus).await });
+            continue;
+        }
+        let reads =
+            brace_core::graph::Graph::get().node(&name).is_some_and(|n| n.reads.iter().any(|r| r == "cmd_controller"));
+        let in_force = live.lock().ok().and_then(|l| l.controller_to_keep());
+        let (true, Some(controller)) = (reads, in_force) else { continue };
+        let bytes = msg::ControllerCommand { name: controller.clone() }.encode_to_vec();
+        match put(&session, &keys.cmd_controller, bytes).await {
+            Ok(_) => tracing::info!("{name} came up: told it the controller in force, {controller}"),
+            Err(e) => tracing::warn!("{name} came up, and the controller could not be sent: {e}"),
+        }
+    }
+}
+
+/// How long a simulator that came up must stay silent (no truth) to be taken for an idle one.
+const SIM_IDLE_AFTER: Duration = Duration::from_millis(1500);
+
+/// See [`restore_arrivals`]: the simulator came up.
+async fn restore_simulator(live: &Arc<Mutex<Live>>, bus: &mpsc::Sender<BusRequest>) {
+    let tick_before = live.lock().ok().and_then(|l| l.tick());
+    tokio::time::sleep(SIM_IDLE_AFTER).await;
+    let (scene, velocity) = {
+        let Ok(l) = live.lock() else { return };
+        if l.tick() != tick_before {
+            return; // it runs: no restart (or someone reset it meanwhile)
+        }
+        let Some(scene) = l.scene.clone() else { return };
+        (scene, l.velocity_commanded)
+    };
+    let ask = |outgoing| async {
+        let (reply, answer) = tokio::sync::oneshot::channel();
+        bus.send(BusRequest { outgoing, reply }).await.map_err(|e| e.to_string())?;
+        answer.await.map_err(|e| e.to_string())?
+    };
+    let name = scene.name.clone();
+    match ask(Outgoing::Reset(ResetTarget::Scene(scene), None)).await {
+        Ok(_) => tracing::info!("the simulator came up idle: reset to the scene in force ({name})"),
+        Err(e) => {
+            tracing::warn!("the simulator came up idle, and the reset to {name} failed: {e}");
+            return;
+        }
+    }
+    if let Some(v) = velocity
+        && let Err(e) = ask(Outgoing::Velocity(v)).await
+    {
+        tracing::warn!("the velocity command could not be sent again: {e}");
+    }
+}
+
 /// Carries validated requests onto the network, one at a time, until the channel closes.
 pub async fn bus_loop(
     session: Session,
@@ -193,7 +262,13 @@ async fn carry(
             tracing::info!(id = %p.id, ok = r.ok, tick = r.start_tick, "push");
             Ok(BusReply::Pushed(r))
         }
-        Outgoing::Velocity(v) => put(session, &keys.cmd_velocity, v.encode_to_vec()).await,
+        Outgoing::Velocity(v) => {
+            let sent = put(session, &keys.cmd_velocity, v.encode_to_vec()).await?;
+            if let Ok(mut l) = live.lock() {
+                l.velocity_commanded = Some(v);
+            }
+            Ok(sent)
+        }
         Outgoing::Controller(name) => {
             let sent =
                 put(session, &keys.cmd_controller, msg::ControllerCommand { name: name.clone() }.encode_to_vec())
@@ -206,6 +281,7 @@ async fn carry(
         Outgoing::Reset(target, controller) => {
             let mut scenario = match target {
                 ResetTarget::Scenario(name) => brace_core::scenario::load(root, &name).map_err(|e| e.to_string())?.0,
+                ResetTarget::Scene(scene) => scene,
                 ResetTarget::Walls(walls) => msg::Scenario {
                     name: "custom".into(),
                     duration_s: brace_core::scenario::limits::MAX_DURATION_S,
@@ -235,6 +311,7 @@ async fn carry(
                 l.on_controller_commanded(&scenario.controller);
                 l.scene = Some(scenario.clone());
                 l.scene_stale = false;
+                l.velocity_commanded = None;
             }
             Ok(BusReply::Reset(scenario))
         }

@@ -193,7 +193,10 @@ fn offer_and_answer(
         j.answer(tick)
     });
     if let Some(b) = bytes
-        && let Err(e) = publisher.put(b).wait()
+        && let Err(e) = {
+            brace_core::node::hold_answer();
+            publisher.put(b).wait()
+        }
     {
         tracing::error!("publish MPC solution: {e}");
     }

@@ -108,6 +108,9 @@ pub async fn run(
                 Input::Pose(p) => pairing.offer_pose(*p),
             }
             while let Some((scan, pose)) = pairing.ready() {
+                if let Some(delay) = brace_core::node::answer_delay() {
+                    tokio::time::sleep(delay).await;
+                }
                 let t0 = Instant::now();
                 match finder.walls(&scan, &pose) {
                     Ok(mut list) => {

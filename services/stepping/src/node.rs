@@ -212,7 +212,10 @@ pub async fn run(
         let publisher = publisher.clone();
         move |bytes: Option<Vec<u8>>| {
             if let Some(bytes) = bytes
-                && let Err(e) = publisher.put(bytes).wait()
+                && let Err(e) = {
+                    brace_core::node::hold_answer();
+                    publisher.put(bytes).wait()
+                }
             {
                 tracing::error!("publish step plan: {e}");
             }

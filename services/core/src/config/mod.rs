@@ -292,6 +292,10 @@ config_section! {
         /// about 9.2: an arm held out into a wall the body meets at over 1 m/s is struck back and
         /// yaws the body, where a step catches it; 100: no limit).
         pub reach_max_lateral_accel_m_s2: f64 = 8.4, range(0.0, 100.0);
+        /// Real time: walls scanned longer ago than this are stale (perception is lost): no wall
+        /// is in reach, so a push is met by steps, until a scan's walls come again, s (4 LiDAR
+        /// periods at 20 Hz; lockstep waits for each scan's walls instead).
+        pub walls_max_age_s: f64 = 0.2, range(0.01, 10.0);
     }
 }
 
