@@ -269,13 +269,13 @@ impl Bracing {
     }
 }
 
-/// Control ticks between LiDAR scans: the simulator scans every round(1 / (rate dt)) physics steps.
 /// Control ticks in `seconds` (at least 1).
 fn ticks_of(config: &BraceConfig, model: &RobotModel, seconds: f64) -> u64 {
     let tick_s = model.timestep_s * f64::from(config.sim.control_decimation.max(1));
     ((seconds / tick_s).round() as u64).max(1)
 }
 
+/// Control ticks between LiDAR scans: the simulator scans every round(1 / (rate dt)) physics steps.
 fn scan_period_ticks(config: &BraceConfig, model: &RobotModel) -> u64 {
     let rate_hz = config.sim.lidar_rate_hz;
     let decimation = f64::from(config.sim.control_decimation);

@@ -161,7 +161,7 @@ pub async fn refresh_loop(session: Session, keys: Keys, live: Arc<Mutex<Live>>, 
 
 /// A service that comes up (a restart, say) starts afresh, so the gateway tells it what is in force:
 /// each arriving service that reads cmd/controller gets the controller in force (none before the
-/// first reset or switch); a simulator that comes up idle while a scene was in force (a restart: a
+/// first reset or switch); a simulator that comes up idle while a scene was running (a restart: a
 /// router coming back leaves a running simulator running) is reset to that scene with that
 /// controller, and a velocity command sent since the last reset is sent again, so the nodes start a
 /// new run with it and the robot walks again. Until the channel closes.
@@ -200,8 +200,11 @@ async fn restore_simulator(live: &Arc<Mutex<Live>>, bus: &mpsc::Sender<BusReques
     tokio::time::sleep(SIM_IDLE_AFTER).await;
     let (scene, velocity) = {
         let Ok(l) = live.lock() else { return };
-        if l.tick() != tick_before {
-            return; // it runs: no restart (or someone reset it meanwhile)
+        // A restarted simulator says nothing while idle, so its last status is the one it sent
+        // running; one that finished its run said so, and is left alone.
+        let was_running = l.status.as_ref().is_some_and(|s| s.state == msg::SimState::Running as i32);
+        if l.tick() != tick_before || !was_running {
+            return; // it runs (no restart, or someone reset it meanwhile), or it had finished
         }
         let Some(scene) = l.scene.clone() else { return };
         (scene, l.velocity_commanded)
