@@ -22,7 +22,7 @@ from brace_sim.proto import brace_pb2 as pb
 
 from ..test_closed_loop import BRACE, brace, env
 from ..test_recovery import CORRIDOR, PUSH_FROM_LEFT, WALK
-from .recordings import decoded, messages_by_key
+from .recordings import decoded, first_difference, messages_by_key
 
 NODES = ["estimator", "stepping", "mpc", "perception", "control"]
 
@@ -120,12 +120,8 @@ def test_two_recordings_of_one_lockstep_run_carry_the_same_messages_even_under_l
         for h in hogs:
             h.kill()
             h.wait()
-    a, b = messages_by_key(first), messages_by_key(second)
-    assert a.keys() == b.keys()
-    for key in a:
-        assert len(a[key]) == len(b[key]), key
-        for i, (x, y) in enumerate(zip(a[key], b[key], strict=True)):
-            assert x == y, f"{key} message {i} differs"
+    assert messages_by_key(first), "the recording holds messages"
+    assert first_difference(first, second) is None
 
 
 def free_port() -> int:
