@@ -31,6 +31,11 @@ def fixture(name: str) -> Path:
     return FIXTURES / f"{name}.mcap"
 
 
+def ticks(name: str) -> int:
+    """The control ticks of a fixture's run (500 Hz over its scenario's duration)."""
+    return round(tomllib.loads((FIXTURES / f"{name}.toml").read_text())["duration"] * 500)
+
+
 def recorded_config(path: Path, into: Path) -> Path:
     """The configuration a fixture was recorded with (its file metadata), written to `into`."""
     with path.open("rb") as f:
@@ -53,9 +58,8 @@ def test_each_scenario_has_its_fixture_within_the_budget_and_without_the_truth()
     for name in NODES:
         per_key = decoded(fixture(name))
         assert "sim/truth" not in per_key and "sim/scene" in per_key, sorted(per_key)
-        ticks = [p.header.tick for *_, p in per_key["estimator/state"]]
-        duration = tomllib.loads((FIXTURES / f"{name}.toml").read_text())["duration"]
-        assert ticks == list(range(round(duration * 500))), (name, ticks[:3], ticks[-3:])
+        recorded = [p.header.tick for *_, p in per_key["estimator/state"]]
+        assert recorded == list(range(ticks(name))), (name, recorded[:3], recorded[-3:])
     # The braced push braces: its recovery state reaches the wall.
     modes = {p.mode for *_, p in decoded(fixture("braced-push"))["control/recovery"]}
     assert {"walking", "reaching", "bracing"} <= modes, modes
@@ -67,8 +71,7 @@ def test_each_node_answers_a_fixtures_recorded_inputs_as_it_did_when_it_was_reco
     regenerate = "a node's behaviour changed: if on purpose, ./scripts/record-fixtures.sh and commit"
     assert code == 0 and report["mismatches"] == 0 and report["missing"] == 0, (regenerate, report)
     assert report["config"] == "recording" and report["recording_complete"], report
-    duration = tomllib.loads((FIXTURES / f"{name}.toml").read_text())["duration"]
-    assert report["ticks_replayed"] == round(duration * 500) and report["messages_compared"] > 0, report
+    assert report["ticks_replayed"] == ticks(name) and report["messages_compared"] > 0, report
 
 
 @pytest.mark.parametrize(

@@ -6,7 +6,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import time
 from pathlib import Path
@@ -22,6 +21,7 @@ from brace_sim.proto import brace_pb2 as pb
 
 from ..test_closed_loop import BRACE, brace, env
 from ..test_recovery import CORRIDOR, PUSH_FROM_LEFT, WALK
+from ..test_up import free_port
 from .recordings import decoded, first_difference, messages_by_key
 
 NODES = ["estimator", "stepping", "mpc", "perception", "control"]
@@ -122,12 +122,6 @@ def test_two_recordings_of_one_lockstep_run_carry_the_same_messages_even_under_l
             h.wait()
     assert messages_by_key(first), "the recording holds messages"
     assert first_difference(first, second) is None
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class SensorPublisher:

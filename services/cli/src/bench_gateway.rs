@@ -188,7 +188,7 @@ pub async fn run(opts: GatewayBenchOptions) -> Result<Value> {
     let model = Arc::new(RobotModel::from_file(root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
     let keys = Keys::new(&config.robot_id)?;
     let (session, _) = launcher::open_private_hub(&mut config_z).await?;
-    let services = Services::start(&session, &keys, model, &config, &scenario, true)?;
+    let services = Services::start(&session, &keys, model, &config, &scenario, true, &[])?;
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let expected = launcher::health_watch_list(false);
     let gateway = brace_gateway::Gateway::start(

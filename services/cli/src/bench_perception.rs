@@ -124,7 +124,7 @@ async fn run_case(
         walls: case.walls.clone(),
         ..Default::default()
     };
-    let services = Services::start(&session, &keys, model.clone(), &config, &scenario, false)?;
+    let services = Services::start(&session, &keys, model.clone(), &config, &scenario, false, &[])?;
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let perception = launcher::spawn_service(
         "perception",

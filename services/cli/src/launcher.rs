@@ -290,21 +290,10 @@ pub struct Services {
 
 impl Services {
     /// Starts every service on `session` for `scenario` (its controller and command schedule);
-    /// `realtime` for a wall-clock stack (`brace up`), else lockstep.
+    /// `realtime` for a wall-clock stack (`brace up`), else lockstep; but for those named in
+    /// `external`, which run elsewhere (`brace service NAME` in a process of its own, to debug,
+    /// restart or kill it alone).
     pub fn start(
-        session: &Session,
-        keys: &Keys,
-        model: Arc<RobotModel>,
-        config: &BraceConfig,
-        scenario: &msg::Scenario,
-        realtime: bool,
-    ) -> Result<Self> {
-        Self::start_except(session, keys, model, config, scenario, realtime, &[])
-    }
-
-    /// [`Services::start`] but for the services named in `external`, which run elsewhere (`brace
-    /// service NAME` in a process of its own, to debug, restart or kill it alone).
-    pub fn start_except(
         session: &Session,
         keys: &Keys,
         model: Arc<RobotModel>,

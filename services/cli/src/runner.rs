@@ -198,7 +198,7 @@ pub async fn run(opts: RunOptions) -> Result<RunSummary> {
         ),
         false => (None, None),
     };
-    let mut services = Services::start(&session, &keys, model, &config, &scenario, false)?;
+    let mut services = Services::start(&session, &keys, model, &config, &scenario, false, &[])?;
     let mut sim = SimProcess::spawn(
         &root,
         config_path.as_deref(),
@@ -323,7 +323,7 @@ impl WarmStack {
         );
         self.subs.drain();
         let mut services =
-            Services::start(&self.session, &self.keys, self.model.clone(), &self.config, &scenario, false)?;
+            Services::start(&self.session, &self.keys, self.model.clone(), &self.config, &scenario, false, &[])?;
         let feeds = Feeds {
             sim: &mut self.sim.child,
             truth: &self.subs.truth,

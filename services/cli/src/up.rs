@@ -37,7 +37,7 @@ pub async fn up(root: PathBuf, config: BraceConfig, config_path: Option<PathBuf>
     let session = open_session(&config.zenoh, Role::Hub)
         .await
         .with_context(|| format!("is another `brace up` already listening on {}?", config.zenoh.endpoint))?;
-    let mut services = Services::start_except(&session, &keys, model, &config, &scenario, true, &opts.external)?;
+    let mut services = Services::start(&session, &keys, model, &config, &scenario, true, &opts.external)?;
     if !opts.external.is_empty() {
         eprintln!("brace up: waiting for {} from `brace service` (not started here)", opts.external.join(", "));
     }

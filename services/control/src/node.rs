@@ -53,6 +53,11 @@ struct Controllers {
 /// Real time: an MPC answer this many ticks past its successor's due tick is too old to apply.
 const REALTIME_MPC_MAX_AGE_TICKS: u64 = 4;
 
+/// Real time: the oldest MPC answer control applies, ticks (past it the MPC is lost).
+fn realtime_mpc_max_age_ticks(every_ticks: u64) -> u64 {
+    every_ticks + REALTIME_MPC_MAX_AGE_TICKS
+}
+
 /// The stance foot's wrench from an MPC answer, if it is usable: solved, and the MPC had this foot
 /// in stance (a stance switch between two MPC ticks leaves the HLIP stance law for those ticks).
 fn stance_wrench(
@@ -141,7 +146,7 @@ impl TickState {
                 {
                     Some(self.mpc.at(tick)?)
                 } else {
-                    let max_age = if self.controller.lockstep { every } else { every + REALTIME_MPC_MAX_AGE_TICKS };
+                    let max_age = if self.controller.lockstep { every } else { realtime_mpc_max_age_ticks(every) };
                     self.mpc.latest_up_to(tick).filter(|(t, _)| tick - t < max_age).map(|(_, m)| m)
                 }
             }
@@ -204,7 +209,7 @@ fn track_fallbacks(b: &mut Bracing, mpc: &TickSlot<msg::MpcSolution>, every_tick
         return;
     }
     let newest_mpc = mpc.latest_up_to(tick).map(|(t, _)| t);
-    let change = b.mpc_fallback.observe(tick, newest_mpc, every_ticks + REALTIME_MPC_MAX_AGE_TICKS);
+    let change = b.mpc_fallback.observe(tick, newest_mpc, realtime_mpc_max_age_ticks(every_ticks));
     log_fallback("MPC", "the HLIP stance law", tick, change);
     if b.enabled {
         let newest_walls = b.newest_walls_tick().filter(|&t| t <= tick);

@@ -192,12 +192,9 @@ fn offer_and_answer(
         offer(&mut j);
         j.answer(tick)
     });
-    if let Some(b) = bytes
-        && let Err(e) = {
-            brace_core::node::hold_answer();
-            publisher.put(b).wait()
-        }
-    {
+    let Some(b) = bytes else { return };
+    brace_core::node::hold_answer();
+    if let Err(e) = publisher.put(b).wait() {
         tracing::error!("publish MPC solution: {e}");
     }
 }

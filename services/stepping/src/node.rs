@@ -211,12 +211,9 @@ pub async fn run(
     let publish = {
         let publisher = publisher.clone();
         move |bytes: Option<Vec<u8>>| {
-            if let Some(bytes) = bytes
-                && let Err(e) = {
-                    brace_core::node::hold_answer();
-                    publisher.put(bytes).wait()
-                }
-            {
+            let Some(bytes) = bytes else { return };
+            brace_core::node::hold_answer();
+            if let Err(e) = publisher.put(bytes).wait() {
                 tracing::error!("publish step plan: {e}");
             }
         }
