@@ -206,10 +206,10 @@ def test_a_pushed_braced_run_and_its_mirror_image_agree(tmp_path):
 def test_path_keeping_keeps_the_gait_on_the_line_it_started_on(tmp_path):
     """Pure HLIP keeps no lateral position: the first step from standing leaves the robot about
     0.14 m toward the first swing foot's side, nearer one wall than the other (pushes toward the far
-    wall then fell far more often). Path keeping (experiments/path-keeping.toml) walks it back to the
-    start line, from either first foot; without it (the defaults) the offset stays."""
+    wall then fell far more often). Path keeping (experiments/centred-steps.toml) walks it back to
+    the start line, from either first foot; without it (the defaults) the offset stays."""
     defaults, _ = recovery_config(tmp_path)
-    config = REPO / "experiments" / "path-keeping.toml"
+    config = CENTRED_STEPS
 
     def mean_offset(rows: list[dict]) -> float:
         late = [float(row["com_y_m"]) for row in rows if float(row["t_s"]) >= 3.0]
@@ -221,6 +221,36 @@ def test_path_keeping_keeps_the_gait_on_the_line_it_started_on(tmp_path):
     assert abs(mean_offset(rows)) < 0.04, mean_offset(rows)
     _, rows = run(tmp_path, defaults, "drift", CORRIDOR, "", vx=0.3)
     assert mean_offset(rows) > 0.08, mean_offset(rows)
+
+
+CENTRED_STEPS = REPO / "experiments" / "centred-steps.toml"
+
+
+def strong_push(force_y_n: float, height_m: float, t_s: float) -> str:
+    return f"[[pushes]]\nt = {t_s}\nforce = [0.0, {force_y_n}, 0.0]\nheight = {height_m}\nduration = 0.2\n"
+
+
+def test_centred_steps_ride_out_strong_pushes_that_the_defaults_or_path_keeping_alone_do_not(tmp_path):
+    """Two beyond-grid trials, stepping in place (no reach: both push too hard for the hand),
+    each with its mirror image. 180 N toward the right wall, 0.3 m above the CoM, at 3 s: the
+    defaults' offset gait has that wall 0.64 m away and falls on roll; centred, it survives. 200 N
+    toward the left wall, 0.5 m above the CoM, at 3 s: centred but with the fast steps beginning
+    only at the next step, it falls on roll within 0.2 s; with the first fast step landing now
+    (fast_step_cut_current_min_s), it survives."""
+    defaults, _ = recovery_config(tmp_path)
+    path_keeping_alone = tmp_path / "path-keeping-alone.toml"
+    path_keeping_alone.write_text(f'extends = "{CENTRED_STEPS}"\n[stepping]\nfast_step_cut_current_min_s = 0.0\n')
+    for name, push, without in (
+        ("far-wall", strong_push(-180.0, 0.3, 3.0), defaults),
+        ("late-step", strong_push(200.0, 0.5, 3.0), path_keeping_alone),
+    ):
+        r, _ = run(tmp_path, without, f"{name}-without", CORRIDOR, push, vx=0.0)
+        assert r["fell"] and r["failure"] == "roll", (name, r)
+        a, _ = run(tmp_path, CENTRED_STEPS, name, CORRIDOR, push, vx=0.0)
+        b, _ = run(tmp_path, CENTRED_STEPS, name, CORRIDOR, push, vx=0.0, mirror=True)
+        for r in (a, b):
+            assert not r["fell"] and r["recovery_reaches"] == 0, (name, r)
+        assert abs(a["max_abs_roll_rad"] - b["max_abs_roll_rad"]) < 0.03, (name, a, b)
 
 
 def walls_toml(distance_m: float = 0.5, tilt_deg: float = 0.0, yaw_deg: tuple[float, float] = (0.0, 0.0)) -> str:

@@ -115,8 +115,12 @@ pub struct StepPlanner {
     pub touchdown_fraction: f64,
     heading_rad: f64,
     last_time_s: Option<f64>,
-    /// Step fast (1/5 s) from the next step on.
+    /// Step fast (1/5 s) from the next step on (with `wide_steps` and `fast_step_cut_current_min_s`,
+    /// from the step under way).
     pub fast_steps: bool,
+    /// Both `fast_steps` and `wide_steps` were on the tick before (their start cuts the step under
+    /// way).
+    wide_fast_steps_before: bool,
     /// Fast steps may land up to `fast_step_max_lateral_m` to the side (the recovery without a hand).
     pub wide_steps: bool,
     /// Follow a zero command (at `hold_still_decel`) instead of the given one.
@@ -224,6 +228,7 @@ impl StepPlanner {
             heading_rad: 0.0,
             last_time_s: None,
             fast_steps: false,
+            wide_fast_steps_before: false,
             wide_steps: false,
             hold_still: false,
             clearances: Vec::new(),
@@ -265,6 +270,7 @@ impl StepPlanner {
         self.path_point_world_m = None;
         self.path_offset_sums = [(0.0, 0); 2];
         self.path_correction_m_s = 0.0;
+        self.wide_fast_steps_before = false;
     }
 
     /// The current stance foot (0 left, 1 right) and the phase of the step in [0, 1].
@@ -279,6 +285,15 @@ impl StepPlanner {
         let command = self.follow_command(command, dt);
         self.heading_rad += command[2] * dt;
         let recovering = self.fast_steps || self.hold_still;
+        // Stepping with no hand, the steps are the whole recovery: the first one lands now, not a
+        // walking step later. A bracing hand's steps keep their rhythm.
+        let cut = self.params.stepping.fast_step_cut_current_min_s;
+        let wide_fast_steps = self.fast_steps && self.wide_steps;
+        if wide_fast_steps && !self.wide_fast_steps_before && cut > 0.0 {
+            let elapsed = m.t_s - self.step_start_s;
+            self.step_period_s = self.step_period_s.min(self.params.t_ssp_fast_s.max(elapsed + cut));
+        }
+        self.wide_fast_steps_before = wide_fast_steps;
         let path_offset_m = self.path_offset_m(&m.com, command, dt, recovering);
         let swing_contact = if self.stance == 0 { state.right_foot_contact } else { state.left_foot_contact };
         self.advance_gait_clock(m.t_s, swing_contact, command[0], recovering);
@@ -704,6 +719,39 @@ mod tests {
         assert!((switches[0] - 0.334).abs() < 0.003, "{switches:?}");
         assert!(switches.windows(2).all(|w| (w[1] - w[0] - 0.2).abs() < 0.003), "{switches:?}");
         assert!(plan.schedule.iter().skip(1).all(|w| (w.t_end_s - w.t_start_s - 0.2).abs() < 1e-9));
+    }
+
+    #[test]
+    fn with_a_cut_the_fast_steps_also_shorten_the_step_under_way() {
+        // Switches of a walk whose fast steps (wide: with no hand) begin at `on_s`, with `cut_s`.
+        let switches_with = |cut_s: f64, on_s: f64, wide: bool| {
+            let (model, _) = planner();
+            let stepping = SteppingConfig { fast_step_cut_current_min_s: cut_s, ..SteppingConfig::default() };
+            let mut p = StepPlanner::new(model.clone(), StepParams::with_config(&stepping)).unwrap();
+            let mut plan = StepPlan::default();
+            let (mut switches, mut last) = (Vec::new(), None);
+            for k in 0..300 {
+                let t = k as f64 * 0.002;
+                (p.fast_steps, p.wide_steps) = (t >= on_s, wide);
+                p.step(&on_stance_foot(nominal_state(&model, t), &plan), [0.0; 3], &mut plan).unwrap();
+                note_switch(&mut last, &plan, t, &mut switches);
+            }
+            switches
+        };
+        let near = |a: f64, b: f64| (a - b).abs() < 0.003;
+        // Early in the step: it ends at the fast period.
+        let s = switches_with(0.05, 0.1, true);
+        assert!(near(s[0], 0.2) && s.windows(2).all(|w| near(w[1] - w[0], 0.2)), "{s:?}");
+        // Past the fast period: the cut's minimum from then, not later than the step's own end.
+        let s = switches_with(0.05, 0.25, true);
+        assert!(near(s[0], 0.3), "{s:?}");
+        let s = switches_with(0.05, 0.31, true);
+        assert!(near(s[0], 0.334), "{s:?}");
+        // No cut, or fast steps beside a bracing hand: the step under way keeps its 1/3 s.
+        let s = switches_with(0.0, 0.1, true);
+        assert!(near(s[0], 0.334), "{s:?}");
+        let s = switches_with(0.05, 0.1, false);
+        assert!(near(s[0], 0.334), "{s:?}");
     }
 
     #[test]

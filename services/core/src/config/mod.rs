@@ -421,6 +421,11 @@ config_section! {
         pub step_period_s: f64 = 1.0 / 3.0, range(0.1, 1.0);
         /// The recovery's fast steps' period, s (the paper's 1/5 s).
         pub fast_step_period_s: f64 = 1.0 / 5.0, range(0.1, 1.0);
+        /// When the recovery's wide fast steps (its `stepping` mode, no hand) begin mid-step, the
+        /// step under way ends at the fast period, or this long from then if it is already past
+        /// it, s (0: it keeps its period and the fast steps begin at the next; a bracing hand's
+        /// fast steps always begin at the next).
+        pub fast_step_cut_current_min_s: f64 = 0.0, range(0.0, 1.0);
         /// The followed command's rate limit: m/s² for vx and vy, rad/s² for wz.
         pub command_accel_limits: [f64; 3] = [0.4, 0.4, 1.0], range(0.01, 20.0);
         /// While holding still (a brace) the followed command goes to zero this fast: m/s², m/s²,
