@@ -34,14 +34,15 @@ side = "right"
 distance = 0.5
 """
 
+
+def lateral_push(force_y_n: float, height_m: float = 0.1, t_s: float = 2.0) -> str:
+    """A scenario's push of 0.2 s along y (negative: from the left, toward -y), `height_m` above the
+    CoM, at `t_s`."""
+    return f"[[pushes]]\nt = {t_s}\nforce = [0.0, {force_y_n}, 0.0]\nheight = {height_m}\nduration = 0.2\n"
+
+
 # 100 N for 0.2 s from the left (toward -y) at 2 s, 0.1 m above the CoM: the issue's push.
-PUSH_FROM_LEFT = """
-[[pushes]]
-t = 2.0
-force = [0.0, -100.0, 0.0]
-height = 0.1
-duration = 0.2
-"""
+PUSH_FROM_LEFT = lateral_push(-100.0)
 
 
 def recovery_config(tmp_path: Path) -> tuple[Path, dict]:
@@ -150,7 +151,7 @@ def test_fig5_braces_on_each_wall_in_turn_and_survives():
 def test_a_push_without_a_wall_raises_no_hand_and_is_met_by_stepping(tmp_path):
     config, thresholds = recovery_config(tmp_path)
     assert thresholds["step_without_wall"] is True
-    push = PUSH_FROM_LEFT.replace("-100.0", "-60.0")
+    push = lateral_push(-60.0)
     r, _ = run(tmp_path, config, "open-push", "", push, vx=0.3)
     detectable = r["mpc_max_horizontal_velocity_deviation_m_s"] > thresholds["velocity_deviation_m_s"]
     assert detectable, "the push is detectable: " + json.dumps(r)
@@ -226,10 +227,6 @@ def test_path_keeping_keeps_the_gait_on_the_line_it_started_on(tmp_path):
 CENTRED_STEPS = REPO / "experiments" / "centred-steps.toml"
 
 
-def strong_push(force_y_n: float, height_m: float, t_s: float) -> str:
-    return f"[[pushes]]\nt = {t_s}\nforce = [0.0, {force_y_n}, 0.0]\nheight = {height_m}\nduration = 0.2\n"
-
-
 def test_centred_steps_ride_out_strong_pushes_that_the_defaults_or_path_keeping_alone_do_not(tmp_path):
     """Two beyond-grid trials, stepping in place (no reach: both push too hard for the hand),
     each with its mirror image. 180 N toward the right wall, 0.3 m above the CoM, at 3 s: the
@@ -241,8 +238,8 @@ def test_centred_steps_ride_out_strong_pushes_that_the_defaults_or_path_keeping_
     path_keeping_alone = tmp_path / "path-keeping-alone.toml"
     path_keeping_alone.write_text(f'extends = "{CENTRED_STEPS}"\n[stepping]\nfast_step_cut_current_min_s = 0.0\n')
     for name, push, without in (
-        ("far-wall", strong_push(-180.0, 0.3, 3.0), defaults),
-        ("late-step", strong_push(200.0, 0.5, 3.0), path_keeping_alone),
+        ("far-wall", lateral_push(-180.0, 0.3, 3.0), defaults),
+        ("late-step", lateral_push(200.0, 0.5, 3.0), path_keeping_alone),
     ):
         r, _ = run(tmp_path, without, f"{name}-without", CORRIDOR, push, vx=0.0)
         assert r["fell"] and r["failure"] == "roll", (name, r)
@@ -296,7 +293,7 @@ def test_a_body_rebounding_off_one_wall_is_caught_by_the_other_hand(tmp_path):
     # this trial rebounds; stepping as wide as fast_step_max_lateral_m (0.6 m) the robot survives it
     # with the first hand alone, and no second reach comes.
     config.write_text(f'extends = "{paper}"\n[control.recovery]\ncontact_lost_s = 0.3\ncontact_felt_within_s = 0.2\n')
-    push = "[[pushes]]\nt = 2.0\nforce = [0.0, 30.0, 0.0]\nheight = 0.1\nduration = 0.2\n"
+    push = lateral_push(30.0)
     r, rows = run(tmp_path, config, "rebound", CORRIDOR, push, vx=0.3)
     assert not r["fell"], r
     assert r["recovery_reaches"] == 2 and r["recoveries"] == 2, r

@@ -2,8 +2,9 @@
 //! as published), schema encoding `protobuf` with the message's full name and a FileDescriptorSet of
 //! the proto/brace.proto types it reaches ([`schema_data`]), message encoding `protobuf`; `log_time`
 //! is when the recorder received the message, `publish_time` the simulated time of the tick it
-//! carries (a message without a header gets the latest tick's time). Chunks are zstd-compressed and closed at least every second, so a
-//! recorder that is killed leaves a file whose complete chunks still read.
+//! carries (a message without a header gets the latest tick's time). Chunks are zstd-compressed and
+//! closed at least every second, so a recorder that is killed leaves a file whose complete chunks
+//! still read.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fs::File;

@@ -285,21 +285,26 @@ impl StepPlanner {
         let command = self.follow_command(command, dt);
         self.heading_rad += command[2] * dt;
         let recovering = self.fast_steps || self.hold_still;
-        // Stepping with no hand, the steps are the whole recovery: the first one lands now, not a
-        // walking step later. A bracing hand's steps keep their rhythm.
-        let cut = self.params.stepping.fast_step_cut_current_min_s;
-        let wide_fast_steps = self.fast_steps && self.wide_steps;
-        if wide_fast_steps && !self.wide_fast_steps_before && cut > 0.0 {
-            let elapsed = m.t_s - self.step_start_s;
-            self.step_period_s = self.step_period_s.min(self.params.t_ssp_fast_s.max(elapsed + cut));
-        }
-        self.wide_fast_steps_before = wide_fast_steps;
+        self.cut_the_step_when_wide_fast_steps_begin(m.t_s);
         let path_offset_m = self.path_offset_m(&m.com, command, dt, recovering);
         let swing_contact = if self.stance == 0 { state.right_foot_contact } else { state.left_foot_contact };
         self.advance_gait_clock(m.t_s, swing_contact, command[0], recovering);
         let foothold = self.foothold(&m, command, path_offset_m);
         self.fill_plan(plan, state, &m, command, foothold);
         Ok(())
+    }
+
+    /// Stepping with no hand, the steps are the whole recovery: when wide fast steps begin, the step
+    /// under way ends at the fast period, or `fast_step_cut_current_min_s` from now if it is past it
+    /// (0: no cut). A bracing hand's fast steps keep the walking step's rhythm.
+    fn cut_the_step_when_wide_fast_steps_begin(&mut self, t_s: f64) {
+        let cut = self.params.stepping.fast_step_cut_current_min_s;
+        let wide_fast_steps = self.fast_steps && self.wide_steps;
+        if wide_fast_steps && !self.wide_fast_steps_before && cut > 0.0 {
+            let elapsed = t_s - self.step_start_s;
+            self.step_period_s = self.step_period_s.min(self.params.t_ssp_fast_s.max(elapsed + cut));
+        }
+        self.wide_fast_steps_before = wide_fast_steps;
     }
 
     /// The tick's time step, s (0 on the run's first tick, which also starts the first step and
