@@ -227,19 +227,19 @@ def test_path_keeping_keeps_the_gait_on_the_line_it_started_on(tmp_path):
 CENTRED_STEPS = REPO / "experiments" / "centred-steps.toml"
 
 
-def test_centred_steps_ride_out_strong_pushes_that_the_defaults_or_path_keeping_alone_do_not(tmp_path):
+def test_centred_steps_ride_out_strong_pushes_that_the_defaults_or_late_fast_steps_do_not(tmp_path):
     """Two beyond-grid trials, stepping in place (no reach: both push too hard for the hand),
     each with its mirror image. 180 N toward the right wall, 0.3 m above the CoM, at 3 s: the
     defaults' offset gait has that wall 0.64 m away and falls on roll; centred, it survives. 200 N
-    toward the left wall, 0.5 m above the CoM, at 3 s: centred but with the fast steps beginning
-    only at the next step, it falls on roll within 0.2 s; with the first fast step landing now
-    (fast_step_cut_current_min_s), it survives."""
+    toward the left wall, 0.5 m above the CoM, at 3 s: the overlay but with the fast steps
+    beginning only at the next step falls on roll within 0.2 s; with the first fast step landing
+    now (fast_step_cut_current_min_s), it survives."""
     defaults, _ = recovery_config(tmp_path)
-    path_keeping_alone = tmp_path / "path-keeping-alone.toml"
-    path_keeping_alone.write_text(f'extends = "{CENTRED_STEPS}"\n[stepping]\nfast_step_cut_current_min_s = 0.0\n')
+    without_the_cut = tmp_path / "without-the-cut.toml"
+    without_the_cut.write_text(f'extends = "{CENTRED_STEPS}"\n[stepping]\nfast_step_cut_current_min_s = 0.0\n')
     for name, push, without in (
         ("far-wall", lateral_push(-180.0, 0.3, 3.0), defaults),
-        ("late-step", lateral_push(200.0, 0.5, 3.0), path_keeping_alone),
+        ("late-step", lateral_push(200.0, 0.5, 3.0), without_the_cut),
     ):
         r, _ = run(tmp_path, without, f"{name}-without", CORRIDOR, push, vx=0.0)
         assert r["fell"] and r["failure"] == "roll", (name, r)

@@ -165,6 +165,9 @@ pub async fn run(opts: BenchOptions) -> Result<Value> {
                     "failures": failures,
                     "variables": vars,
                     "constraints": rows,
+                    // Contact patterns met (one Clarabel set-up each) and the solvers kept.
+                    "setups": mpc.setups,
+                    "patterns": mpc.cached_patterns(),
                 }),
             );
         }
@@ -174,6 +177,7 @@ pub async fn run(opts: BenchOptions) -> Result<Value> {
         "horizon": mpc_config.horizon,
         "dt_s": mpc_config.dt_s,
         "states": ticks.len(),
+        "max_patterns": brace_mpc::qp::MAX_PATTERNS,
         "formulations": cases,
     }))
 }

@@ -200,8 +200,10 @@ struct PatternSolver {
 }
 
 /// Solvers kept for this many patterns (walking visits a few dozen: where the next stance switch
-/// falls in the horizon); the least recently used goes first.
-const MAX_PATTERNS: usize = 96;
+/// falls in the horizon); the least recently used goes first. Each holds its KKT system, about
+/// 65-160 kB (with a hand slot, condensed, to sparse), so the MPC's memory grows by up to 6-15 MB
+/// over its first pushes and braces, then stays.
+pub const MAX_PATTERNS: usize = 96;
 
 /// The Clarabel-backed MPC.
 pub struct Mpc {
@@ -261,6 +263,12 @@ impl Mpc {
             n_rows: 0,
             setups: 0,
         })
+    }
+
+    /// Solvers held now, one per contact pattern seen (at most MAX_PATTERNS): the MPC's memory
+    /// grows with them until the cache is full, then stays.
+    pub fn cached_patterns(&self) -> usize {
+        self.solvers.len()
     }
 
     /// Variables and constraint rows of the last QP.
@@ -963,5 +971,35 @@ mod tests {
         bad.x0[4] = f64::NAN;
         assert_eq!(mpc.solve(&bad).unwrap_err(), MpcError::NotFinite("state or reference"));
         assert!(matches!(mpc.solve(&pushed(5, false)), Err(MpcError::Shape { .. })));
+    }
+
+    #[test]
+    fn the_solver_cache_keeps_at_most_max_patterns_dropping_the_least_recently_used() {
+        // Distinct contact patterns: the first five steps' feet from the base-3 digits of i (both,
+        // left, right), the rest on both feet.
+        let problem = |i: usize| {
+            let mut p = at_rest(10, [true, true], false);
+            let foot = |y: f64| Some(Contact::line_foot(Vector3::new(0.03, y, 0.0), 0.0));
+            for (k, step) in p.steps.iter_mut().take(5).enumerate() {
+                step.feet = match (i / 3usize.pow(k as u32)) % 3 {
+                    0 => [foot(0.1), foot(-0.1)],
+                    1 => [foot(0.1), None],
+                    _ => [None, foot(-0.1)],
+                };
+            }
+            p
+        };
+        let mut mpc = Mpc::new(config(), Formulation::Auto, 0).unwrap();
+        let count = MAX_PATTERNS + 8;
+        for i in 0..count {
+            mpc.solve(&problem(i)).unwrap();
+        }
+        assert_eq!(mpc.setups, count as u64, "each pattern sets up its solver");
+        assert_eq!(mpc.cached_patterns(), MAX_PATTERNS, "bounded: the memory stops growing there");
+        mpc.solve(&problem(count - 1)).unwrap();
+        assert_eq!(mpc.setups, count as u64, "a recent pattern is kept");
+        mpc.solve(&problem(0)).unwrap();
+        assert_eq!(mpc.setups, count as u64 + 1, "the oldest went first and is set up again");
+        assert_eq!(mpc.cached_patterns(), MAX_PATTERNS);
     }
 }

@@ -123,6 +123,8 @@ pub struct StepPlanner {
     wide_fast_steps_before: bool,
     /// Fast steps may land up to `fast_step_max_lateral_m` to the side (the recovery without a hand).
     pub wide_steps: bool,
+    /// Since when the stance foot has been off the ground with the swing foot on it, s.
+    stance_lifted_since_s: Option<f64>,
     /// Follow a zero command (at `hold_still_decel`) instead of the given one.
     pub hold_still: bool,
     /// Wall faces the footholds keep clear of: a point, the unit normal toward the robot (world,
@@ -230,6 +232,7 @@ impl StepPlanner {
             fast_steps: false,
             wide_fast_steps_before: false,
             wide_steps: false,
+            stance_lifted_since_s: None,
             hold_still: false,
             clearances: Vec::new(),
             hand_force_world_n: Vector3::zeros(),
@@ -271,6 +274,7 @@ impl StepPlanner {
         self.path_offset_sums = [(0.0, 0); 2];
         self.path_correction_m_s = 0.0;
         self.wide_fast_steps_before = false;
+        self.stance_lifted_since_s = None;
     }
 
     /// The current stance foot (0 left, 1 right) and the phase of the step in [0, 1].
@@ -287,8 +291,13 @@ impl StepPlanner {
         let recovering = self.fast_steps || self.hold_still;
         self.cut_the_step_when_wide_fast_steps_begin(m.t_s);
         let path_offset_m = self.path_offset_m(&m.com, command, dt, recovering);
-        let swing_contact = if self.stance == 0 { state.right_foot_contact } else { state.left_foot_contact };
-        self.advance_gait_clock(m.t_s, swing_contact, command[0], recovering);
+        let (stance_contact, swing_contact) = if self.stance == 0 {
+            (state.left_foot_contact, state.right_foot_contact)
+        } else {
+            (state.right_foot_contact, state.left_foot_contact)
+        };
+        let weight_on_swing_foot = self.weight_on_the_swing_foot(m.t_s, stance_contact, swing_contact);
+        self.advance_gait_clock(m.t_s, swing_contact, weight_on_swing_foot, command[0], recovering);
         let foothold = self.foothold(&m, command, path_offset_m);
         self.fill_plan(plan, state, &m, command, foothold);
         Ok(())
@@ -305,6 +314,15 @@ impl StepPlanner {
             self.step_period_s = self.step_period_s.min(self.params.t_ssp_fast_s.max(elapsed + cut));
         }
         self.wide_fast_steps_before = wide_fast_steps;
+    }
+
+    /// The stance foot has been off the ground with the swing foot on it for `stance_lifted_switch_s`
+    /// (0: never): the body's weight is on the swing foot, and the step should end now.
+    fn weight_on_the_swing_foot(&mut self, t_s: f64, stance_contact: bool, swing_contact: bool) -> bool {
+        let hold_s = self.params.stepping.stance_lifted_switch_s;
+        self.stance_lifted_since_s =
+            (swing_contact && !stance_contact).then(|| self.stance_lifted_since_s.unwrap_or(t_s));
+        hold_s > 0.0 && self.stance_lifted_since_s.is_some_and(|s0| t_s - s0 >= hold_s - 1e-9)
     }
 
     /// The tick's time step, s (0 on the run's first tick, which also starts the first step and
@@ -353,17 +371,28 @@ impl StepPlanner {
     /// The gait clock: the stance switches at the end of each single-support phase, or at an early
     /// touchdown; a step that ends updates the touchdown fraction, the speed feedback (`command_vx`
     /// is the followed forward command) and the path keeping.
-    fn advance_gait_clock(&mut self, t: f64, swing_contact: bool, command_vx: f64, recovering: bool) {
+    fn advance_gait_clock(
+        &mut self,
+        t: f64,
+        swing_contact: bool,
+        weight_on_swing_foot: bool,
+        command_vx: f64,
+        recovering: bool,
+    ) {
         let elapsed = t - self.step_start_s;
         let early_touchdown = swing_contact && elapsed >= self.params.early_touchdown_phase * self.step_period_s;
         let late_wait =
             !swing_contact && elapsed < self.step_period_s * (1.0 + self.params.late_touchdown_max_fraction);
-        if !((elapsed >= self.step_period_s - 1e-9 && !late_wait) || early_touchdown) {
+        if !((elapsed >= self.step_period_s - 1e-9 && !late_wait) || early_touchdown || weight_on_swing_foot) {
             return;
         }
         let longest = 1.0 + self.params.late_touchdown_max_fraction;
         let fraction = (elapsed / self.step_period_s).clamp(self.params.early_touchdown_phase, longest);
-        self.touchdown_fraction += TOUCHDOWN_AVERAGING * (fraction - self.touchdown_fraction);
+        // A step cut short by its stance foot lifting says nothing of when the feet land.
+        let landed = early_touchdown || elapsed >= self.step_period_s - 1e-9;
+        if landed {
+            self.touchdown_fraction += TOUCHDOWN_AVERAGING * (fraction - self.touchdown_fraction);
+        }
         let steady = !self.fast_steps
             && !self.hold_still
             && !self.step_command_changed
@@ -386,6 +415,7 @@ impl StepPlanner {
         };
         self.path_offset_sums = [self.path_offset_sums[1], (0.0, 0)];
         self.stance = 1 - self.stance;
+        self.stance_lifted_since_s = None;
         self.starting_step = false;
         self.step_start_s = t;
         self.step_period_s = if self.fast_steps { self.params.t_ssp_fast_s } else { self.params.t_ssp_s };
@@ -808,6 +838,34 @@ mod tests {
         // HLIP expects the next steps to end early too: the fraction moved from 1 toward 0.8.
         let expected = 1.0 - TOUCHDOWN_AVERAGING * (1.0 - 0.266 / (1.0 / 3.0));
         assert!((p.touchdown_fraction - expected).abs() < 1e-9, "{}", p.touchdown_fraction);
+    }
+
+    #[test]
+    fn the_weight_going_over_to_the_swing_foot_ends_the_step_once_it_has_lasted() {
+        // The first step (right stance, left swing): from 0.1 s (30 % of the step, before any
+        // touchdown counts) the left (swing) foot is on the ground and the right (stance) foot off
+        // it. Returns the switch times and the touchdown fraction.
+        let switches_with = |hold_s: f64, lifted_until_s: f64| {
+            let (model, _) = planner();
+            let config = SteppingConfig { stance_lifted_switch_s: hold_s, ..SteppingConfig::default() };
+            let mut p = StepPlanner::new(model.clone(), StepParams::with_config(&config)).unwrap();
+            let (mut plan, mut switches, mut last) = (StepPlan::default(), Vec::new(), None);
+            for k in 0..100 {
+                let t = k as f64 * 0.002;
+                let mut s = nominal_state(&model, t);
+                let swapped = (0.1 - 1e-9..lifted_until_s).contains(&t);
+                (s.left_foot_contact, s.right_foot_contact) = (swapped, !swapped);
+                p.step(&s, [0.0; 3], &mut plan).unwrap();
+                note_switch(&mut last, &plan, t, &mut switches);
+            }
+            (switches, p.touchdown_fraction)
+        };
+        let (switches, fraction) = switches_with(0.01, 1.0);
+        assert_eq!(switches.len(), 1, "{switches:?}");
+        assert!((switches[0] - 0.11).abs() < 1e-9, "after 10 ms of it: {switches:?}");
+        assert_eq!(fraction, 1.0, "a step cut by its stance foot lifting says nothing of touchdowns");
+        assert!(switches_with(0.01, 0.108).0.is_empty(), "shorter than the hold: the step goes on");
+        assert!(switches_with(0.0, 1.0).0.is_empty(), "off");
     }
 
     /// The first step (right stance, left swing) with the left foot touching down at `t_land` (never

@@ -439,6 +439,11 @@ config_section! {
         pub late_touchdown_max_fraction: f64 = 0.25, range(0.0, 1.0);
         /// Meanwhile its reference sinks below the foothold this fast, m/s.
         pub late_touchdown_descent_m_s: f64 = 0.5, range(0.0, 2.0);
+        /// The stance foot off the ground and the swing foot on it this long ends the step at any
+        /// phase: the body's weight went over to the swing foot (a swing from a wide stance scuffs
+        /// the ground and the stance leg, driven by a force it can no longer push with, flings its
+        /// foot), so the feet swap roles now, s (0: off; the step ends at touchdown or the clock).
+        pub stance_lifted_switch_s: f64 = 0.0, range(0.0, 1.0);
     }
 }
 
