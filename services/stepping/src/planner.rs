@@ -291,11 +291,8 @@ impl StepPlanner {
         let recovering = self.fast_steps || self.hold_still;
         self.cut_the_step_when_wide_fast_steps_begin(m.t_s);
         let path_offset_m = self.path_offset_m(&m.com, command, dt, recovering);
-        let (stance_contact, swing_contact) = if self.stance == 0 {
-            (state.left_foot_contact, state.right_foot_contact)
-        } else {
-            (state.right_foot_contact, state.left_foot_contact)
-        };
+        let contacts = [state.left_foot_contact, state.right_foot_contact];
+        let (stance_contact, swing_contact) = (contacts[self.stance], contacts[1 - self.stance]);
         let weight_on_swing_foot = self.weight_on_the_swing_foot(m.t_s, stance_contact, swing_contact);
         self.advance_gait_clock(m.t_s, swing_contact, weight_on_swing_foot, command[0], recovering);
         let foothold = self.foothold(&m, command, path_offset_m);
@@ -383,14 +380,14 @@ impl StepPlanner {
         let early_touchdown = swing_contact && elapsed >= self.params.early_touchdown_phase * self.step_period_s;
         let late_wait =
             !swing_contact && elapsed < self.step_period_s * (1.0 + self.params.late_touchdown_max_fraction);
-        if !((elapsed >= self.step_period_s - 1e-9 && !late_wait) || early_touchdown || weight_on_swing_foot) {
+        let landed_or_due = (elapsed >= self.step_period_s - 1e-9 && !late_wait) || early_touchdown;
+        if !(landed_or_due || weight_on_swing_foot) {
             return;
         }
-        let longest = 1.0 + self.params.late_touchdown_max_fraction;
-        let fraction = (elapsed / self.step_period_s).clamp(self.params.early_touchdown_phase, longest);
         // A step cut short by its stance foot lifting says nothing of when the feet land.
-        let landed = early_touchdown || elapsed >= self.step_period_s - 1e-9;
-        if landed {
+        if landed_or_due {
+            let longest = 1.0 + self.params.late_touchdown_max_fraction;
+            let fraction = (elapsed / self.step_period_s).clamp(self.params.early_touchdown_phase, longest);
             self.touchdown_fraction += TOUCHDOWN_AVERAGING * (fraction - self.touchdown_fraction);
         }
         let steady = !self.fast_steps
