@@ -25,4 +25,7 @@ def test_a_two_minute_soak_gets_no_server_error_and_restarts_nothing(tmp_path):
     assert r["resets"] == r["falls"] and r["restarts"] == 0, r
     # brace up and its simulator, each with its resident memory at both ends.
     assert len(r["rss_mb"]) >= 2 and all(m["end"] for m in r["rss_mb"].values()), r["rss_mb"]
+    # Sampled each minute from the start: at least minutes 0 and 1 of the 2.
+    assert all(len(m["per_minute"]) >= 2 and m["per_minute"][0] == m["start"] for m in r["rss_mb"].values())
+    assert all(m["growth_pct"] is not None for m in r["rss_mb"].values()), r["rss_mb"]
     print(json.dumps({k: r[k] for k in ("pushes", "falls", "recoveries", "deadline_misses_per_min")}))

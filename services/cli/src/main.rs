@@ -690,6 +690,17 @@ async fn soak_cmd(
             report.deadline_misses_per_min,
             report.restarts
         );
+        for m in report.rss_mb.values() {
+            let pct = |p: Option<f64>| p.map_or("gone".to_string(), |p| format!("{p:+.1} %"));
+            eprintln!(
+                "  {:.1} MB -> {}: {} ({} over the second half)  {}",
+                m.start,
+                m.end.map_or("gone".to_string(), |e| format!("{e:.1} MB")),
+                pct(m.growth_pct),
+                pct(m.late_growth_pct),
+                m.command
+            );
+        }
     }
     let ok = report.api_5xx == 0 && report.bad_requests_accepted == 0;
     Ok(if ok { std::process::ExitCode::SUCCESS } else { std::process::ExitCode::from(1) })

@@ -154,6 +154,23 @@ pub struct Memory {
     pub start: f64,
     /// None: the process is gone (restarted or ended).
     pub end: Option<f64>,
+    /// Sampled once a minute from the start (the first is `start`) while the process lives, MB: a
+    /// growth that levels off (a bounded cache filling) shows apart from a leak.
+    pub per_minute: Vec<f64>,
+    /// End against start, %.
+    pub growth_pct: Option<f64>,
+    /// End against the sample half way through the soak, %: near 0 once the growth has levelled
+    /// off (None for a soak under 2 minutes).
+    pub late_growth_pct: Option<f64>,
+}
+
+impl Memory {
+    fn new(command: String, per_minute: Vec<f64>, end: Option<f64>) -> Memory {
+        let start = per_minute[0];
+        let pct = |from: f64| end.map(|e| 100.0 * (e - from) / from);
+        let half = (per_minute.len() >= 3).then(|| per_minute[(per_minute.len() - 1) / 2]);
+        Memory { command, start, end, growth_pct: pct(start), late_growth_pct: half.and_then(pct), per_minute }
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -220,8 +237,8 @@ pub fn soak(url: &str, minutes: f64, seed: u64) -> Result<SoakReport> {
     let scenario = get("/api/v1/state")
         .and_then(|s| s["scenario"].as_str().map(str::to_string))
         .unwrap_or_else(|| "corridor".to_string());
-    let at_start: Vec<(StackProcess, f64)> =
-        stack_processes().into_iter().filter_map(|p| rss_mb(p.pid).map(|m| (p, m))).collect();
+    let mut memory: Vec<(StackProcess, Vec<f64>)> =
+        stack_processes().into_iter().filter_map(|p| rss_mb(p.pid).map(|m| (p, vec![m]))).collect();
     let mut report = SoakReport {
         url: url.to_string(),
         seed,
@@ -282,6 +299,11 @@ pub fn soak(url: &str, minutes: f64, seed: u64) -> Result<SoakReport> {
             continue;
         }
         std::thread::sleep(Duration::from_millis(200));
+        let minutes_done = started.elapsed().as_secs() / 60;
+        for (p, samples) in memory.iter_mut().filter(|(_, m)| (m.len() as u64) <= minutes_done) {
+            // A process gone has no more samples (and its end is None).
+            samples.extend(rss_mb(p.pid));
+        }
         let Some(state) = get("/api/v1/state") else {
             report.api_unanswered += 1;
             continue;
@@ -305,10 +327,10 @@ pub fn soak(url: &str, minutes: f64, seed: u64) -> Result<SoakReport> {
     report.wall_s = started.elapsed().as_secs_f64();
     report.deadline_misses = misses.total;
     report.deadline_misses_per_min = misses.total as f64 / (report.wall_s / 60.0);
-    for (p, start) in at_start {
+    for (p, per_minute) in memory {
         let end = rss_mb(p.pid);
         report.restarts += u64::from(end.is_none());
-        report.rss_mb.insert(p.pid, Memory { command: p.command, start, end });
+        report.rss_mb.insert(p.pid, Memory::new(p.command, per_minute, end));
     }
     Ok(report)
 }
@@ -338,6 +360,17 @@ mod tests {
         }
         assert!(a.iter().any(|x| matches!(x.kind, ActionKind::Bad { .. })));
         assert!(a.windows(2).all(|w| w[0].at_s <= w[1].at_s), "in time order");
+    }
+
+    #[test]
+    fn memory_growth_is_reported_over_the_whole_soak_and_over_its_second_half() {
+        let levelling_off = Memory::new("brace up".into(), vec![20.0, 26.0, 30.0, 30.0, 30.0], Some(30.3));
+        assert!((levelling_off.growth_pct.unwrap() - 51.5).abs() < 1e-9);
+        assert!((levelling_off.late_growth_pct.unwrap() - 1.0).abs() < 1e-9, "against minute 2's 30.0");
+        let short = Memory::new("brace up".into(), vec![20.0, 21.0], Some(21.0));
+        assert_eq!(short.late_growth_pct, None);
+        let gone = Memory::new("brace up".into(), vec![20.0, 21.0, 22.0], None);
+        assert_eq!((gone.growth_pct, gone.late_growth_pct), (None, None));
     }
 
     #[test]
