@@ -691,7 +691,8 @@ async fn soak_cmd(
             report.restarts
         );
         for m in report.rss_mb.values() {
-            let pct = |p: Option<f64>| p.map_or("gone".to_string(), |p| format!("{p:+.1} %"));
+            // No growth figure: the process is gone, or (second half) the soak was too short.
+            let pct = |p: Option<f64>| p.map_or("-".to_string(), |p| format!("{p:+.1} %"));
             eprintln!(
                 "  {:.1} MB -> {}: {} ({} over the second half)  {}",
                 m.start,

@@ -160,7 +160,7 @@ pub struct Memory {
     /// End against start, %.
     pub growth_pct: Option<f64>,
     /// End against the sample half way through the soak, %: near 0 once the growth has levelled
-    /// off (None for a soak under 2 minutes).
+    /// off (None with fewer than 3 samples, a soak of about 2 minutes or less).
     pub late_growth_pct: Option<f64>,
 }
 
