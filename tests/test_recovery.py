@@ -265,6 +265,8 @@ def walls_toml(distance_m: float = 0.5, tilt_deg: float = 0.0, yaw_deg: tuple[fl
         ("tilted-in-10", walls_toml(tilt_deg=10.0), 0.5),
         ("tilted-in-8", walls_toml(tilt_deg=8.0), 0.0),
         ("tilted-in-8-walking", walls_toml(tilt_deg=8.0), 0.25),
+        # The centred gait of experiments/centred-steps.toml raises a hand here at 8.8 s.
+        ("tilted-in-8-fast", walls_toml(tilt_deg=8.0), 0.5),
         ("tilted-away-10", walls_toml(tilt_deg=-10.0), 0.25),
         ("narrow-0.40", walls_toml(distance_m=0.40), 0.5),
         ("yawed-5", walls_toml(yaw_deg=(5.0, -5.0)), 0.3),
