@@ -15,7 +15,7 @@ services:
     network_mode: host
     environment: { BRACE_ZENOH_ENDPOINT: "${BRACE_ZENOH_ENDPOINT:-tcp/127.0.0.1:7447}" }
     restart: on-failure
-    healthcheck: { test: ["CMD", "brace", "alive"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
+    healthcheck: { test: ["CMD", "nice", "-n", "19", "brace", "alive"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
     cpu_shares: 8192
   sim:
     # MuJoCo simulator: physics, sensors, LiDAR, pushes; lockstep or real time
@@ -23,7 +23,7 @@ services:
     network_mode: host
     environment: { BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: "${BRACE_ZENOH_ENDPOINT:-tcp/127.0.0.1:7447}" }
     restart: on-failure
-    healthcheck: { test: ["CMD", ".venv/bin/python", "-m", "brace_sim.alive", "sim"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
+    healthcheck: { test: ["CMD", "nice", "-n", "19", ".venv/bin/python", "-m", "brace_sim.alive", "sim"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
     cpu_shares: 8192
     depends_on: [router]
   estimator:
@@ -33,7 +33,7 @@ services:
     command: ["service", "estimator", "--controller", "${BRACE_CONTROLLER:-srb-mpc-hlip}"]
     environment: { BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: "${BRACE_ZENOH_ENDPOINT:-tcp/127.0.0.1:7447}" }
     restart: on-failure
-    healthcheck: { test: ["CMD", "brace", "alive", "estimator"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
+    healthcheck: { test: ["CMD", "nice", "-n", "19", "brace", "alive", "estimator"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
     cpu_shares: 8192
     depends_on: [router]
   stepping:
@@ -43,7 +43,7 @@ services:
     command: ["service", "stepping", "--controller", "${BRACE_CONTROLLER:-srb-mpc-hlip}"]
     environment: { BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: "${BRACE_ZENOH_ENDPOINT:-tcp/127.0.0.1:7447}" }
     restart: on-failure
-    healthcheck: { test: ["CMD", "brace", "alive", "stepping"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
+    healthcheck: { test: ["CMD", "nice", "-n", "19", "brace", "alive", "stepping"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
     cpu_shares: 8192
     depends_on: [router]
   mpc:
@@ -53,7 +53,7 @@ services:
     command: ["service", "mpc", "--controller", "${BRACE_CONTROLLER:-srb-mpc-hlip}"]
     environment: { BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: "${BRACE_ZENOH_ENDPOINT:-tcp/127.0.0.1:7447}" }
     restart: on-failure
-    healthcheck: { test: ["CMD", "brace", "alive", "mpc"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
+    healthcheck: { test: ["CMD", "nice", "-n", "19", "brace", "alive", "mpc"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
     cpu_shares: 8192
     depends_on: [router]
   perception:
@@ -63,7 +63,7 @@ services:
     command: ["service", "perception", "--controller", "${BRACE_CONTROLLER:-srb-mpc-hlip}"]
     environment: { BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: "${BRACE_ZENOH_ENDPOINT:-tcp/127.0.0.1:7447}" }
     restart: on-failure
-    healthcheck: { test: ["CMD", "brace", "alive", "perception"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
+    healthcheck: { test: ["CMD", "nice", "-n", "19", "brace", "alive", "perception"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
     cpu_shares: 8192
     depends_on: [router]
   control:
@@ -73,7 +73,7 @@ services:
     command: ["service", "control", "--controller", "${BRACE_CONTROLLER:-srb-mpc-hlip}"]
     environment: { BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: "${BRACE_ZENOH_ENDPOINT:-tcp/127.0.0.1:7447}" }
     restart: on-failure
-    healthcheck: { test: ["CMD", "brace", "alive", "control"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
+    healthcheck: { test: ["CMD", "nice", "-n", "19", "brace", "alive", "control"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
     cpu_shares: 8192
     depends_on: [router]
   gateway:
@@ -83,7 +83,7 @@ services:
     command: ["service", "gateway"]
     environment: { BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: "${BRACE_ZENOH_ENDPOINT:-tcp/127.0.0.1:7447}", BRACE_GATEWAY_PORT: "${BRACE_GATEWAY_PORT:-8080}" }
     restart: on-failure
-    healthcheck: { test: ["CMD", "brace", "alive", "gateway"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
+    healthcheck: { test: ["CMD", "nice", "-n", "19", "brace", "alive", "gateway"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
     cpu_shares: 8192
     depends_on: [router]
   viewer:
@@ -93,6 +93,6 @@ services:
     entrypoint: [".venv/bin/python", "-m", "brace_sim.viewer", "--endpoint", "${BRACE_ZENOH_ENDPOINT:-tcp/127.0.0.1:7447}", "--port", "${BRACE_VIEWER_PORT:-8081}"]
     environment: { BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: "${BRACE_ZENOH_ENDPOINT:-tcp/127.0.0.1:7447}" }
     restart: on-failure
-    healthcheck: { test: ["CMD", ".venv/bin/python", "-m", "brace_sim.alive", "viewer"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
+    healthcheck: { test: ["CMD", "nice", "-n", "19", ".venv/bin/python", "-m", "brace_sim.alive", "viewer"], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }
     cpu_shares: 8192
     depends_on: [router]
