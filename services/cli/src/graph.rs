@@ -21,16 +21,18 @@ const COMPOSE_HEADER: &str = "\
 /// The router's endpoint as every container sees it (host networking: the host's loopback).
 const ENDPOINT: &str = "${BRACE_ZENOH_ENDPOINT:-tcp/127.0.0.1:7447}";
 
-/// How compose checks a container's health (its liveliness token: `brace alive NAME`; `command`
-/// is the check's argv, quoted, comma-separated), and the container's CPU weight. Each check is a
+/// How compose checks a container's health (`argv` asks for its liveliness token: `brace alive
+/// NAME`, or the simulator image's Python probe), and the container's CPU weight. Each check is a
 /// `docker exec`, whose machinery (dockerd, containerd, runc) delays the real-time loop on a small
 /// machine: checks are rare, the stack's containers weigh more than those host processes (cgroup
 /// CPU shares; 1024 is the default), and the check itself runs at nice 19, since it shares its
 /// container's weight with the node it checks.
-fn healthcheck(command: &str) -> String {
+fn healthcheck(argv: &[&str]) -> String {
+    let test: Vec<String> = ["CMD", "nice", "-n", "19"].iter().chain(argv).map(|a| format!("\"{a}\"")).collect();
     format!(
-        "    healthcheck: {{ test: [\"CMD\", \"nice\", \"-n\", \"19\", {command}], interval: 30s, timeout: 10s, retries: 3, \
-         start_period: 30s }}\n    cpu_shares: 8192\n"
+        "    healthcheck: {{ test: [{}], interval: 30s, timeout: 10s, retries: 3, start_period: 30s }}\n    \
+         cpu_shares: 8192\n",
+        test.join(", ")
     )
 }
 
@@ -42,7 +44,7 @@ pub fn compose(graph: &Graph) -> String {
     out.push_str("    image: brace-router:latest\n    network_mode: host\n");
     out.push_str(&format!("    environment: {{ BRACE_ZENOH_ENDPOINT: \"{ENDPOINT}\" }}\n"));
     out.push_str("    restart: on-failure\n");
-    out.push_str(&healthcheck("\"brace\", \"alive\""));
+    out.push_str(&healthcheck(&["brace", "alive"]));
     for node in &graph.nodes {
         out.push_str(&compose_service(node));
     }
@@ -52,7 +54,7 @@ pub fn compose(graph: &Graph) -> String {
 fn compose_service(node: &Node) -> String {
     let name = &node.name;
     let env = format!("BRACE_ZENOH_MODE: client, BRACE_ZENOH_ENDPOINT: \"{ENDPOINT}\"");
-    let python_alive = format!("\".venv/bin/python\", \"-m\", \"brace_sim.alive\", \"{name}\"");
+    let python_alive = [".venv/bin/python", "-m", "brace_sim.alive", name.as_str()];
     let body = match (node.runs, name.as_str()) {
         (Runs::Python, "sim") => format!(
             "    image: brace-sim:latest\n    network_mode: host\n    environment: {{ {env} }}\n    restart: on-failure\n{}",
@@ -67,13 +69,13 @@ fn compose_service(node: &Node) -> String {
         (Runs::Rust, _) if node.needed == Needed::RealTime => format!(
             "    image: brace-services:latest\n    network_mode: host\n    command: [\"service\", \"{name}\"]\n    \
              environment: {{ {env}, BRACE_GATEWAY_PORT: \"${{BRACE_GATEWAY_PORT:-8080}}\" }}\n    restart: on-failure\n{}",
-            healthcheck(&format!("\"brace\", \"alive\", \"{name}\""))
+            healthcheck(&["brace", "alive", name])
         ),
         (Runs::Rust, _) => format!(
             "    image: brace-services:latest\n    network_mode: host\n    command: [\"service\", \"{name}\", \
              \"--controller\", \"${{BRACE_CONTROLLER:-srb-mpc-hlip}}\"]\n    environment: {{ {env} }}\n    \
              restart: on-failure\n{}",
-            healthcheck(&format!("\"brace\", \"alive\", \"{name}\""))
+            healthcheck(&["brace", "alive", name])
         ),
     };
     // Started, not healthy: a first check comes only after its interval. A node that finds no router
