@@ -12,10 +12,12 @@
 //! walking --push detected, no wall in reach on the fall side--> stepping (with `step_without_wall`)
 //! walking --push detected within wall_touch_window_s of a hand or a shoulder touching a wall while
 //!     walking or stepping--> stepping
+//! walking --push detected within walking_again_window_s of walking again after a recovery-->
+//!     stepping
 //! walking --push detected while the CoM accelerates sideways past reach_max_lateral_accel_m_s2-->
 //!     stepping (no reach until walking again)
 //! stepping --still pushed toward a wall in reach, sideways under reach_max_approach_m_s, out of
-//!     wall_touch_window_s--> reaching
+//!     wall_touch_window_s and walking_again_window_s--> reaching
 //! stepping --calm for settle_s after min_hold_s, or max_hold_s--> walking
 //!
 //! Fast steps from the push until walking again; the gait holds still while reaching (unless
@@ -75,6 +77,9 @@ pub struct RecoveryParams {
     /// A push detected within this long after a hand touched a wall while walking is the wall's:
     /// stepping, no reach, s (0: off).
     pub wall_touch_window_s: f64,
+    /// A push detected within this long of walking again after a recovery is met by stepping, no
+    /// reach, s (0: off).
+    pub walking_again_window_s: f64,
     /// A push detected while the CoM accelerates sideways faster than this is met by steps alone
     /// until walking again, m/s².
     pub reach_max_lateral_accel_m_s2: f64,
@@ -121,6 +126,7 @@ impl RecoveryParams {
             step_without_wall: c.step_without_wall,
             reach_max_approach_m_s: c.reach_max_approach_m_s,
             wall_touch_window_s: c.wall_touch_window_s,
+            walking_again_window_s: c.walking_again_window_s,
             reach_max_lateral_accel_m_s2: c.reach_max_lateral_accel_m_s2,
             shoulder_touch_clearance_m: c.shoulder_touch_clearance_m,
             shoulder_touch_accel_m_s2: c.shoulder_touch_accel_m_s2,
@@ -233,6 +239,8 @@ pub struct Recovery {
     /// When a hand or a shoulder last touched a wall while no hand was planned for one (walking or
     /// stepping), s.
     passive_touch_s: Option<f64>,
+    /// When the gait last walked again after a recovery (stepping or releasing ended), s.
+    walking_again_s: Option<f64>,
     /// The CoM's heading-frame lateral velocity over the last LATERAL_ACCEL_WINDOW_S: (t s, m/s).
     lateral_velocity_history: std::collections::VecDeque<(f64, f64)>,
     /// This recovery began with a push too strong for the hand: steps alone until walking again.
@@ -273,6 +281,7 @@ impl Recovery {
             reaches: 0,
             steps_without_wall: 0,
             passive_touch_s: None,
+            walking_again_s: None,
             lateral_velocity_history: std::collections::VecDeque::new(),
             too_strong_for_the_hand: false,
         }
@@ -286,6 +295,7 @@ impl Recovery {
         self.reaches = 0;
         self.steps_without_wall = 0;
         self.passive_touch_s = None;
+        self.walking_again_s = None;
         self.lateral_velocity_history.clear();
         self.too_strong_for_the_hand = false;
     }
@@ -317,7 +327,16 @@ impl Recovery {
     /// touched a wall while walking or stepping within the window, and this recovery did not begin
     /// too strong for it.
     fn hand_may_reach(&self, inp: &Inputs) -> bool {
-        self.slow_enough(inp) && !self.touched_a_wall_passively(inp.t_s) && !self.too_strong_for_the_hand
+        self.slow_enough(inp)
+            && !self.touched_a_wall_passively(inp.t_s)
+            && !self.walking_again_lately(inp.t_s)
+            && !self.too_strong_for_the_hand
+    }
+
+    /// Walking again after a recovery for at most `walking_again_window_s`.
+    fn walking_again_lately(&self, t: f64) -> bool {
+        let window = self.params.walking_again_window_s;
+        window > 0.0 && self.walking_again_s.is_some_and(|s0| t - s0 <= window)
     }
 
     /// The CoM's lateral acceleration over the last LATERAL_ACCEL_WINDOW_S (0 until it is filled).
@@ -426,6 +445,7 @@ impl Recovery {
             self.too_strong_for_the_hand = false;
         }
         let p = &self.params;
+        let before = self.mode;
         self.mode = match self.mode {
             Mode::Walking if self.pushed(inp) => match self.plan_brace(self.fall_side(inp), inp) {
                 Some(_) if self.lateral_accel_m_s2().abs() > p.reach_max_lateral_accel_m_s2 => {
@@ -518,6 +538,9 @@ impl Recovery {
                 }
             }
         };
+        if before != Mode::Walking && self.mode == Mode::Walking {
+            self.walking_again_s = Some(t);
+        }
         let in_contact = match self.mode {
             Mode::Bracing { touched_s, .. } => t - touched_s < self.params.contact_felt_within_s,
             _ => false,
@@ -668,6 +691,37 @@ mod tests {
         }
         assert_eq!(r.step(&inputs(1.55, 0.05, 0.0, &walls, 0.0)).mode, Mode::Walking);
         assert_eq!(r.reaches, 0);
+    }
+
+    #[test]
+    fn a_push_detected_soon_after_walking_again_is_met_by_steps_and_the_hand_reaches_once_past_the_window() {
+        let near = [left_wall(0.5)];
+        let params = RecoveryParams { walking_again_window_s: 1.0, ..RecoveryParams::default() };
+        // Steps alone (no wall seen), calm, walking again at 1.5 s.
+        let walk_again = |r: &mut Recovery| {
+            assert!(matches!(r.step(&inputs(1.0, 0.9, 0.5, &[], 0.0)).mode, Mode::Stepping { .. }));
+            r.step(&inputs(1.1, 0.05, 0.0, &[], 0.0));
+            assert_eq!(r.step(&inputs(1.5, 0.05, 0.0, &[], 0.0)).mode, Mode::Walking);
+        };
+        let mut r = Recovery::new(params.clone());
+        walk_again(&mut r);
+        // 0.4 s later the deviation crosses the threshold toward a wall in reach: steps, no hand.
+        let o = r.step(&inputs(1.9, 0.9, 0.5, &near, 0.0));
+        assert!(matches!(o.mode, Mode::Stepping { .. }) && o.brace.is_none(), "{o:?}");
+        assert!(matches!(r.step(&inputs(2.45, 0.9, 0.5, &near, 0.0)).mode, Mode::Stepping { .. }), "in the window");
+        // Past it, still pushed toward the wall: the hand reaches.
+        assert!(matches!(r.step(&inputs(2.55, 0.9, 0.5, &near, 0.0)).mode, Mode::Reaching { .. }));
+        assert_eq!(r.reaches, 1);
+        // A push past the window, or with the window off: the hand reaches at once.
+        let mut r = Recovery::new(params);
+        walk_again(&mut r);
+        assert!(matches!(r.step(&inputs(2.6, 0.9, 0.5, &near, 0.0)).mode, Mode::Reaching { .. }));
+        let mut off = Recovery::new(RecoveryParams::default());
+        walk_again(&mut off);
+        assert!(matches!(off.step(&inputs(1.9, 0.9, 0.5, &near, 0.0)).mode, Mode::Reaching { .. }), "off");
+        // A run's first walking (no recovery before it) opens no window.
+        let mut fresh = Recovery::new(RecoveryParams { walking_again_window_s: 1.0, ..RecoveryParams::default() });
+        assert!(matches!(fresh.step(&inputs(0.5, 0.9, 0.5, &near, 0.0)).mode, Mode::Reaching { .. }));
     }
 
     #[test]

@@ -292,6 +292,13 @@ config_section! {
         /// about 9.2: an arm held out into a wall the body meets at over 1 m/s is struck back and
         /// yaws the body, where a step catches it; 100: no limit).
         pub reach_max_lateral_accel_m_s2: f64 = 8.4, range(0.0, 100.0);
+        /// A push detected within this long of walking again after a recovery (a brace released,
+        /// or steps alone ended) is met by stepping, and no hand reaches until it has passed: the
+        /// gait's return from fast steps to the walking period leaves the body off the orbit the
+        /// MPC's reference follows, and the deviation reads as a push (walking 0.5 m/s between
+        /// walls tilted 8 degrees in, a shoulder's touch sets off 3 s of steps, and the first
+        /// walking step after them crosses the threshold), s (0: off).
+        pub walking_again_window_s: f64 = 0.0, range(0.0, 10.0);
         /// Real time: walls scanned longer ago than this are stale (perception is lost): no wall
         /// is in reach, so a push is met by steps, until a scan's walls come again, s (4 LiDAR
         /// periods at 20 Hz; lockstep waits for each scan's walls instead).
