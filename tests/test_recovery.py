@@ -265,7 +265,7 @@ def walls_toml(distance_m: float = 0.5, tilt_deg: float = 0.0, yaw_deg: tuple[fl
         ("tilted-in-10", walls_toml(tilt_deg=10.0), 0.5),
         ("tilted-in-8", walls_toml(tilt_deg=8.0), 0.0),
         ("tilted-in-8-walking", walls_toml(tilt_deg=8.0), 0.25),
-        # The centred gait of experiments/centred-steps.toml raises a hand here at 8.8 s.
+        # A shoulder's touch sets off 3 s of steps here: see the window's test below.
         ("tilted-in-8-fast", walls_toml(tilt_deg=8.0), 0.5),
         ("tilted-away-10", walls_toml(tilt_deg=-10.0), 0.25),
         ("narrow-0.40", walls_toml(distance_m=0.40), 0.5),
@@ -282,13 +282,28 @@ def test_walking_between_tilted_narrow_or_yawed_walls_raises_no_hand(tmp_path, n
     assert r["recovery_reaches"] == 0 and r["recoveries"] == 0, r
 
 
+def test_no_hand_rises_walking_again_after_the_steps_a_shoulders_touch_set_off(tmp_path):
+    """Walking 0.5 m/s between walls tilted 8 degrees in, centred (experiments/centred-steps.toml),
+    a shoulder meets a wall and its bump is met by 3 s of steps; the first walking step after them
+    reads as a push (0.74 m/s predicted deviation). Without walking_again_window_s a hand rises at
+    8.8 s and braces; with it the steps begin again and no hand rises."""
+    walls = walls_toml(tilt_deg=8.0)
+    without = tmp_path / "without-the-window.toml"
+    without.write_text(f'extends = "{CENTRED_STEPS}"\n[control.recovery]\nwalking_again_window_s = 0.0\n')
+    r, _ = run(tmp_path, without, "tilted-in-8-without", walls, "", duration_s=10.0, vx=0.5)
+    assert r["recovery_reaches"] >= 1, r
+    r, _ = run(tmp_path, CENTRED_STEPS, "tilted-in-8-centred", walls, "", duration_s=10.0, vx=0.5)
+    assert not r["fell"], r
+    assert r["recovery_reaches"] == 0 and r["recoveries"] == 0, r
+
+
 def test_a_body_rebounding_off_one_wall_is_caught_by_the_other_hand(tmp_path):
     """With contact_felt_within_s under contact_lost_s, a bracing hand that has felt no wall that long
     is out of the MPC's plan, and a push detected toward the other wall (the body rebounding off the
     first) sends the other hand. The paper grid's trial paper-f30-right-h0.1-v0.3-t2.0 with the
     paper's thresholds: 30 N from the right at 2 s, walking at 0.3 m/s; the left hand braces, the body
     rebounds, the right hand catches it. Holding the left hand as long without the handover fell
-    (CoM drop at 3.40 s, 2026-12-18)."""
+    (CoM drop at 3.40 s)."""
     config = tmp_path / "rebound-config.toml"
     paper = REPO / "config" / "paper-detection.toml"
     # While a hand reaches or braces, the fast steps keep to max_step_lateral_m (0.4 m), under which
