@@ -324,8 +324,8 @@ impl Recovery {
     }
 
     /// A hand may reach for a wall now: the body moves sideways slowly enough, no hand or shoulder
-    /// touched a wall while walking or stepping within the window, and this recovery did not begin
-    /// too strong for it.
+    /// touched a wall while walking or stepping within the window, the gait has not just walked
+    /// again after a recovery, and this recovery did not begin too strong for it.
     fn hand_may_reach(&self, inp: &Inputs) -> bool {
         self.slow_enough(inp)
             && !self.touched_a_wall_passively(inp.t_s)
