@@ -176,6 +176,11 @@ fn wall_side(side: Side) -> i32 {
     (if side == 0 { WallSide::Left } else { WallSide::Right }) as i32
 }
 
+/// `t` lies at most `window_s` after `since_s` (a window of 0 is off), s.
+fn within_window(since_s: Option<f64>, window_s: f64, t: f64) -> bool {
+    window_s > 0.0 && since_s.is_some_and(|s0| t - s0 <= window_s)
+}
+
 /// What the robot knows this tick.
 pub struct Inputs<'a> {
     pub t_s: f64,
@@ -327,16 +332,11 @@ impl Recovery {
     /// touched a wall while walking or stepping within the window, the gait has not just walked
     /// again after a recovery, and this recovery did not begin too strong for it.
     fn hand_may_reach(&self, inp: &Inputs) -> bool {
+        let p = &self.params;
         self.slow_enough(inp)
-            && !self.touched_a_wall_passively(inp.t_s)
-            && !self.walking_again_lately(inp.t_s)
+            && !within_window(self.passive_touch_s, p.wall_touch_window_s, inp.t_s)
+            && !within_window(self.walking_again_s, p.walking_again_window_s, inp.t_s)
             && !self.too_strong_for_the_hand
-    }
-
-    /// Walking again after a recovery for at most `walking_again_window_s`.
-    fn walking_again_lately(&self, t: f64) -> bool {
-        let window = self.params.walking_again_window_s;
-        window > 0.0 && self.walking_again_s.is_some_and(|s0| t - s0 <= window)
     }
 
     /// The CoM's lateral acceleration over the last LATERAL_ACCEL_WINDOW_S (0 until it is filled).
@@ -420,12 +420,6 @@ impl Recovery {
                 clearance <= p.shoulder_touch_clearance_m && accel_y * away_y >= p.shoulder_touch_accel_m_s2
             })
         })
-    }
-
-    /// A hand or a shoulder touched a wall while walking or stepping within `wall_touch_window_s`.
-    fn touched_a_wall_passively(&self, t: f64) -> bool {
-        let window = self.params.wall_touch_window_s;
-        window > 0.0 && self.passive_touch_s.is_some_and(|s0| t - s0 <= window)
     }
 
     pub fn step(&mut self, inp: &Inputs) -> Output {
