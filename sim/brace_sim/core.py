@@ -2,6 +2,7 @@
 node (service.py) drives it one control tick at a time, tests drive it directly.
 """
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -45,7 +46,10 @@ class MotorCommand:
         for name, values in zip(MotorCommand.FIELDS, fields, strict=True):
             if len(values) != njoints:
                 raise InvalidCommand(f"{name}: expected {njoints} values, got {len(values)}")
-        table = np.array(fields, dtype=float)  # one conversion for all five fields
+        # One conversion for all five fields, by iterator: half the time of np.array on the
+        # repeated fields, and on the lockstep loop's critical path every tick.
+        values = itertools.chain.from_iterable(fields)
+        table = np.fromiter(values, dtype=float, count=len(fields) * njoints).reshape(len(fields), njoints)
         finite = np.isfinite(table)
         if not finite.all():
             row, col = np.argwhere(~finite)[0]
@@ -103,6 +107,7 @@ class Simulator:
         self._qd_index = _as_slice(self.act_dof)
         self._xfrc_dirty = False
         self.torque_limit = m.actuator_ctrlrange[:, 1].copy()
+        self._neg_torque_limit = -self.torque_limit
         self.joint_names = [m.joint(int(m.actuator_trnid[i, 0])).name for i in range(m.nu)]
         self.torso = m.body("torso").id
         self.step = 0
@@ -243,7 +248,8 @@ class Simulator:
                 tau = -self.cfg.realtime_damping_nm_s_per_rad * qd
             else:
                 tau = cmd.kp * (cmd.q_des - q) + cmd.kd * (cmd.qd_des - qd) + cmd.tau_ff
-            np.clip(tau, -self.torque_limit, self.torque_limit, out=tau)
+            # np.clip's wrapper costs three times these two ufuncs (the same values, NaN included).
+            np.minimum(np.maximum(tau, self._neg_torque_limit, out=tau), self.torque_limit, out=tau)
             d.ctrl[:] = tau
             self.applied_torque = tau
             self._apply_pushes()
@@ -272,8 +278,9 @@ class Simulator:
         quat = self._sensor("imu_quat").copy()
         if cfg.imu_orientation_noise_std_rad > 0:
             err = rng.normal(0.0, cfg.imu_orientation_noise_std_rad, 3)
+            angle = math.sqrt(err.dot(err))  # np.linalg.norm's own arithmetic, without its wrapper
             dq = np.zeros(4)
-            mujoco.mju_axisAngle2Quat(dq, err / (np.linalg.norm(err) + 1e-300), np.linalg.norm(err))
+            mujoco.mju_axisAngle2Quat(dq, err / (angle + 1e-300), angle)
             mujoco.mju_mulQuat(quat, dq, quat.copy())
         gyro = self._sensor("imu_gyro") + cfg.imu_gyro_bias_rad_s + rng.normal(0, cfg.imu_gyro_noise_std_rad_s, 3)
         acc_mean = self._accel_sum / self._accel_steps
