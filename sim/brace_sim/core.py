@@ -46,8 +46,8 @@ class MotorCommand:
         for name, values in zip(MotorCommand.FIELDS, fields, strict=True):
             if len(values) != njoints:
                 raise InvalidCommand(f"{name}: expected {njoints} values, got {len(values)}")
-        # One conversion for all five fields, by iterator: half the time of np.array on the
-        # repeated fields, and on the lockstep loop's critical path every tick.
+        # One conversion for all five fields, by iterator: a third less time than np.array on the
+        # repeated fields, on the lockstep loop's critical path every tick.
         values = itertools.chain.from_iterable(fields)
         table = np.fromiter(values, dtype=float, count=len(fields) * njoints).reshape(len(fields), njoints)
         finite = np.isfinite(table)
