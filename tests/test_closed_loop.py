@@ -156,6 +156,14 @@ def test_bench_loop_prints_its_figures():
     assert out["ticks"] == 1001 and out["rtf"] > 0 and 0 < out["rtt_p50_us"] <= out["rtt_p99_us"]
 
 
+def test_bench_mpc_refuses_an_mcap_recording_and_names_the_one_it_reads(tmp_path):
+    f = tmp_path / "walk.mcap"
+    f.write_bytes(b"\x89MCAP0\r\n")
+    out = brace("bench", "mpc", "--states", str(f), "--json", check=False)
+    assert out.returncode != 0
+    assert "an MCAP recording" in out.stderr and "--record F.rec" in out.stderr
+
+
 def test_a_simulator_that_dies_mid_run_ends_the_run_at_once_with_its_exit_status():
     # A 60 s lockstep run whose simulator is killed a few seconds in: the run must end within
     # seconds, naming how the simulator ended (it used to wait 120 s for truth that never came).

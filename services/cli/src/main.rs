@@ -348,11 +348,12 @@ enum BenchCmd {
         duration: f64,
     },
     /// SRB-MPC build + solve time in double support, single support and with a hand on a wall, on the
-    /// states of a pushed walk (recorded first unless --states names a `brace run --record` file).
+    /// states of a pushed walk (recorded first unless --states names a `brace run --record F.rec` file).
     Mpc {
         #[arg(long)]
         json: bool,
-        /// A recording to use instead of recording a pushed walk.
+        /// A recording to use instead of recording a pushed walk: `brace run --record F.rec` (each
+        /// tick's estimate and plan; an MCAP file is refused).
         #[arg(long)]
         states: Option<PathBuf>,
         /// sparse, condensed, auto (the service's), both (sparse and condensed) or all.
