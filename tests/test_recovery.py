@@ -297,6 +297,23 @@ def test_no_hand_rises_walking_again_after_the_steps_a_shoulders_touch_set_off(t
     assert r["recovery_reaches"] == 0 and r["recoveries"] == 0, r
 
 
+def test_back_on_the_start_line_after_a_recovery_fig5s_mirror_braces_its_second_push_too(tmp_path):
+    """fig5 mirrored under experiments/centred-steps.toml: the first push is braced on the right
+    wall and the robot walks on. On a new line from where that recovery ended (the body 0.14 m
+    toward the left wall) the second push brings the left hand onto the wall before it is detected:
+    the brush counts as the wall's and steps meet the push. Back on the start line
+    (path_keeping_after_recovery_back_to_line) the body is midway again and the hand braces."""
+    new_line = tmp_path / "new-line-after-recovery.toml"
+    new_line.write_text(f'extends = "{CENTRED_STEPS}"\n[stepping]\npath_keeping_after_recovery_back_to_line = false\n')
+    runs = {}
+    for name, config in (("new-line", new_line), ("start-line", CENTRED_STEPS)):
+        out = brace("--config", str(config), "run", "--scenario", "fig5", "--mirror", "--json")
+        runs[name] = json.loads(out.stdout)
+        assert not runs[name]["fell"], (name, runs[name])
+    assert runs["new-line"]["recovery_reaches"] == 1, runs["new-line"]
+    assert runs["start-line"]["recovery_reaches"] == 2 and runs["start-line"]["recoveries"] == 2, runs["start-line"]
+
+
 def test_a_body_rebounding_off_one_wall_is_caught_by_the_other_hand(tmp_path):
     """With contact_felt_within_s under contact_lost_s, a bracing hand that has felt no wall that long
     is out of the MPC's plan, and a push detected toward the other wall (the body rebounding off the

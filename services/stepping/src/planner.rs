@@ -351,13 +351,15 @@ impl StepPlanner {
     }
 
     /// The CoM's lateral offset from the line the followed command traces, m (heading frame). The
-    /// line starts where the CoM is at the run's first tick, and again where it is when a recovery
-    /// ends: the gait keeps to its line, but does not walk back across a corridor to where a push
-    /// took it from.
+    /// line starts where the CoM is at the run's first tick and, unless
+    /// `path_keeping_after_recovery_back_to_line`, again where it is when a recovery ends (the gait
+    /// then keeps to its new line rather than walk back across a corridor).
     fn path_offset_m(&mut self, com: &Vector3<f64>, command: Velocity, dt: f64, recovering: bool) -> f64 {
         let (sh, ch) = self.heading_rad.sin_cos();
         if recovering {
-            self.path_point_world_m = None;
+            if !self.params.stepping.path_keeping_after_recovery_back_to_line {
+                self.path_point_world_m = None;
+            }
             self.path_offset_sums = [(0.0, 0); 2];
         }
         let path_point = self.path_point_world_m.get_or_insert(com.xy());
@@ -635,6 +637,24 @@ mod tests {
         );
         let p = StepPlanner::new(model.clone(), StepParams::default()).unwrap();
         (model, p)
+    }
+
+    #[test]
+    fn after_a_recovery_the_path_line_starts_afresh_or_is_the_runs_own() {
+        // Standing still (no command): the line stays where the run's first tick put it, y = 0.
+        let offset_after_a_push = |back_to_line: bool| {
+            let (model, _) = planner();
+            let stepping =
+                SteppingConfig { path_keeping_after_recovery_back_to_line: back_to_line, ..SteppingConfig::default() };
+            let mut p = StepPlanner::new(model, StepParams::with_config(&stepping)).unwrap();
+            let still: Velocity = [0.0; 3];
+            assert_eq!(p.path_offset_m(&Vector3::new(0.0, 0.0, 0.7), still, 0.0, false), 0.0);
+            // A push carries the CoM 0.2 m to the left during the recovery, and it walks on there.
+            p.path_offset_m(&Vector3::new(0.0, 0.2, 0.7), still, 0.002, true);
+            p.path_offset_m(&Vector3::new(0.0, 0.2, 0.7), still, 0.002, false)
+        };
+        assert_eq!(offset_after_a_push(false), 0.0, "a new line from where the recovery ended");
+        assert!((offset_after_a_push(true) - 0.2).abs() < 1e-12, "0.2 m left of the run's line");
     }
 
     #[test]

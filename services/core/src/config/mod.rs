@@ -413,12 +413,17 @@ config_section! {
         pub srb_mpc_hlip_swing_apex_m: f64 = 0.07, range(0.02, 0.2);
         /// Path keeping: HLIP's lateral orbit is planned for the commanded vy minus this gain times
         /// the CoM's mean lateral offset, over the last two steps, from the line the followed command
-        /// traces from the start (again from where a recovery ends), 1/s; not during a recovery.
+        /// traces from the start (see path_keeping_after_recovery_back_to_line), 1/s; not during a
+        /// recovery.
         /// 0: off (the first step from standing then leaves the robot about 0.14 m toward the first
         /// swing foot's side for good: between walls, nearer one than the other).
         pub path_keeping_gain_per_s: f64 = 0.0, range(0.0, 10.0);
         /// The path keeping's velocity at most, m/s.
         pub path_keeping_max_m_s: f64 = 0.1, range(0.0, 0.5);
+        /// After a recovery the path keeping walks back to the line the run started on (true) or
+        /// keeps to a new line from where the recovery ended (false): between walls the first
+        /// keeps the body midway, where a later push finds the most room to either wall.
+        pub path_keeping_after_recovery_back_to_line: bool = false;
         /// The controllers under which the path keeping acts (the one in force).
         pub path_keeping_controllers: Vec<Controller> = vec![Controller::SrbMpcHlip];
         /// The foot that takes the gait's first step, "left" or "right" (`brace run --mirror`
