@@ -67,11 +67,6 @@ impl Case {
 pub async fn run(opts: BenchOptions) -> Result<Value> {
     let model = Arc::new(RobotModel::from_file(opts.root.join(brace_core::model::DEFAULT_MODEL_PATH))?);
     let recording = match &opts.states {
-        Some(p) if crate::recording::is_mcap(p) => anyhow::bail!(
-            "--states {}: an MCAP recording; the bench reads the per-tick recording that `brace run \
-             --record F.rec` writes (any path not ending in .mcap)",
-            p.display()
-        ),
         Some(p) => p.clone(),
         None => {
             let path = std::env::temp_dir().join(format!("brace-bench-mpc-{}.rec", std::process::id()));

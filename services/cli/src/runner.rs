@@ -105,9 +105,16 @@ pub struct RunOptions {
     pub sim_lockstep_spin_us: Option<f64>,
 }
 
-/// Reads a file written by `brace run --record`.
+/// Reads a file written by `brace run --record F.rec` (refusing an MCAP recording, which is
+/// `crate::recording`'s).
 pub fn read_recording(path: &std::path::Path) -> Result<Vec<msg::RecordedTick>> {
     use prost::Message;
+    anyhow::ensure!(
+        !crate::recording::is_mcap(path),
+        "{}: an MCAP recording; this reads the per-tick recording that `brace run --record F.rec` \
+         writes (any path not ending in .mcap)",
+        path.display()
+    );
     let bytes = std::fs::read(path).with_context(|| format!("read {}", path.display()))?;
     let mut buf = bytes.as_slice();
     let mut ticks = Vec::new();
